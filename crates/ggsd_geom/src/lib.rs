@@ -1,0 +1,26 @@
+//! `ggsd_geom`: the geometry core of ggsd (Geometry Guided Self-Distillation for open-vocabulary
+//! 3D segmentation).
+//!
+//! Pure Rust, no Python: the bindings live in `py/` behind the `python` feature.
+//!
+//! Entry points:
+//! * [`voxelize`], [`downsample`]: voxel hashing of (batched) point clouds.
+//! * [`kernel_map`], [`transposed_kernel_map`], [`kernel_offsets`]: sparse-convolution maps.
+//!
+//! Conventions: points are `(N, 3)` row-major slices in metres; voxel coordinates are `(M, 4)`
+//! row-major `i32` `[batch, x, y, z]`; row indices are `i64`. Errors are [`GeomError`], never
+//! panics on user input. Parallelism goes through [`parallel`] (`GGSD_NUM_THREADS`).
+
+pub mod error;
+pub mod hash;
+pub mod kernel_map;
+pub mod parallel;
+pub mod types;
+pub mod voxel;
+
+#[cfg(feature = "python")]
+mod py;
+
+pub use error::{GeomError, Result};
+pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};
+pub use voxel::{downsample, voxelize, Voxelization};

@@ -1,0 +1,36 @@
+//! Python exception types and the mapping from [`crate::GeomError`].
+
+use pyo3::create_exception;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::PyErr;
+
+use crate::GeomError as CoreError;
+
+create_exception!(
+    ggsd,
+    GeomError,
+    PyValueError,
+    "Invalid input to a ggsd geometry routine."
+);
+create_exception!(
+    ggsd,
+    ShapeError,
+    GeomError,
+    "An array argument has the wrong shape."
+);
+
+/// Maps a core error to its Python exception.
+pub fn to_py(err: CoreError) -> PyErr {
+    match err {
+        CoreError::Shape { .. } => ShapeError::new_err(err.to_string()),
+        CoreError::Value { .. } => GeomError::new_err(err.to_string()),
+    }
+}
+
+/// A panic caught at the boundary: a bug in ggsd, reported as an ordinary `RuntimeError` (PyO3's
+/// `PanicException` derives from `BaseException` and would escape `except Exception`).
+pub fn internal(message: &str) -> PyErr {
+    PyRuntimeError::new_err(format!(
+        "internal error in ggsd._geom (a bug; please report it): {message}"
+    ))
+}

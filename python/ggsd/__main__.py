@@ -1,0 +1,7 @@
+"""``python -m ggsd``: the command-line interface."""
+
+import sys
+
+from ggsd.cli import main
+
+sys.exit(main())

@@ -1,0 +1,39 @@
+# Hand-written stub of the Rust extension module (checked by `mypy.stubtest ggsd._geom`).
+# Private: users call the validated wrappers in `ggsd.geom`. Native signatures are strict:
+# C-contiguous arrays of exactly the dtypes below.
+
+from typing import Optional
+
+import numpy as np
+import numpy.typing as npt
+
+COORD_MIN: int
+COORD_MAX: int
+BATCH_MAX: int
+
+class GeomError(ValueError): ...
+class ShapeError(GeomError): ...
+
+def num_threads() -> int: ...
+
+# --- voxel hashing and kernel maps ---------------------------------------------------------
+def voxelize(
+    points: npt.NDArray[np.float64],
+    voxel_size: float,
+    *,
+    batch: Optional[npt.NDArray[np.int64]] = None,
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
+def downsample(
+    coords: npt.NDArray[np.int32], *, tensor_stride: int, stride: int
+) -> npt.NDArray[np.int32]: ...
+def kernel_map(
+    in_coords: npt.NDArray[np.int32],
+    out_coords: npt.NDArray[np.int32],
+    *,
+    kernel_size: int,
+    tensor_stride: int,
+    dilation: int,
+    transposed: bool,
+) -> tuple[
+    npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
+]: ...

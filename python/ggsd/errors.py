@@ -1,0 +1,22 @@
+"""Exception types of ggsd.
+
+* :class:`GeomError` (a ``ValueError``): invalid input to a geometry routine (NaN, out of range…).
+* :class:`ShapeError` (a :class:`GeomError`): an array argument has the wrong shape.
+* :class:`ConfigError` (a ``ValueError``): an invalid configuration key or value.
+* :class:`DataError` (a ``RuntimeError``): a dataset file is missing, malformed or inconsistent.
+
+Wrong dtypes raise the built-in ``TypeError``.
+"""
+
+from ggsd._geom import GeomError, ShapeError
+
+
+class ConfigError(ValueError):
+    """An invalid configuration: unknown key, wrong type or out-of-range value."""
+
+
+class DataError(RuntimeError):
+    """A dataset file is missing, malformed, or inconsistent with its scene."""
+
+
+__all__ = ["ConfigError", "DataError", "GeomError", "ShapeError"]

@@ -1,0 +1,33 @@
+"""Typed, validated geometry routines backed by the Rust core (``ggsd._geom``).
+
+Each function accepts NumPy arrays or torch tensors of any real dtype and layout, checks them once
+(shape, dtype, finiteness, ranges), releases the GIL while the Rust core runs, and returns frozen
+dataclasses of NumPy arrays (they pickle across ``DataLoader`` workers).
+
+Conventions: ``points`` are (N, 3) metres; voxel coordinates are int32 ``[batch, x, y, z]`` rows
+(batch first, as MinkowskiEngine and spconv); row indices are int64. Bad input raises
+:class:`ggsd.errors.ShapeError` / :class:`ggsd.errors.GeomError` (both ``ValueError``) or
+``TypeError``. ``GGSD_NUM_THREADS`` sets the core's thread count (1 = single-threaded).
+"""
+
+from ggsd.geom.voxel import (
+    KernelMap,
+    Voxelization,
+    downsample,
+    kernel_map,
+    kernel_offsets,
+    num_threads,
+    transposed_kernel_map,
+    voxelize,
+)
+
+__all__ = [
+    "KernelMap",
+    "Voxelization",
+    "downsample",
+    "kernel_map",
+    "kernel_offsets",
+    "num_threads",
+    "transposed_kernel_map",
+    "voxelize",
+]
