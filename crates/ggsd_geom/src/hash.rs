@@ -1,12 +1,30 @@
 //! An open-addressing hash map from packed voxel keys (`u64`) to row indices (`u32`).
 //!
-//! Linear probing over a power-of-two table kept at most half full, with the `splitmix64`
-//! finaliser as the hash (voxel keys are highly structured: neighbouring voxels differ in a few low
-//! bits, which an identity hash would cluster). Lookups never allocate; the table is built once and
-//! then shared read-only across threads.
+//! Linear probing over a power-of-two table kept at most half full. Keys and values are stored
+//! side by side (one cache line serves both). The slot of a key is the `splitmix64` mix of the key
+//! with its lowest [`RUN_BITS`] bits cleared, plus those bits: voxel keys are highly structured
+//! (neighbouring voxels differ in a few low bits, which an identity hash would cluster), but runs
+//! of consecutive z (the lowest field of a packed voxel key) land in consecutive slots, so the
+//! z-neighbour lookups of a kernel map share cache lines. Lookups never allocate; the table is
+//! built once and then shared read-only across threads.
 
-/// Marks an empty slot in the value array (row indices are `< u32::MAX`, checked on insert).
+/// Marks an empty slot (row indices are `< u32::MAX`, checked by callers).
 const EMPTY: u32 = u32::MAX;
+
+/// Consecutive keys that share a hash and occupy consecutive slots.
+pub const RUN_BITS: u32 = 2;
+
+#[derive(Debug, Clone, Copy)]
+struct Entry {
+    key: u64,
+    value: u32,
+}
+
+#[inline]
+fn home_slot(key: u64) -> usize {
+    let run = (1u64 << RUN_BITS) - 1;
+    (mix64(key & !run) as usize).wrapping_add((key & run) as usize)
+}
 
 /// `splitmix64`'s output mix: a bijection on `u64` with full avalanche.
 #[inline]
@@ -22,8 +40,7 @@ pub fn mix64(mut x: u64) -> u64 {
 /// A fixed-capacity open-addressing map `u64 → u32`.
 #[derive(Debug, Clone)]
 pub struct KeyMap {
-    keys: Vec<u64>,
-    values: Vec<u32>,
+    entries: Vec<Entry>,
     mask: usize,
     len: usize,
 }
@@ -34,8 +51,13 @@ impl KeyMap {
     pub fn with_capacity(capacity: usize) -> Self {
         let slots = (capacity.max(1) * 2).next_power_of_two();
         Self {
-            keys: vec![0; slots],
-            values: vec![EMPTY; slots],
+            entries: vec![
+                Entry {
+                    key: 0,
+                    value: EMPTY
+                };
+                slots
+            ],
             mask: slots - 1,
             len: 0,
         }
@@ -70,18 +92,17 @@ impl KeyMap {
     /// `capacity` keys; `value` must be `< u32::MAX` (debug-asserted; callers check row counts).
     pub fn insert_if_absent(&mut self, key: u64, value: u32) -> u32 {
         debug_assert!(value != EMPTY);
-        debug_assert!(self.len < self.keys.len() / 2 + 1);
-        let mut slot = (mix64(key) as usize) & self.mask;
+        debug_assert!(self.len < self.entries.len() / 2 + 1);
+        let mut slot = home_slot(key) & self.mask;
         loop {
-            let stored = self.values[slot];
-            if stored == EMPTY {
-                self.keys[slot] = key;
-                self.values[slot] = value;
+            let entry = &mut self.entries[slot];
+            if entry.value == EMPTY {
+                *entry = Entry { key, value };
                 self.len += 1;
                 return value;
             }
-            if self.keys[slot] == key {
-                return stored;
+            if entry.key == key {
+                return entry.value;
             }
             slot = (slot + 1) & self.mask;
         }
@@ -91,14 +112,14 @@ impl KeyMap {
     #[inline]
     #[must_use]
     pub fn get(&self, key: u64) -> Option<u32> {
-        let mut slot = (mix64(key) as usize) & self.mask;
+        let mut slot = home_slot(key) & self.mask;
         loop {
-            let stored = self.values[slot];
-            if stored == EMPTY {
+            let entry = self.entries[slot];
+            if entry.value == EMPTY {
                 return None;
             }
-            if self.keys[slot] == key {
-                return Some(stored);
+            if entry.key == key {
+                return Some(entry.value);
             }
             slot = (slot + 1) & self.mask;
         }

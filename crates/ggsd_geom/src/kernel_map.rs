@@ -75,8 +75,10 @@ pub fn kernel_offsets(kernel_size: u32, spacing: i32) -> Result<Vec<i32>> {
 /// coordinates twice; for a stride-`s` convolution pass [`crate::downsample`]'s output as
 /// `out_coords`.
 ///
-/// Output pairs are grouped by offset and, within an offset, ordered by output row, independent
-/// of the thread count.
+/// Output pairs are grouped by offset; their order within an offset is deterministic (independent
+/// of the thread count). For a submanifold map (`in_coords == out_coords`, odd kernel) only half
+/// the offsets are looked up: the pairs of `-δ` are those of `δ` swapped, and the centre offset is
+/// the identity.
 ///
 /// ```
 /// let coords = [0, 0, 0, 0, 0, 1, 0, 0];
@@ -112,19 +114,27 @@ pub fn kernel_map(
     let offsets = kernel_offsets(kernel_size, spacing)?;
     let volume = offsets.len() / 3;
 
+    let symmetric = kernel_size % 2 == 1 && in_coords == out_coords;
     let in_keys = pack_rows("in_coords", in_coords)?;
-    // Output rows must be packable too (a wrong row would silently find no neighbours).
-    pack_rows("out_coords", out_coords)?;
+    if !symmetric {
+        // Output rows must be packable too (a wrong row would silently find no neighbours).
+        pack_rows("out_coords", out_coords)?;
+    }
     let table = KeyMap::from_keys(&in_keys);
 
-    // Each chunk of output rows yields, per offset, its (in, out) pairs in output order; chunks are
-    // concatenated in order, so the result does not depend on scheduling.
+    let centre = volume / 2;
+    // Offsets looked up in the hash table: all of them, or those before the centre when the map
+    // is symmetric.
+    let searched = if symmetric { centre } else { volume };
+
+    // Each chunk of output rows yields, per searched offset, its (in, out) pairs in output order;
+    // chunks are concatenated in order, so the result does not depend on scheduling.
     let per_chunk: Vec<Vec<Vec<(u32, u32)>>> = parallel::install(|| {
         out_coords
             .par_chunks(4 * CHUNK)
             .enumerate()
             .map(|(chunk, rows)| {
-                let mut pairs = vec![Vec::new(); volume];
+                let mut pairs = vec![Vec::new(); searched];
                 for (j, r) in rows.chunks_exact(4).enumerate() {
                     let o = (chunk * CHUNK + j) as u32;
                     let (b, x, y, z) = (
@@ -133,7 +143,7 @@ pub fn kernel_map(
                         i64::from(r[2]),
                         i64::from(r[3]),
                     );
-                    for (k, off) in offsets.chunks_exact(3).enumerate() {
+                    for (k, off) in offsets.chunks_exact(3).take(searched).enumerate() {
                         let query = pack(
                             b,
                             x + i64::from(off[0]),
@@ -150,20 +160,49 @@ pub fn kernel_map(
             .collect()
     });
 
+    let n_rows = in_coords.len() / 4;
+    let group_len = |k: usize| -> usize {
+        if symmetric && k == centre {
+            n_rows
+        } else {
+            let source = if symmetric && k > centre {
+                volume - 1 - k
+            } else {
+                k
+            };
+            per_chunk.iter().map(|c| c[source].len()).sum()
+        }
+    };
     let mut starts = Vec::with_capacity(volume + 1);
     starts.push(0i64);
     for k in 0..volume {
-        let total: usize = per_chunk.iter().map(|c| c[k].len()).sum();
-        starts.push(starts[k] + total as i64);
+        starts.push(starts[k] + group_len(k) as i64);
     }
     // Concatenate in (offset, chunk) order: a sequential copy, cheap next to the lookups.
     let n_pairs = starts[volume] as usize;
     let mut in_rows = Vec::with_capacity(n_pairs);
     let mut out_rows = Vec::with_capacity(n_pairs);
     for k in 0..volume {
+        if symmetric && k == centre {
+            in_rows.extend(0..n_rows as i64);
+            out_rows.extend(0..n_rows as i64);
+            continue;
+        }
+        let mirrored = symmetric && k > centre;
+        let source = if mirrored { volume - 1 - k } else { k };
         for chunk in &per_chunk {
-            in_rows.extend(chunk[k].iter().map(|&(i, _)| i64::from(i)));
-            out_rows.extend(chunk[k].iter().map(|&(_, o)| i64::from(o)));
+            let (ins, outs): (Vec<i64>, Vec<i64>) = chunk[source]
+                .iter()
+                .map(|&(i, o)| {
+                    if mirrored {
+                        (i64::from(o), i64::from(i))
+                    } else {
+                        (i64::from(i), i64::from(o))
+                    }
+                })
+                .unzip();
+            in_rows.extend(ins);
+            out_rows.extend(outs);
         }
     }
     Ok(KernelMap {
