@@ -160,7 +160,25 @@ pub fn kernel_map(
             .collect()
     });
 
-    let n_rows = in_coords.len() / 4;
+    let (starts, in_rows, out_rows) = assemble(&per_chunk, volume, symmetric, in_coords.len() / 4);
+    Ok(KernelMap {
+        offsets,
+        in_rows,
+        out_rows,
+        starts,
+    })
+}
+
+/// Per-chunk lookup results → `(starts, in_rows, out_rows)` in (offset, chunk) order. For a
+/// symmetric map, fills the centre with the identity and each mirrored offset with its twin's
+/// pairs swapped.
+fn assemble(
+    per_chunk: &[Vec<Vec<(u32, u32)>>],
+    volume: usize,
+    symmetric: bool,
+    n_rows: usize,
+) -> (Vec<i64>, Vec<i64>, Vec<i64>) {
+    let centre = volume / 2;
     let group_len = |k: usize| -> usize {
         if symmetric && k == centre {
             n_rows
@@ -190,7 +208,7 @@ pub fn kernel_map(
         }
         let mirrored = symmetric && k > centre;
         let source = if mirrored { volume - 1 - k } else { k };
-        for chunk in &per_chunk {
+        for chunk in per_chunk {
             let (ins, outs): (Vec<i64>, Vec<i64>) = chunk[source]
                 .iter()
                 .map(|&(i, o)| {
@@ -205,12 +223,7 @@ pub fn kernel_map(
             out_rows.extend(outs);
         }
     }
-    Ok(KernelMap {
-        offsets,
-        in_rows,
-        out_rows,
-        starts,
-    })
+    (starts, in_rows, out_rows)
 }
 
 /// The kernel map of a transposed convolution from coarse `in_coords` (at tensor stride
