@@ -39,7 +39,9 @@ def numpy_voxelize(points: np.ndarray, voxel_size: float):
 def _pack(coords: np.ndarray) -> np.ndarray:
     c = coords.astype(np.int64)
     shift = np.int64(1 << 20)
-    return (((c[:, 0] << 21 | (c[:, 1] + shift)) << 21) | (c[:, 2] + shift)) << 21 | (c[:, 3] + shift)
+    return (((c[:, 0] << 21 | (c[:, 1] + shift)) << 21) | (c[:, 2] + shift)) << 21 | (
+        c[:, 3] + shift
+    )
 
 
 def numpy_kernel_map(coords: np.ndarray, offsets: np.ndarray):
@@ -65,9 +67,9 @@ def torch_kernel_map(coords: torch.Tensor, offsets: torch.Tensor):
     shift = 1 << 20
 
     def pack(x: torch.Tensor) -> torch.Tensor:
-        return (
-            ((x[:, 0] << 21 | (x[:, 1] + shift)) << 21) | (x[:, 2] + shift)
-        ) << 21 | (x[:, 3] + shift)
+        return (((x[:, 0] << 21 | (x[:, 1] + shift)) << 21) | (x[:, 2] + shift)) << 21 | (
+            x[:, 3] + shift
+        )
 
     keys = pack(c)
     sorted_keys, order = torch.sort(keys)
@@ -95,7 +97,9 @@ def main() -> None:
     voxel = 0.02
     rng = np.random.default_rng(0)
     print(f"threads: ggsd core {geom.num_threads()}, torch {torch.get_num_threads()}")
-    print(f"\n## voxelize at {voxel * 100:g} cm (median ms of {args.repeats}; synthetic room clouds)")
+    print(
+        f"\n## voxelize at {voxel * 100:g} cm (median ms of {args.repeats}; synthetic room clouds)"
+    )
     header = f"{'points':>9} {'voxels':>9} {'ggsd':>8} {'numpy':>8} {'open3d':>8} {'numpy/ggsd':>11} {'o3d/ggsd':>9}"
     print(header)
     for n in (200_000, 1_000_000):
@@ -117,7 +121,9 @@ def main() -> None:
         )
 
     print("\n## 3x3x3 submanifold kernel map (27 offsets), median ms")
-    print(f"{'voxels':>9} {'pairs':>10} {'ggsd':>8} {'numpy':>8} {'torch':>8} {'numpy/ggsd':>11} {'torch/ggsd':>11}")
+    print(
+        f"{'voxels':>9} {'pairs':>10} {'ggsd':>8} {'numpy':>8} {'torch':>8} {'numpy/ggsd':>11} {'torch/ggsd':>11}"
+    )
     # ~100k voxels: two generated rooms (one per batch entry) at 2 cm, 70k points each.
     rooms = [_generated_room(rng, 70_000) for _ in range(2)]
     batch = np.repeat([0, 1], [len(r) for r in rooms])
