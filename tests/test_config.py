@@ -1,0 +1,54 @@
+"""Config loading: defaults, overrides, unknown keys, round trip."""
+
+from __future__ import annotations
+
+import pytest
+
+from ggsd.config import Config, load_config, parse_override, save_config
+from ggsd.errors import ConfigError
+
+
+def test_defaults_follow_the_paper():
+    c = load_config()
+    assert c.train.lr == 1e-4 and c.train.batch_size == 8 and c.train.temperature == 0.01
+    assert c.train.stage1_epochs == 70 and c.train.stage2_epochs == 30
+    assert c.data.voxel_size == 0.02 and c.text.template == "a {} in a scene"
+
+
+def test_overrides_parse_as_toml():
+    c = load_config(None, ["train.lr=1e-3", "train.voting=false", "experiment.device=cuda"])
+    assert c.train.lr == 1e-3 and c.train.voting is False and c.experiment.device == "cuda"
+    assert parse_override("text.model=ViT-B/32") == ("text.model", "ViT-B/32")
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("train.lrr=1", r"unknown key\(s\) lrr in \[train\]; valid keys: stage1_epochs"),
+        ("bogus.x=1", "unknown key"),
+        ("train.lr=-1", "train.lr must be > 0"),
+        ("train.batch_size=2.5", "train.batch_size must be an integer"),
+        ("train.supervision=student", "must be one of ema, frozen, teacher"),
+        ("train.ema_momentum=1.0", "ema_momentum"),
+        ("noequals", "section.key=value"),
+    ],
+)
+def test_bad_values(override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(None, [override])
+
+
+def test_round_trip(tmp_path):
+    c = load_config(None, ["data.root=/some where", "train.superpoint_loss=false"])
+    save_config(c, tmp_path / "config.toml")
+    assert load_config(tmp_path / "config.toml") == c
+    assert isinstance(c, Config)
+
+
+def test_file_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nlr = [")
+    with pytest.raises(ConfigError, match=r"bad\.toml"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.toml")
