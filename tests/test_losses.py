@@ -97,3 +97,10 @@ def test_losses_without_supervision_are_zero_but_differentiable():
     out = out + losses.self_distillation_loss(f, torch.eye(3), torch.full((4,), -100))
     out.backward()
     assert out.item() == 0.0
+
+
+def test_vote_superpoint_without_voters_is_ignored():
+    labels = torch.tensor([0, 1, 1])
+    sp = torch.tensor([0, 1, 1])
+    valid = torch.tensor([False, True, False])
+    assert losses.superpoint_vote(labels, sp, 2, valid=valid).tolist() == [-100, 1, 1]

@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 from typing import Optional, Sequence
+
+import numpy as np
 
 import ggsd
 
@@ -79,6 +82,149 @@ def _generated_room(rng, n: int):
     return np.concatenate(chunks)
 
 
+def _config_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--config", required=required, help="experiment TOML file (see configs/)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set train.lr=1e-4 (repeatable)",
+    )
+
+
+def _train_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a GGSD model (stage 1 + stage 2)",
+        description="Two-stage GGSD training. Multi-GPU / multi-node: "
+        "torchrun --nproc_per_node=N -m ggsd train --config ...",
+    )
+    _config_args(p)
+    p.add_argument("--resume", action="store_true", help="continue from <output_dir>/checkpoints")
+    p.add_argument("--no-eval", action="store_true", help="skip the validation at the end")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(run=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from ggsd.config import load_config
+    from ggsd.eval.evaluate import evaluate
+    from ggsd.train.engine import train
+
+    config = load_config(args.config, args.overrides)
+
+    def validate(model, cfg):  # type: ignore[no-untyped-def]
+        report = evaluate(model, cfg, progress=not args.quiet)
+        print(report.table())
+        report.write(cfg.experiment.output_dir, "eval_val")
+        return {"val_miou": report.scores.miou, "val_macc": report.scores.macc}
+
+    result = train(
+        config,
+        resume=args.resume,
+        progress=not args.quiet,
+        evaluate_fn=None if args.no_eval else validate,
+        on_epoch_end=lambda epoch, m: print(
+            f"epoch {epoch}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items())
+        ),
+    )
+    print(f"checkpoint: {result.checkpoint}")
+    return 0
+
+
+def _eval_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="mIoU / mAcc of a checkpoint (or of the 2D teacher)")
+    p.add_argument("--checkpoint", help="checkpoint of ggsd train (not needed for --mode fusion)")
+    _config_args(p, required=False)
+    p.add_argument("--mode", choices=("distill", "fusion", "ensemble"), help="default: eval.mode")
+    p.add_argument("--split", help="default: eval.split")
+    p.add_argument("--tta", type=int, help="test-time augmentation passes (default: eval.tta)")
+    p.add_argument("--weights", choices=("model", "ema"), default="model")
+    p.add_argument("--output", help="folder for eval.json / eval.csv (default: the run folder)")
+    p.set_defaults(run=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from ggsd.config import config_from_dict, load_config
+    from ggsd.eval.evaluate import evaluate
+    from ggsd.train.checkpoint import load_model
+
+    model = None
+    if args.checkpoint:
+        model, config = load_model(args.checkpoint, weights=args.weights)
+        if args.config or args.overrides:
+            from ggsd.config import config_to_dict
+
+            base = (
+                config_to_dict(load_config(args.config)) if args.config else config_to_dict(config)
+            )
+            config = config_from_dict(base, args.overrides)
+    elif args.mode == "fusion":
+        config = load_config(args.config, args.overrides)
+    else:
+        raise ValueError("--checkpoint is required unless --mode fusion")
+    report = evaluate(model, config, split=args.split, mode=args.mode, tta=args.tta)
+    print(report.table())
+    out = args.output or config.experiment.output_dir
+    paths = report.write(out, f"eval_{report.mode}_{report.split}")
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def _predict_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("predict", help="label a point cloud or mesh with any list of words")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--labels", required=True, help='comma-separated words, e.g. "chair,table,lamp"')
+    p.add_argument("--output", help="output stem (default: next to INPUT)")
+    p.add_argument("--tta", type=int, default=1)
+    p.add_argument("--weights", choices=("model", "ema"), default="model")
+    p.add_argument("input", help="point cloud or mesh (.ply; other formats through Open3D)")
+    p.set_defaults(run=_run_predict)
+
+
+def _run_predict(args: argparse.Namespace) -> int:
+    from ggsd.data.scannet import read_point_cloud
+    from ggsd.predict import Segmenter, save_segmentation
+
+    names = [n.strip() for n in args.labels.split(",") if n.strip()]
+    scene = read_point_cloud(args.input)
+    seg = Segmenter.from_checkpoint(args.checkpoint, weights=args.weights)
+    result = seg.segment(scene.points, names, colors=scene.colors, tta=args.tta)
+    stem = args.output or str(Path(args.input).with_suffix("")) + "_ggsd"
+    for path in save_segmentation(stem, scene.points, result):
+        print(f"wrote {path}")
+    counts = np.bincount(result.labels, minlength=len(names))
+    for name, count in zip(names, counts):
+        print(f"  {name:<24} {count:>9,} points ({100 * count / len(result.labels):.1f}%)")
+    return 0
+
+
+def _query_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("query", help="similarity heat-map of a point cloud to a text query")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--output", help="output stem (default: next to INPUT)")
+    p.add_argument("--weights", choices=("model", "ema"), default="model")
+    p.add_argument("text", help='the query, e.g. "a red chair"')
+    p.add_argument("input", help="point cloud or mesh")
+    p.set_defaults(run=_run_query)
+
+
+def _run_query(args: argparse.Namespace) -> int:
+    from ggsd.data.scannet import read_point_cloud
+    from ggsd.predict import Segmenter, save_heatmap
+
+    scene = read_point_cloud(args.input)
+    seg = Segmenter.from_checkpoint(args.checkpoint, weights=args.weights)
+    scores = seg.query(scene.points, args.text, colors=scene.colors)
+    stem = args.output or str(Path(args.input).with_suffix("")) + "_query"
+    for path in save_heatmap(stem, scene.points, scores, args.text):
+        print(f"wrote {path}")
+    print(f"similarity: min {scores.min():.3f}, mean {scores.mean():.3f}, max {scores.max():.3f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``ggsd`` command."""
     parser = argparse.ArgumentParser(
@@ -88,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ggsd {ggsd.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     _demo_parser(sub)
+    _train_parser(sub)
+    _eval_parser(sub)
+    _predict_parser(sub)
+    _query_parser(sub)
     return parser
 
 

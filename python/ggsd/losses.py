@@ -98,6 +98,7 @@ def superpoint_vote(
     superpoint_ids: torch.Tensor,
     num_classes: int,
     valid: Optional[torch.Tensor] = None,
+    ignore_index: int = -100,
 ) -> torch.Tensor:
     """Replaces every point's label by the majority label of its superpoint (paper §3.4).
 
@@ -106,6 +107,7 @@ def superpoint_vote(
         superpoint_ids: (N,) int64 in 0..S-1.
         num_classes: K.
         valid: optional (N,) bool; only valid points vote (all points receive the result).
+        ignore_index: the label of points whose superpoint has no valid voter.
 
     Returns:
         (N,) int64 voted labels. Ties go to the smallest class id (deterministic).
@@ -118,8 +120,10 @@ def superpoint_vote(
         voters = voters * valid.to(torch.float32)
     votes = torch.zeros(size * num_classes, dtype=torch.float32, device=labels.device)
     votes.index_add_(0, superpoint_ids * num_classes + labels, voters)
+    table = votes.view(size, num_classes)
     # argmax returns the first maximum: ties resolve to the smallest class id.
-    winner = votes.view(size, num_classes).argmax(dim=1)
+    winner = table.argmax(dim=1)
+    winner[table.sum(dim=1) == 0] = ignore_index
     return winner[superpoint_ids]
 
 
