@@ -1,0 +1,34 @@
+"""Datasets: label sets, the :class:`Scene` record, OpenScene-layout and raw ScanNet readers,
+and SYNTHETIC scenes.
+
+Submodules: :mod:`ggsd.data.labels`, :mod:`ggsd.data.scene`, :mod:`ggsd.data.openscene`,
+:mod:`ggsd.data.scannet`, :mod:`ggsd.data.synthetic`.
+"""
+
+from ggsd.data.labels import PROMPT_TEMPLATE, LabelSet, get_label_set
+from ggsd.data.openscene import (
+    OpenSceneDataset,
+    read_fused_features,
+    read_scene_3d,
+    read_superpoints,
+    safe_load,
+    write_fused_features,
+    write_scene_3d,
+    write_superpoints,
+)
+from ggsd.data.scene import Scene
+
+__all__ = [
+    "PROMPT_TEMPLATE",
+    "LabelSet",
+    "OpenSceneDataset",
+    "Scene",
+    "get_label_set",
+    "read_fused_features",
+    "read_scene_3d",
+    "read_superpoints",
+    "safe_load",
+    "write_fused_features",
+    "write_scene_3d",
+    "write_superpoints",
+]
