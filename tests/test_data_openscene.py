@@ -37,14 +37,14 @@ def test_malicious_pickle_is_rejected_without_running(tmp_path: Path) -> None:
     marker = tmp_path / "pwned"
     path = tmp_path / "evil.pth"
     torch.save((np.zeros((3, 3)), _Evil(marker), np.zeros(3)), path)
-    with pytest.raises(DataError, match="evil.pth"):
+    with pytest.raises(DataError, match=r"evil\.pth"):
         O.safe_load(path)
-    with pytest.raises(DataError, match="evil.pth"):
+    with pytest.raises(DataError, match=r"evil\.pth"):
         O.read_scene_3d(path)
     assert not marker.exists()
     # Also inside a features dict.
     torch.save({"feat": torch.zeros(1, 2), "mask_full": _Evil(marker)}, tmp_path / "evil.pt")
-    with pytest.raises(DataError, match="evil.pt"):
+    with pytest.raises(DataError, match=r"evil\.pt"):
         O.read_fused_features(tmp_path / "evil.pt")
     assert not marker.exists()
 
@@ -52,8 +52,6 @@ def test_malicious_pickle_is_rejected_without_running(tmp_path: Path) -> None:
 def test_safe_load_accepts_numpy_1_pickles(tmp_path: Path) -> None:
     # The published files were pickled by NumPy 1 (numpy.core.multiarray._reconstruct): rewrite
     # the module names of a NumPy 2 pickle the way NumPy 1 spells them.
-    import io
-    import pickle
     import zipfile
 
     arr = np.arange(6, dtype=np.float64).reshape(2, 3)
@@ -68,7 +66,6 @@ def test_safe_load_accepts_numpy_1_pickles(tmp_path: Path) -> None:
     with zipfile.ZipFile(path, "w") as zf:
         for n in names:
             zf.writestr(n, blobs[n])
-    del io, pickle
     coords, colors, label = O.safe_load(path)
     np.testing.assert_array_equal(coords, arr)
     assert colors == 0 and label == 3
@@ -77,7 +74,7 @@ def test_safe_load_accepts_numpy_1_pickles(tmp_path: Path) -> None:
 def test_scene_3d_round_trip(tmp_path: Path, rng: np.random.Generator) -> None:
     scene = _scene(rng)
     path = O.write_scene_3d(tmp_path / "scannet_3d" / "val" / "scene0001_00_vh_clean_2.pth", scene)
-    coords, colors, labels = O.safe_load(path)  # the raw OpenScene tuple
+    coords, colors, _ = O.safe_load(path)  # the raw OpenScene tuple
     assert coords.dtype == np.float64 and colors.min() >= -1 and colors.max() <= 1
     back = O.read_scene_3d(path)
     assert back.name == "scene0001_00"
@@ -115,7 +112,7 @@ def test_nuscenes_without_colors_and_minus_100(tmp_path: Path, rng: np.random.Ge
 def test_malformed_scene_files(tmp_path: Path, payload, message: str) -> None:
     path = tmp_path / "broken.pth"
     torch.save(payload, path)
-    with pytest.raises(DataError, match=f"broken.pth.*{message}"):
+    with pytest.raises(DataError, match=rf"broken\.pth.*{message}"):
         O.read_scene_3d(path)
 
 
@@ -123,7 +120,7 @@ def test_truncated_and_missing_files(tmp_path: Path) -> None:
     path = tmp_path / "t.pth"
     torch.save((np.zeros((4, 3)), 0, np.zeros(4)), path)
     path.write_bytes(path.read_bytes()[:50])
-    with pytest.raises(DataError, match="t.pth"):
+    with pytest.raises(DataError, match=r"t\.pth"):
         O.read_scene_3d(path)
     with pytest.raises(DataError, match="no such file"):
         O.read_scene_3d(tmp_path / "missing.pth")
@@ -138,7 +135,9 @@ def test_fused_features_round_trip(tmp_path: Path, rng: np.random.Generator) -> 
     back = O.read_fused_features(path, num_points=300)
     np.testing.assert_array_equal(back.feature_mask, mask)
     np.testing.assert_array_equal(back.features, feat.astype(np.float16))
-    with pytest.raises(DataError, match="s_0.pt: mask_full covers 300 points but the scene has 301"):
+    with pytest.raises(
+        DataError, match=r"s_0\.pt: mask_full covers 300 points but the scene has 301"
+    ):
         O.read_fused_features(path, num_points=301)
 
 
@@ -149,8 +148,14 @@ def test_legacy_three_key_features(tmp_path: Path, rng: np.random.Generator) -> 
     visible = rng.random(m) < 0.7  # rows with a real feature
     feat = rng.normal(size=(m, 8, 1)).astype(np.float16)  # (M, C, 1) as some published files
     for mask in (torch.from_numpy(visible), np.flatnonzero(visible)):
-        torch.save({"feat": torch.from_numpy(feat), "mask": mask,
-                    "mask_full": torch.from_numpy(mask_full)}, tmp_path / "legacy_0.pt")
+        torch.save(
+            {
+                "feat": torch.from_numpy(feat),
+                "mask": mask,
+                "mask_full": torch.from_numpy(mask_full),
+            },
+            tmp_path / "legacy_0.pt",
+        )
         got = O.read_fused_features(tmp_path / "legacy_0.pt", n)
         expect_mask = np.zeros(n, bool)
         expect_mask[np.flatnonzero(mask_full)[visible]] = True
@@ -159,15 +164,16 @@ def test_legacy_three_key_features(tmp_path: Path, rng: np.random.Generator) -> 
 
 
 def test_feature_mismatch_errors(tmp_path: Path) -> None:
-    torch.save({"feat": torch.zeros(3, 4), "mask_full": torch.ones(5, dtype=torch.bool)},
-               tmp_path / "x.pt")
-    with pytest.raises(DataError, match="x.pt: feat has 3 rows but mask_full has 5"):
+    torch.save(
+        {"feat": torch.zeros(3, 4), "mask_full": torch.ones(5, dtype=torch.bool)}, tmp_path / "x.pt"
+    )
+    with pytest.raises(DataError, match=r"x\.pt: feat has 3 rows but mask_full has 5"):
         O.read_fused_features(tmp_path / "x.pt")
     torch.save({"feat": torch.zeros(3, 4)}, tmp_path / "y.pt")
-    with pytest.raises(DataError, match="y.pt: expected a dict"):
+    with pytest.raises(DataError, match=r"y\.pt: expected a dict"):
         O.read_fused_features(tmp_path / "y.pt")
     torch.save({"feat": torch.zeros(3, 4), "mask_full": torch.ones(3)}, tmp_path / "z.pt")
-    with pytest.raises(DataError, match="z.pt: mask_full must be a bool"):
+    with pytest.raises(DataError, match=r"z\.pt: mask_full must be a bool"):
         O.read_fused_features(tmp_path / "z.pt")
 
 
@@ -178,7 +184,7 @@ def test_superpoints_round_trip(tmp_path: Path, rng: np.random.Generator) -> Non
     got = O.read_superpoints(path, 100)
     np.testing.assert_array_equal(got.superpoint_ids, ids)
     assert got.params == params
-    with pytest.raises(DataError, match="a.pt: 100 superpoint ids but the scene has 99"):
+    with pytest.raises(DataError, match=r"a\.pt: 100 superpoint ids but the scene has 99"):
         O.read_superpoints(path, 99)
 
 
@@ -198,8 +204,9 @@ def test_dataset_with_chunks(tmp_path: Path, rng: np.random.Generator) -> None:
                 np.full((int(mask.sum()), 4), k, np.float32),
                 mask,
             )
-        O.write_superpoints(tmp_path / "scannet_superpoints" / f"{name}.pt",
-                            np.arange(120) // 10, {"m": 1})
+        O.write_superpoints(
+            tmp_path / "scannet_superpoints" / f"{name}.pt", np.arange(120) // 10, {"m": 1}
+        )
     # A near-miss name must not be taken for a chunk of scene0000_0.
     ds = O.OpenSceneDataset(tmp_path, "scannet", "train", "openseg", superpoints=True)
     assert len(ds) == 2 and ds.names == names[:2] and ds.num_chunks(0) == 3

@@ -56,8 +56,9 @@ def test_read_scannet_scene(tmp_path: Path, rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(s.labels, nyu40_to_scannet20(nyu))
     np.testing.assert_allclose(s.normals[4], [0, 0, 1], atol=1e-6)  # apex: symmetric sides
     np.testing.assert_allclose(np.linalg.norm(s.normals, axis=1), 1, atol=1e-6)
-    np.testing.assert_array_equal(S.read_scannet_scene(d, label_set="nyu40").labels,
-                                  [0, 1, 21, 38, 255])
+    np.testing.assert_array_equal(
+        S.read_scannet_scene(d, label_set="nyu40").labels, [0, 1, 21, 38, 255]
+    )
     with pytest.raises(ConfigError):
         S.read_scannet_scene(d, label_set="coco")
     _write_mesh(d / "scene0007_00_vh_clean_2.labels.ply", v[:4], colors[:4], None, labels=nyu[:4])
@@ -70,8 +71,10 @@ def test_read_point_cloud_formats(tmp_path: Path, o3d) -> None:
     _write_mesh(tmp_path / "a.ply", v, None, f, text=True)
     s = S.read_point_cloud(tmp_path / "a.ply")
     assert s.colors is None and s.normals is not None and s.name == "a"
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v.astype(np.float64)),
-                                     o3d.utility.Vector3iVector(f.astype(np.int32)))
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(v.astype(np.float64)),
+        o3d.utility.Vector3iVector(f.astype(np.int32)),
+    )
     o3d.io.write_triangle_mesh(str(tmp_path / "b.obj"), mesh)
     b = S.read_point_cloud(tmp_path / "b.obj")
     assert b.num_points == 5
@@ -85,7 +88,7 @@ def test_read_point_cloud_formats(tmp_path: Path, o3d) -> None:
 
 def test_read_ply_errors(tmp_path: Path) -> None:
     (tmp_path / "junk.ply").write_text("not a ply")
-    with pytest.raises(DataError, match="junk.ply"):
+    with pytest.raises(DataError, match=r"junk\.ply"):
         S.read_point_cloud(tmp_path / "junk.ply")
     with pytest.raises(DataError, match="no such file"):
         S.read_point_cloud(tmp_path / "none.ply")
@@ -96,7 +99,9 @@ def _frames(root: Path, n: int, rng: np.random.Generator, size=(240, 320)) -> di
         (root / sub).mkdir(parents=True, exist_ok=True)
     depth_mm = {}
     for i in range(n):
-        Image.fromarray(rng.integers(0, 256, (*size, 3), dtype=np.uint8)).save(root / "color" / f"{i}.jpg")
+        Image.fromarray(rng.integers(0, 256, (*size, 3), dtype=np.uint8)).save(
+            root / "color" / f"{i}.jpg"
+        )
         d = rng.integers(0, 5000, size).astype(np.uint16)
         Image.fromarray(d).save(root / "depth" / f"{i}.png")
         depth_mm[i] = d
@@ -123,8 +128,9 @@ def test_iter_frames(tmp_path: Path, rng: np.random.Generator) -> None:
     # 640×480 intrinsics rescaled to 320×240 keeping pixel centres aligned.
     np.testing.assert_allclose(f0.intrinsics, [[250, 0, 159.5], [0, 250, 119.5], [0, 0, 1]])
     np.testing.assert_allclose(frames[3].camera_to_world[:3, 3], [4, 0, 0])
-    np.testing.assert_allclose(frames[3].world_to_camera @ frames[3].camera_to_world, np.eye(4),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        frames[3].world_to_camera @ frames[3].camera_to_world, np.eye(4), atol=1e-12
+    )
     every5 = [f.name for f in S.iter_frames(tmp_path, every=5, load_color=False)]
     assert every5 == ["0", "5", "10"]
     assert next(S.iter_frames(tmp_path, every=5, load_color=False)).color is None

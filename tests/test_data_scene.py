@@ -25,8 +25,11 @@ def test_coercion_and_fields(rng: np.random.Generator) -> None:
         ({"superpoint_ids": np.zeros(3, np.int64)}, ShapeError, "superpoint_ids"),
         ({"colors": np.full((10, 3), 2.0)}, DataError, r"colors must be in \[0, 1\]"),
         ({"features": np.zeros((2, 4))}, DataError, "given together"),
-        ({"features": np.zeros((2, 4)), "feature_mask": np.ones(10, bool)}, ShapeError,
-         "one row per true feature_mask entry"),
+        (
+            {"features": np.zeros((2, 4)), "feature_mask": np.ones(10, bool)},
+            ShapeError,
+            "one row per true feature_mask entry",
+        ),
         ({"features": np.zeros((10, 4)), "feature_mask": np.ones(10)}, TypeError, "bool"),
     ],
 )
@@ -48,8 +51,13 @@ def test_select_keeps_features_aligned(rng: np.random.Generator) -> None:
     n = 50
     mask = rng.random(n) < 0.5
     dense = rng.normal(size=(n, 3)).astype(np.float32)
-    s = Scene(rng.normal(size=(n, 3)), features=dense[mask], feature_mask=mask,
-              superpoint_ids=np.arange(n), labels=np.arange(n))
+    s = Scene(
+        rng.normal(size=(n, 3)),
+        features=dense[mask],
+        feature_mask=mask,
+        superpoint_ids=np.arange(n),
+        labels=np.arange(n),
+    )
     np.testing.assert_array_equal(s.dense_features()[mask], dense[mask])
     idx = rng.permutation(n)[:20]
     sub = s.select(idx)

@@ -41,12 +41,18 @@ class TextEncoder(Protocol):
     """
 
     @property
-    def encoder_id(self) -> str: ...
+    def encoder_id(self) -> str:
+        """Identifies the encoder and its weights (keys the embedding cache)."""
+        ...
 
     @property
-    def dim(self) -> int: ...
+    def dim(self) -> int:
+        """C, the embedding width."""
+        ...
 
-    def embed(self, names: Sequence[str], template: str = PROMPT_TEMPLATE) -> torch.Tensor: ...
+    def embed(self, names: Sequence[str], template: str = PROMPT_TEMPLATE) -> torch.Tensor:
+        """(K, C) float32 CPU tensor of unit rows, row k for ``template.format(names[k])``."""
+        ...
 
 
 def _check_names(names: Sequence[str]) -> list[str]:
@@ -116,7 +122,9 @@ class ClipTextEncoder:
                 f"ClipTextEncoder needs open_clip (pip install 'ggsd[clip]'): {err}"
             ) from None
         if model_name.startswith(("hf-hub:", "local-dir:")):
-            raise ConfigError(f"model_name {model_name!r} would fetch files; give a local checkpoint")
+            raise ConfigError(
+                f"model_name {model_name!r} would fetch files; give a local checkpoint"
+            )
         path = Path(checkpoint)
         if not path.is_file():
             raise DataError(f"{path}: no such CLIP checkpoint")
@@ -134,7 +142,9 @@ class ClipTextEncoder:
         self._dim = int(probe.shape[-1])
 
     @staticmethod
-    def _build(open_clip: Any, path: Path, model_name: str, config: Optional[dict[str, Any]]) -> Any:
+    def _build(
+        open_clip: Any, path: Path, model_name: str, config: Optional[dict[str, Any]]
+    ) -> Any:
         import zipfile
 
         is_torchscript = False
@@ -151,7 +161,9 @@ class ClipTextEncoder:
         state = safe_load(path)
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
-        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        if not isinstance(state, dict) or not all(
+            isinstance(v, torch.Tensor) for v in state.values()
+        ):
             raise DataError(f"{path}: expected a state dict of tensors")
         state = {k[len("module.") :] if k.startswith("module.") else k: v for k, v in state.items()}
         if config is not None:
@@ -178,14 +190,17 @@ class ClipTextEncoder:
 
     @property
     def encoder_id(self) -> str:
+        """Identifies the encoder and its weights (keys the embedding cache)."""
         return f"clip:{self.model_name}:{self._digest}"
 
     @property
     def dim(self) -> int:
+        """C, the embedding width."""
         return self._dim
 
     @torch.no_grad()
     def embed(self, names: Sequence[str], template: str = PROMPT_TEMPLATE) -> torch.Tensor:
+        """(K, C) float32 CPU tensor of unit rows, row k for ``template.format(names[k])``."""
         texts = _format(_check_names(names), template)
         out = []
         for start in range(0, len(texts), self.batch_size):
@@ -227,14 +242,17 @@ class MiniLMTextEncoder:
 
     @property
     def encoder_id(self) -> str:
+        """Identifies the encoder and its weights (keys the embedding cache)."""
         return f"minilm:all-MiniLM-L6-v2:{self._version}"
 
     @property
     def dim(self) -> int:
+        """C, the embedding width."""
         return 384
 
     @torch.no_grad()
     def embed(self, names: Sequence[str], template: str = PROMPT_TEMPLATE) -> torch.Tensor:
+        """(K, C) float32 CPU tensor of unit rows, row k for ``template.format(names[k])``."""
         texts = _format(_check_names(names), template)
         emb = self.model.encode(
             texts,
@@ -295,13 +313,16 @@ class EmbeddingFile:
 
     @property
     def encoder_id(self) -> str:
+        """Identifies the encoder and its weights (keys the embedding cache)."""
         return f"file:{self.path.name}:{self._digest}"
 
     @property
     def dim(self) -> int:
+        """C, the embedding width."""
         return int(self.embeddings.shape[1])
 
     def embed(self, names: Sequence[str], template: str = PROMPT_TEMPLATE) -> torch.Tensor:
+        """(K, C) stored unit rows for ``names`` (the template must match a recorded one)."""
         wanted = _check_names(names)
         if self.template is not None and template != self.template:
             raise ConfigError(

@@ -1,5 +1,4 @@
-"""Datasets: label sets, the :class:`Scene` record, OpenScene-layout and raw ScanNet readers,
-and SYNTHETIC scenes.
+"""Datasets: label sets, the Scene record, dataset readers and SYNTHETIC scenes.
 
 Submodules: :mod:`ggsd.data.labels`, :mod:`ggsd.data.scene`, :mod:`ggsd.data.openscene`,
 :mod:`ggsd.data.scannet`, :mod:`ggsd.data.synthetic`.

@@ -107,7 +107,8 @@ class LabelSet:
             return self.class_names.index(class_name)
         except ValueError:
             raise ConfigError(
-                f"{class_name!r} is not a class of {self.name}; valid: {', '.join(self.class_names)}"
+                f"{class_name!r} is not a class of {self.name}; "
+                f"valid: {', '.join(self.class_names)}"
             ) from None
 
     def group(self, group: str) -> tuple[int, ...]:
@@ -152,9 +153,7 @@ class LabelSet:
         """
         shape = tuple(prompt_scores.shape)
         if len(shape) != 2 or shape[1] != self.num_prompts:
-            raise ConfigError(
-                f"prompt_scores must have shape (N, {self.num_prompts}), got {shape}"
-            )
+            raise ConfigError(f"prompt_scores must have shape (N, {self.num_prompts}), got {shape}")
         if self.num_prompts == self.num_classes and self.prompt_to_class == tuple(
             range(self.num_classes)
         ):

@@ -144,7 +144,9 @@ def read_scene_3d(path: PathLike, name: Optional[str] = None) -> Scene:
     p = Path(path)
     data = safe_load(p)
     if not isinstance(data, (tuple, list)) or len(data) < 3:
-        raise DataError(f"{p}: expected a (coords, colors, labels) tuple, got {type(data).__name__}")
+        raise DataError(
+            f"{p}: expected a (coords, colors, labels) tuple, got {type(data).__name__}"
+        )
     coords = _as_numpy(data[0], p, "coords")
     if coords.ndim != 2 or coords.shape[1] != 3 or coords.shape[0] == 0:
         raise DataError(f"{p}: coords must have shape (N, 3), N > 0, got {coords.shape}")
@@ -180,8 +182,11 @@ def read_scene_3d(path: PathLike, name: Optional[str] = None) -> Scene:
 
 
 def write_scene_3d(path: PathLike, scene: Scene) -> Path:
-    """Writes ``scene`` as an OpenScene 3D ``.pth`` (float64 coords, colours in [-1, 1] or 0,
-    labels int64 with 255 = ignore; a scene without labels gets all-255 labels)."""
+    """Writes ``scene`` as an OpenScene 3D ``.pth`` tuple, atomically.
+
+    Stored as float64 coords, colours in [-1, 1] (or the scalar 0 without colours) and int64
+    labels with 255 = ignore (all 255 for a scene without labels).
+    """
     coords = scene.points.astype(np.float64)
     colors: Any = 0 if scene.colors is None else scene.colors.astype(np.float64) * 2.0 - 1.0
     labels = (
@@ -246,9 +251,7 @@ def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> Fus
         )
     m = int(mask_full.sum())
     if feat.shape[0] != m:
-        raise DataError(
-            f"{p}: feat has {feat.shape[0]} rows but mask_full has {m} true entries"
-        )
+        raise DataError(f"{p}: feat has {feat.shape[0]} rows but mask_full has {m} true entries")
     mask_full = mask_full.copy()
     if "mask" in data:  # legacy: a visibility mask over the rows of feat
         visible = _as_numpy(data["mask"], p, "mask")
@@ -327,7 +330,9 @@ def write_superpoints(path: PathLike, superpoint_ids: Any, params: dict[str, Any
 
     ids = np.asarray(superpoint_ids)
     if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
-        raise DataError(f"superpoint_ids must be an integer (N,) array, got {ids.dtype} {ids.shape}")
+        raise DataError(
+            f"superpoint_ids must be an integer (N,) array, got {ids.dtype} {ids.shape}"
+        )
     try:
         text = json.dumps(params, sort_keys=True)
     except TypeError as err:
@@ -401,7 +406,9 @@ class OpenSceneDataset(Sequence[Scene]):
         )
         self.superpoints_dir = self.root / f"{dataset}_superpoints" if superpoints else None
         if not self.points_dir.is_dir():
-            raise DataError(f"{self.points_dir}: no such folder (expected <root>/{dataset}_3d/{split})")
+            raise DataError(
+                f"{self.points_dir}: no such folder (expected <root>/{dataset}_3d/{split})"
+            )
         paths = sorted(self.points_dir.glob("*.pth"))
         if not paths:
             raise DataError(f"{self.points_dir}: no .pth scenes")

@@ -135,15 +135,16 @@ def read_point_cloud(path: PathLike, name: Optional[str] = None) -> Scene:
         import open3d as o3d
     except (ImportError, OSError) as err:
         raise DataError(
-            f"{p}: reading {suffix or 'this'} files needs Open3D (pip install 'ggsd[open3d]'): {err}"
+            f"{p}: reading {suffix or 'this'} files needs Open3D "
+            f"(pip install 'ggsd[open3d]'): {err}"
         ) from None
-    mesh = o3d.io.read_triangle_mesh(str(p)) if suffix in _MESH_SUFFIXES else None
+    mesh = o3d.io.read_triangle_mesh(p) if suffix in _MESH_SUFFIXES else None
     if mesh is not None and len(mesh.triangles):
         vertices = np.asarray(mesh.vertices, np.float32)
         colors = np.asarray(mesh.vertex_colors, np.float32) if mesh.has_vertex_colors() else None
         faces = np.asarray(mesh.triangles, np.int64)
         return Scene(vertices, colors, mesh_vertex_normals(vertices, faces), name=scene_name)
-    cloud = o3d.io.read_point_cloud(str(p))
+    cloud = o3d.io.read_point_cloud(p)
     if not len(cloud.points):
         raise DataError(f"{p}: Open3D read no points")
     return Scene(

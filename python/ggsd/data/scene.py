@@ -62,9 +62,7 @@ class Scene:
         if self.superpoint_ids is not None:
             set_(self, "superpoint_ids", int_array("superpoint_ids", self.superpoint_ids, (n,)))
         if (self.features is None) != (self.feature_mask is None):
-            raise DataError(
-                f"scene {self.name}: features and feature_mask must be given together"
-            )
+            raise DataError(f"scene {self.name}: features and feature_mask must be given together")
         if self.features is not None and self.feature_mask is not None:
             mask = to_numpy(self.feature_mask)
             check_shape("feature_mask", mask, (n,))
@@ -101,7 +99,7 @@ class Scene:
         """(N, C) features with zero rows where ``feature_mask`` is false."""
         if self.features is None or self.feature_mask is None:
             raise DataError(f"scene {self.name} has no features")
-        out = np.zeros((self.num_points, self.features.shape[1]), dtype=dtype)
+        out: np.ndarray = np.zeros((self.num_points, self.features.shape[1]), dtype=dtype)
         out[self.feature_mask] = self.features
         return out
 

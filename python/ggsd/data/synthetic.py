@@ -34,14 +34,36 @@ from ggsd.data.scene import Scene
 from ggsd.errors import ConfigError
 
 # NYU40 ids of the indoor classes used here.
-WALL, FLOOR, CABINET, BED, CHAIR, SOFA, TABLE, DOOR, WINDOW, BOOKSHELF = 1, 2, 3, 4, 5, 6, 7, 8, 9, 10
-PICTURE, COUNTER, DESK, PILLOW, CEILING, BOX, TOILET, SINK, LAMP = 11, 12, 14, 18, 22, 29, 33, 34, 35
+WALL, FLOOR, CABINET, BED, CHAIR, SOFA, TABLE, DOOR, WINDOW, BOOKSHELF = (
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+    7,
+    8,
+    9,
+    10,
+)
+PICTURE, COUNTER, DESK, PILLOW, CEILING, BOX, TOILET, SINK, LAMP = (
+    11,
+    12,
+    14,
+    18,
+    22,
+    29,
+    33,
+    34,
+    35,
+)
 
 # Base RGB per class (in [0, 1]); similar materials on purpose.
 _WOOD = (0.55, 0.38, 0.22)
 _INDOOR_COLORS = {
     WALL: (0.85, 0.83, 0.78), FLOOR: (0.50, 0.42, 0.35), CEILING: (0.93, 0.93, 0.92),
-    CABINET: _WOOD, TABLE: (0.60, 0.42, 0.25), DESK: (0.58, 0.40, 0.26), BOOKSHELF: (0.50, 0.34, 0.20),
+    CABINET: _WOOD, TABLE: (0.60, 0.42, 0.25), DESK: (0.58, 0.40, 0.26),
+    BOOKSHELF: (0.50, 0.34, 0.20),
     DOOR: (0.62, 0.45, 0.30), WINDOW: (0.70, 0.80, 0.90), PICTURE: (0.45, 0.30, 0.35),
     CHAIR: (0.30, 0.30, 0.35), SOFA: (0.40, 0.45, 0.55), BED: (0.75, 0.72, 0.70),
     PILLOW: (0.80, 0.78, 0.74), TOILET: (0.95, 0.95, 0.95), SINK: (0.90, 0.90, 0.92),
@@ -163,7 +185,9 @@ class _MeshBuilder:
         )
 
 
-def _jitter(rng: np.random.Generator, base: tuple[float, float, float], amount: float) -> np.ndarray:
+def _jitter(
+    rng: np.random.Generator, base: tuple[float, float, float], amount: float
+) -> np.ndarray:
     return np.clip(np.asarray(base) + rng.normal(0.0, amount, 3), 0.02, 0.98)
 
 
@@ -235,8 +259,10 @@ def _furniture(
     inst: int,
     clutter: list[tuple[float, float, float, float, float]],
 ) -> int:
-    """Adds one piece of furniture of NYU40 class ``kind`` in footprint ``rect``; returns the
-    next free instance id. ``clutter`` collects tops where small objects may stand."""
+    """Adds one piece of furniture of NYU40 class ``kind`` in footprint ``rect``.
+
+    Returns the next free instance id; ``clutter`` collects tops where small objects may stand.
+    """
     x0, y0, x1, y1 = rect
     col = _jitter(rng, _INDOOR_COLORS[kind], 0.06)
     if kind in (TABLE, DESK):
@@ -354,7 +380,9 @@ def generate_indoor_scene(
         mb.quad(corners, WALL, wall_col, 0)
     if ceiling:
         ceil_col = _jitter(rng, _INDOOR_COLORS[CEILING], 0.02)
-        mb.quad(np.array([[0, 0, hz], [0, ry, hz], [rx, ry, hz], [rx, 0, hz]]), CEILING, ceil_col, 0)
+        mb.quad(
+            np.array([[0, 0, hz], [0, ry, hz], [rx, ry, hz], [rx, 0, hz]]), CEILING, ceil_col, 0
+        )
     inst = 1
     # Door on wall y = 0, windows and pictures on the other walls: thin boxes in front of them.
     dx = float(rng.uniform(0.3, room[0] - 1.3))
@@ -532,7 +560,9 @@ def generate_outdoor_scene(
             mb.box((tx - 0.15, ty - 0.15, 0), (tx + 0.15, ty + 0.15, 2.5), nu["vegetation"],
                    col * 0.6, inst)  # fmt: skip
             r = float(rng.uniform(1.0, 2.0))
-            mb.box((tx - r, ty - r, 2.2), (tx + r, ty + r, 2.2 + 1.6 * r), nu["vegetation"], col, inst)
+            mb.box(
+                (tx - r, ty - r, 2.2), (tx + r, ty + r, 2.2 + 1.6 * r), nu["vegetation"], col, inst
+            )
             inst += 1
     vertices, faces, ids, face_colors, face_inst = mb.build()
     points_faces = _lidar_rings(vertices, faces, num_points, rng, np.deg2rad(beam_width_deg))

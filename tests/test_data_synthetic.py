@@ -1,0 +1,98 @@
+"""SYNTHETIC scenes: determinism, class coverage, geometry consistency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ggsd.data import synthetic as G
+from ggsd.data.labels import NUSCENES16, NYU40, SCANNET20
+from ggsd.errors import ConfigError
+
+
+def _same(a: G.SyntheticScene, b: G.SyntheticScene) -> bool:
+    return all(
+        np.array_equal(getattr(a, f), getattr(b, f))
+        for f in (
+            "mesh_vertices",
+            "mesh_faces",
+            "face_labels",
+            "face_colors",
+            "points",
+            "colors",
+            "normals",
+            "labels",
+        )
+    )
+
+
+def test_indoor_deterministic_and_seed_dependent() -> None:
+    a = G.generate_indoor_scene(3, 5000)
+    assert _same(a, G.generate_indoor_scene(3, 5000))
+    assert not _same(a, G.generate_indoor_scene(4, 5000))
+    assert a.name == "synthetic_indoor_3"
+
+
+def test_indoor_classes_and_geometry() -> None:
+    seen_nyu: set[int] = set()
+    seen_20: set[int] = set()
+    for seed in range(8):
+        s = G.generate_indoor_scene(seed, 20_000)
+        assert s.points.shape == (20_000, 3) and s.points.dtype == np.float32
+        assert s.colors.min() >= 0 and s.colors.max() <= 1
+        np.testing.assert_allclose(np.linalg.norm(s.normals, axis=1), 1, atol=1e-5)
+        labels = set(np.unique(s.labels).tolist())
+        assert labels <= set(range(20)) | {255}
+        assert len(labels - {255}) >= 8  # floor, wall, door, window, picture and furniture
+        # Labels follow the faces; the NYU40 → ScanNet20 map is the benchmark's.
+        np.testing.assert_array_equal(
+            s.face_labels, SCANNET20.remap_dataset_ids(s.face_dataset_ids)
+        )
+        seen_nyu |= set(np.unique(s.face_dataset_ids).tolist())
+        seen_20 |= labels - {255}
+        # Every point lies on the mesh's bounding box and the room is z-up from 0.
+        lo, hi = s.mesh_vertices.min(0), s.mesh_vertices.max(0)
+        assert (s.points >= lo - 1e-4).all() and (s.points <= hi + 1e-4).all()
+        assert abs(float(s.points[:, 2].min())) < 1e-6
+        scene = s.to_scene()
+        assert scene.num_points == 20_000 and scene.name == s.name
+    assert len(seen_20) >= 12, sorted(seen_20)
+    tail = {18, 29, 35}  # pillow, box, lamp (NYU40 ids)
+    assert tail <= seen_nyu, sorted(seen_nyu)
+
+
+def test_indoor_points_on_their_faces() -> None:
+    s = G.generate_indoor_scene(1, 3000)
+    # Independent check: each floor point sits at z = 0 with normal +z; wall points face inwards.
+    floor = s.labels == SCANNET20.class_index("floor")
+    np.testing.assert_allclose(s.points[floor, 2], 0, atol=1e-6)
+    np.testing.assert_allclose(
+        s.normals[floor], np.tile([0, 0, 1], (int(floor.sum()), 1)), atol=1e-6
+    )
+    wall = s.labels == SCANNET20.class_index("wall")
+    centre = np.array([*s.mesh_vertices[:, :2].mean(0), 1.0])
+    assert (((centre - s.points[wall]) * s.normals[wall]).sum(1) > 0).all()
+
+
+def test_indoor_nyu40_label_space() -> None:
+    s = G.generate_indoor_scene(2, 4000, label_set="nyu40")
+    np.testing.assert_array_equal(s.face_labels, s.face_dataset_ids - 1)  # NYU40 id − 1
+    assert set(np.unique(s.labels).tolist()) <= set(np.unique(s.face_labels).tolist())
+    ceiling = NYU40.class_index("ceiling")
+    assert (s.labels == ceiling).any()
+    with pytest.raises(ConfigError):
+        G.generate_indoor_scene(0, 10, label_set="coco")
+
+
+def test_outdoor_lidar_scene() -> None:
+    s = G.generate_outdoor_scene(0, 8000)
+    assert s.points.shape == (8000, 3)
+    assert _same(s, G.generate_outdoor_scene(0, 8000))
+    names = {NUSCENES16.class_names[i] for i in np.unique(s.labels)}
+    assert {"driveable surface", "sidewalk", "terrain", "car", "manmade", "vegetation"} <= names
+    # Rings: every point's elevation from the sensor is within the beam tolerance of a beam.
+    rel = s.points.astype(np.float64) - [0, 0, G.LIDAR_HEIGHT]
+    elev = np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))
+    gap = np.abs(elev[:, None] - G.LIDAR_ELEVATIONS[None]).min(1)
+    assert gap.max() < np.deg2rad(0.15) + 1e-6
+    assert s.to_scene().colors is not None
