@@ -149,3 +149,44 @@ def test_scale_intrinsics_round_trip() -> None:
     ray = np.linalg.solve(k, [100.0, 50.0, 1.0])
     ray_half = np.linalg.solve(half, [(100 + 0.5) / 2 - 0.5, (50 + 0.5) / 2 - 0.5, 1.0])
     np.testing.assert_allclose(ray, ray_half)
+
+
+def test_scannet200_labels_from_aggregation(tmp_path: Path) -> None:
+    import json
+
+    d = tmp_path / "scene0003_00"
+    d.mkdir()
+    tsv = tmp_path / "scannetv2-labels.combined.tsv"
+    tsv.write_text(
+        "id\traw_category\tcategory\tcount\tnyu40id\n"
+        "2\tchair\tchair\t100\t5\n"
+        "13\tpillow\tpillow\t50\t18\n"
+        "1191\tmattress\tmattress\t3\t4\n"
+        "12\twhatever\twhatever\t1\t40\n"
+    )
+    seg_indices = [7, 7, 3, 3, 9, 5, 5, 11]
+    (d / "scene0003_00_vh_clean_2.0.010000.segs.json").write_text(
+        json.dumps({"segIndices": seg_indices})
+    )
+    groups = [
+        {"label": "chair", "segments": [7]},
+        {"label": "pillow", "segments": [3]},
+        {"label": "mattress", "segments": [5]},
+        {"label": "whatever", "segments": [11]},
+    ]
+    (d / "scene0003_00.aggregation.json").write_text(json.dumps({"segGroups": groups}))
+    got = S.read_scannet_aggregated_labels(d, tsv)
+    # ScanNet200 indices: chair = 1, pillow = 11, mattress = 199; id 12 is not in ScanNet200.
+    np.testing.assert_array_equal(got, [1, 1, 11, 11, 255, 199, 199, 255])
+    np.testing.assert_array_equal(
+        S.read_scannet_aggregated_labels(d, tsv, label_set="scannet20"),
+        [4, 4, 255, 255, 255, 3, 3, 255],
+    )
+    np.testing.assert_array_equal(
+        S.read_scannet_aggregated_labels(d, tsv, label_set="nyu40"),
+        [4, 4, 17, 17, 255, 3, 3, 39],
+    )
+    groups.append({"label": "unicorn", "segments": [9]})
+    (d / "scene0003_00.aggregation.json").write_text(json.dumps({"segGroups": groups}))
+    with pytest.raises(DataError, match="unicorn"):
+        S.read_scannet_aggregated_labels(d, tsv)

@@ -76,6 +76,8 @@ def safe_load(path: PathLike) -> Any:
     p = Path(path)
     if not p.is_file():
         raise DataError(f"{p}: no such file")
+    if not hasattr(torch.serialization, "safe_globals"):  # added in torch 2.5/2.6
+        raise DataError(f"{p}: reading it safely needs torch >= 2.6, found {torch.__version__}")
     try:
         with torch.serialization.safe_globals(_numpy_globals()):
             return torch.load(p, map_location="cpu", weights_only=True)

@@ -204,6 +204,89 @@ def read_scannet_scene(
     return Scene(ply.vertices, ply.colors, normals, labels, name=scene_name)
 
 
+def read_scannet_label_map(path: PathLike) -> dict[str, tuple[int, int]]:
+    """Reads ScanNet's ``scannetv2-labels.combined.tsv``: raw category → (ScanNet id, NYU40 id).
+
+    The ScanNet id (column ``id``) is the space of ScanNet200's ``VALID_CLASS_IDS_200``.
+    """
+    import csv
+
+    p = Path(path)
+    try:
+        with open(p, newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f, delimiter="\t"))
+    except OSError as err:
+        raise DataError(f"{p}: cannot read the label map: {err}") from None
+    if not rows or not {"raw_category", "id", "nyu40id"} <= set(rows[0]):
+        raise DataError(f"{p}: expected the columns raw_category, id, nyu40id")
+    out = {}
+    for row in rows:
+        try:
+            out[row["raw_category"]] = (int(row["id"]), int(row["nyu40id"] or 0))
+        except ValueError:
+            raise DataError(f"{p}: non-integer id in row {row['raw_category']!r}") from None
+    return out
+
+
+def read_scannet_aggregated_labels(
+    scene_dir: PathLike,
+    label_map: PathLike,
+    *,
+    label_set: str = "scannet200",
+    name: Optional[str] = None,
+) -> np.ndarray:
+    """Per-vertex labels of ``<scene>_vh_clean_2.ply`` from ScanNet's instance annotations.
+
+    Reads ``<scene>.aggregation.json`` (object ``segGroups`` with a raw ``label`` and their
+    ``segments``) and ``<scene>_vh_clean_2.0.010000.segs.json`` (``segIndices`` per vertex), maps
+    raw categories through ``label_map`` (``scannetv2-labels.combined.tsv``), then to
+    ``label_set``: ``"scannet200"`` (ScanNet ids), ``"scannet20"`` or ``"nyu40"`` (NYU40 ids).
+    Vertices in no annotated object, or of a category outside the set, get 255.
+
+    Returns:
+        (V,) int64 class indices.
+    """
+    import json
+
+    from ggsd.data.labels import SCANNET200
+
+    d = Path(scene_dir)
+    scene_name = name or d.name
+    if label_set not in ("scannet200", "scannet20", "nyu40"):
+        raise ConfigError(f"label_set must be scannet200, scannet20 or nyu40, got {label_set!r}")
+    mapping = read_scannet_label_map(label_map)
+    paths = [
+        d / f"{scene_name}.aggregation.json",
+        d / f"{scene_name}_vh_clean_2.0.010000.segs.json",
+    ]
+    docs = []
+    for path in paths:
+        try:
+            docs.append(json.loads(path.read_text()))
+        except FileNotFoundError:
+            raise DataError(f"{path}: no such file") from None
+        except (OSError, json.JSONDecodeError) as err:
+            raise DataError(f"{path}: not valid JSON: {err}") from None
+    aggregation, segs = docs
+    try:
+        seg_indices = np.asarray(segs["segIndices"], np.int64)
+        groups = [
+            (g["label"], np.asarray(g["segments"], np.int64)) for g in aggregation["segGroups"]
+        ]
+    except (KeyError, TypeError, ValueError) as err:
+        raise DataError(f"{d}: malformed ScanNet annotation JSON: {err}") from None
+    raw = np.zeros(seg_indices.shape[0], np.int64)  # 0 = unannotated in both id spaces
+    column = 0 if label_set == "scannet200" else 1
+    for label, segments in groups:
+        ids = mapping.get(label)
+        if ids is None:
+            raise DataError(f"{paths[0]}: raw category {label!r} is not in {label_map}")
+        raw[np.isin(seg_indices, segments)] = ids[column]
+    if label_set == "scannet200":
+        return SCANNET200.remap_dataset_ids(raw)
+    return nyu40_to_scannet20(raw) if label_set == "scannet20" else nyu40_to_index(raw)
+
+
 # --- RGB-D frames ----------------------------------------------------------------------------
 
 
@@ -371,6 +454,8 @@ __all__ = [
     "read_matrix",
     "read_ply",
     "read_point_cloud",
+    "read_scannet_aggregated_labels",
+    "read_scannet_label_map",
     "read_scannet_scene",
     "scale_intrinsics",
 ]

@@ -91,6 +91,12 @@ class Scene:
         """C, the feature width, or None without features."""
         return None if self.features is None else int(self.features.shape[1])
 
+    def with_normals(self, radius: float = 0.05) -> Scene:
+        """This scene if it has normals, else a copy with :func:`estimate_normals` ones."""
+        if self.normals is not None:
+            return self
+        return self.replace(normals=estimate_normals(self.points, radius))
+
     def replace(self, **changes: Any) -> Scene:
         """A copy with some fields replaced (validated again)."""
         return dataclasses.replace(self, **changes)
@@ -156,4 +162,67 @@ def mesh_vertex_normals(vertices: Any, faces: Any) -> np.ndarray:
     return out.astype(np.float32)
 
 
-__all__ = ["Scene", "mesh_vertex_normals"]
+def estimate_normals(
+    points: Any, radius: float = 0.05, *, viewpoint: Optional[Any] = None
+) -> np.ndarray:
+    """Unit normals of a point cloud by PCA over a voxel neighbourhood.
+
+    Points are binned into cubes of edge ``radius``; each cube's covariance is accumulated over
+    its 3×3×3 neighbouring cubes (so a neighbourhood spans 1.5–3 · radius) and its smallest
+    eigenvector becomes the normal of every point in it. Fully vectorised (sort + search),
+    deterministic, no Open3D needed; the resolution is one cube.
+
+    Args:
+        points: (N, 3) float coordinates, metres.
+        radius: cube edge, metres (> 0); ~2–3× the point spacing.
+        viewpoint: (3,) position the normals are flipped to face (e.g. the sensor); default
+            the flip makes them face the cloud's centroid + 10 m up (walls/floors face inwards).
+
+    Returns:
+        (N, 3) float32 unit normals; points whose neighbourhood has < 3 points get (0, 0, 1).
+    """
+    from ggsd._validate import positive
+
+    p = float_array("points", points, (None, 3), np.float64)
+    size = positive("radius", radius)
+    if p.shape[0] == 0:
+        return np.zeros((0, 3), np.float32)
+    cell = np.floor((p - p.min(0)) / size).astype(np.int64) + 1  # ≥ 1, so offsets stay ≥ 0
+    dims = cell.max(0) + 2
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    uniq, inverse = np.unique(key, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    m = len(uniq)
+    count = np.bincount(inverse, minlength=m).astype(np.float64)
+    first = np.stack([np.bincount(inverse, p[:, i], m) for i in range(3)], 1)
+    outer = (p[:, :, None] * p[:, None, :]).reshape(-1, 9)
+    second = np.stack([np.bincount(inverse, outer[:, i], m) for i in range(9)], 1)
+    acc_n, acc_1, acc_2 = count.copy(), first.copy(), second.copy()
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if dx == dy == dz == 0:
+                    continue
+                shifted = uniq + (dx * dims[1] + dy) * dims[2] + dz
+                pos = np.searchsorted(uniq, shifted).clip(0, m - 1)
+                hit = uniq[pos] == shifted
+                acc_n[hit] += count[pos[hit]]
+                acc_1[hit] += first[pos[hit]]
+                acc_2[hit] += second[pos[hit]]
+    mean = acc_1 / acc_n[:, None]
+    cov = acc_2.reshape(-1, 3, 3) / acc_n[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    normals[acc_n < 3] = (0.0, 0.0, 1.0)
+    out = normals[inverse]
+    target = (
+        p.mean(0) + np.array([0.0, 0.0, 10.0])
+        if viewpoint is None
+        else float_array("viewpoint", viewpoint, (3,), np.float64)
+    )
+    flip = ((target - p) * out).sum(1) < 0
+    out[flip] *= -1
+    return out.astype(np.float32)
+
+
+__all__ = ["Scene", "estimate_normals", "mesh_vertex_normals"]
