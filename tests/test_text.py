@@ -156,3 +156,29 @@ def test_minilm_matches_reference_pooling() -> None:
     torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
     sim = got @ got.T
     assert sim[0, 1] > sim[0, 2]  # a chair is closer to an armchair than to a road
+
+
+def test_clip_openai_torchscript_archive(tmp_path: Path) -> None:
+    open_clip = pytest.importorskip("open_clip")
+    import warnings
+
+    from open_clip.model import CLIPTextCfg, CLIPVisionCfg
+
+    torch.manual_seed(1)
+    model = open_clip.CLIP(
+        embed_dim=16,
+        vision_cfg=CLIPVisionCfg(image_size=32, layers=1, width=64, patch_size=16),
+        text_cfg=CLIPTextCfg(context_length=77, vocab_size=49408, width=64, heads=1, layers=2),
+        quick_gelu=True,
+    ).eval()
+    tokens = open_clip.tokenize(["a"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer warnings about data-dependent control flow
+        traced = torch.jit.trace(model, (torch.zeros(1, 3, 32, 32), tokens), check_trace=False)
+    traced.save(str(tmp_path / "ViT-tiny.pt"))  # the format of OpenAI's released ViT-B-32.pt
+    enc = T.ClipTextEncoder(tmp_path / "ViT-tiny.pt")
+    names = ["wall", "floor", "shower curtain"]
+    with torch.no_grad():
+        ref = model.encode_text(open_clip.tokenize([PROMPT_TEMPLATE.format(n) for n in names]))
+    torch.testing.assert_close(enc.embed(names), ref / ref.norm(dim=1, keepdim=True), atol=1e-5,
+                               rtol=1e-5)  # fmt: skip

@@ -152,12 +152,17 @@ class ClipTextEncoder:
             with zipfile.ZipFile(path) as zf:
                 is_torchscript = any(n.endswith("constants.pkl") for n in zf.namelist())
         if is_torchscript:  # OpenAI's released archives
+            import warnings
+
             try:
-                jit = torch.jit.load(str(path), map_location="cpu")
+                with warnings.catch_warnings():
+                    # OpenAI ships TorchScript; torch deprecates jit.load without a replacement
+                    # reader for existing archives.
+                    warnings.simplefilter("ignore", FutureWarning)
+                    jit = torch.jit.load(str(path), map_location="cpu")
             except RuntimeError as err:
                 raise DataError(f"{path}: not a loadable TorchScript CLIP archive: {err}") from None
-            state = jit.state_dict()
-            return open_clip.model.build_model_from_openai_state_dict(state).float()
+            return _clip_from_openai_state(open_clip, path, jit.state_dict())
         state = safe_load(path)
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
@@ -207,6 +212,56 @@ class ClipTextEncoder:
             tokens = self.tokenizer(texts[start : start + self.batch_size]).to(self.device)
             out.append(_normalise(self.model.encode_text(tokens)))
         return torch.cat(out)
+
+
+def _clip_from_openai_state(open_clip: Any, path: Path, state: dict[str, torch.Tensor]) -> Any:
+    """An open_clip CLIP (quick-GELU) whose ViT architecture is read off OpenAI weight shapes.
+
+    Follows the shape rules of OpenAI's ``build_model``: widths from ``conv1`` / ``ln_final``,
+    64-wide heads, layer counts from the residual block keys.
+    """
+    from open_clip.model import CLIPTextCfg, CLIPVisionCfg
+
+    if "visual.conv1.weight" not in state or "visual.positional_embedding" not in state:
+        raise DataError(f"{path}: only ViT CLIP archives are supported (no visual.conv1)")
+    try:
+        conv = state["visual.conv1.weight"]
+        grid = round((state["visual.positional_embedding"].shape[0] - 1) ** 0.5)
+        vision_layers = sum(
+            k.startswith("visual.") and k.endswith(".attn.in_proj_weight") for k in state
+        )
+        text_width = int(state["ln_final.weight"].shape[0])
+        text_layers = len(
+            {k.split(".")[2] for k in state if k.startswith("transformer.resblocks.")}
+        )
+        model = open_clip.CLIP(
+            embed_dim=int(state["text_projection"].shape[1]),
+            vision_cfg=CLIPVisionCfg(
+                layers=vision_layers,
+                width=int(conv.shape[0]),
+                patch_size=int(conv.shape[-1]),
+                image_size=int(conv.shape[-1]) * grid,
+            ),
+            text_cfg=CLIPTextCfg(
+                context_length=int(state["positional_embedding"].shape[0]),
+                vocab_size=int(state["token_embedding.weight"].shape[0]),
+                width=text_width,
+                heads=max(text_width // 64, 1),
+                layers=text_layers,
+            ),
+            quick_gelu=True,
+        )
+    except (KeyError, IndexError) as err:
+        raise DataError(f"{path}: not an OpenAI CLIP state dict: missing {err}") from None
+    wanted = model.state_dict()
+    # Archives also carry non-weight entries (input_resolution, context_length, vocab_size,
+    # attention masks); keep only what the model has, then load strictly.
+    state = {k: v for k, v in state.items() if k in wanted}
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise DataError(f"{path}: weights do not fit the inferred CLIP: {err}") from None
+    return model.float()
 
 
 class MiniLMTextEncoder:
