@@ -235,3 +235,25 @@ def test_chunk_file_names(tmp_path: Path) -> None:
     assert got == ["a_region1_0.pt", "a_region1_2.pt", "a_region1_10.pt"]
     assert [p.name for p in O.fused_feature_paths(tmp_path, "b")] == ["b.pt"]
     assert O.fused_feature_paths(tmp_path, "c") == []
+
+
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@given(n=st.integers(1, 300), c=st.integers(1, 40), p=st.floats(0.0, 1.0), seed=st.integers(0, 99))
+def test_features_round_trip_property(n: int, c: int, p: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    mask = rng.random(n) < p
+    feat = rng.normal(size=(int(mask.sum()), c)).astype(np.float32)
+    with __import__("tempfile").TemporaryDirectory() as tmp:
+        path = O.write_fused_features(Path(tmp) / "f_0.pt", feat, mask)
+        back = O.read_fused_features(path, n)
+        scene = Scene(
+            rng.normal(size=(n, 3)), features=back.features, feature_mask=back.feature_mask
+        )
+    np.testing.assert_array_equal(back.feature_mask, mask)
+    np.testing.assert_array_equal(back.features, feat.astype(np.float16))
+    dense = scene.dense_features()
+    np.testing.assert_array_equal(dense[~mask], 0)
+    np.testing.assert_array_equal(dense[mask], feat.astype(np.float16).astype(np.float32))

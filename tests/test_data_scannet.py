@@ -190,3 +190,17 @@ def test_scannet200_labels_from_aggregation(tmp_path: Path) -> None:
     (d / "scene0003_00.aggregation.json").write_text(json.dumps({"segGroups": groups}))
     with pytest.raises(DataError, match="unicorn"):
         S.read_scannet_aggregated_labels(d, tsv)
+
+
+def test_quad_faces_are_triangulated(tmp_path: Path) -> None:
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    vert = np.empty(4, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    vert["x"], vert["y"], vert["z"] = v.T
+    face = np.empty(1, dtype=[("vertex_indices", "i4", (4,))])
+    face["vertex_indices"] = [[0, 1, 2, 3]]
+    PlyData([PlyElement.describe(vert, "vertex"), PlyElement.describe(face, "face")]).write(
+        str(tmp_path / "q.ply")
+    )
+    ply = S.read_ply(tmp_path / "q.ply")
+    np.testing.assert_array_equal(ply.faces, [[0, 1, 2], [0, 2, 3]])
+    np.testing.assert_allclose(S.read_point_cloud(tmp_path / "q.ply").normals, [[0, 0, 1]] * 4)

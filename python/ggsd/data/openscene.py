@@ -50,7 +50,8 @@ def _numpy_globals() -> list[Any]:
         obj = getattr(multiarray, name)
         out.append((obj, f"numpy.core.multiarray.{name}"))
         out.append((obj, f"numpy._core.multiarray.{name}"))
-    # NumPy ≥ 1.25 may pickle dtypes through their classes (numpy.dtypes.Float64DType, …).
+    # Unpickling a dtype instantiates its class (numpy.dtypes.Float64DType, …; NumPy ≥ 1.25),
+    # which torch checks although the pickle never names it.
     dtypes = getattr(np, "dtypes", None)
     if dtypes is not None:
         for name in dir(dtypes):
@@ -200,7 +201,7 @@ def write_scene_3d(path: PathLike, scene: Scene) -> Path:
 # --- fused features --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class FusedFeatures:
     """One fused-feature file: features of the points where ``feature_mask`` is true.
 
@@ -313,7 +314,7 @@ def fused_feature_paths(feature_dir: PathLike, scene_name: str) -> list[Path]:
 # --- superpoints -----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class SuperpointFile:
     """Cached superpoints of one scene.
 

@@ -39,7 +39,7 @@ SCANNET_DEPTH_SCALE = 1000.0
 # --- PLY / meshes ----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class PlyContents:
     """The vertex and face data of a PLY file.
 
@@ -91,23 +91,22 @@ def read_ply(path: PathLike) -> PlyContents:
     faces = None
     if "face" in names and len(ply["face"].data):
         fdata = ply["face"].data
-        key = "vertex_indices" if "vertex_indices" in fdata.dtype.names else "vertex_index"
-        polys = fdata[key]
-        try:
-            faces = np.stack(polys).astype(np.int64)  # all triangles: one fast stack
-        except ValueError:
-            tris = [
-                [poly[0], poly[i], poly[i + 1]] for poly in polys for i in range(1, len(poly) - 1)
-            ]
-            faces = np.asarray(tris, np.int64).reshape(-1, 3)
-        if faces.ndim != 2 or faces.shape[1] != 3:
-            tris = [
-                [poly[0], poly[i], poly[i + 1]] for poly in polys for i in range(1, len(poly) - 1)
-            ]
-            faces = np.asarray(tris, np.int64).reshape(-1, 3)
+        key = next((k for k in ("vertex_indices", "vertex_index") if k in fdata.dtype.names), None)
+        if key is None:
+            raise DataError(f"{p}: face element lacks vertex_indices (has {fdata.dtype.names})")
+        faces = _triangulate(fdata[key])
         if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
             raise DataError(f"{p}: face indices out of range 0..{len(vertices) - 1}")
     return PlyContents(vertices, colors, normals, labels, faces)
+
+
+def _triangulate(polygons: np.ndarray) -> np.ndarray:
+    """(F, 3) int64 triangles from PLY face lists; polygons are fan-triangulated."""
+    lengths = np.fromiter((len(poly) for poly in polygons), np.int64, len(polygons))
+    if lengths.size and (lengths == 3).all():
+        return np.stack(polygons).astype(np.int64)  # the common case: one vectorised stack
+    tris = [[poly[0], poly[i], poly[i + 1]] for poly in polygons for i in range(1, len(poly) - 1)]
+    return np.asarray(tris, np.int64).reshape(-1, 3)
 
 
 def read_point_cloud(path: PathLike, name: Optional[str] = None) -> Scene:
@@ -290,7 +289,7 @@ def read_scannet_aggregated_labels(
 # --- RGB-D frames ----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class Frame:
     """One RGB-D frame.
 

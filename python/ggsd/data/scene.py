@@ -12,7 +12,7 @@ from ggsd._validate import check_shape, float_array, int_array, to_numpy
 from ggsd.errors import DataError, ShapeError
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class Scene:
     """One point cloud with everything known about its points.
 

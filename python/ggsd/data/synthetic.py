@@ -79,7 +79,7 @@ _OUTDOOR_COLORS = {
 }  # fmt: skip
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class SyntheticScene:
     """A SYNTHETIC scene: its mesh and points sampled on it.
 
