@@ -104,7 +104,7 @@ def _triangulate(polygons: np.ndarray) -> np.ndarray:
     """(F, 3) int64 triangles from PLY face lists; polygons are fan-triangulated."""
     lengths = np.fromiter((len(poly) for poly in polygons), np.int64, len(polygons))
     if lengths.size and (lengths == 3).all():
-        return np.stack(polygons).astype(np.int64)  # the common case: one vectorised stack
+        return np.stack(list(polygons)).astype(np.int64)  # the common case: all triangles
     tris = [[poly[0], poly[i], poly[i + 1]] for poly in polygons for i in range(1, len(poly) - 1)]
     return np.asarray(tris, np.int64).reshape(-1, 3)
 
