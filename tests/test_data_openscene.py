@@ -228,6 +228,19 @@ def test_dataset_with_chunks(tmp_path: Path, rng: np.random.Generator) -> None:
         O.OpenSceneDataset(tmp_path, "scannet", "val")
 
 
+def test_layout_paths(tmp_path: Path) -> None:
+    assert O.scene_3d_path(tmp_path, "scannet", "val", "scene0001_00") == (
+        tmp_path / "scannet_3d" / "val" / "scene0001_00_vh_clean_2.pth"
+    )
+    assert O.scene_3d_path(tmp_path, "nuscenes", "val", "s").name == "s.pth"
+    assert O.scene_name_from_path(O.scene_3d_path(tmp_path, "scannet", "val", "x")) == "x"
+    assert O.features_path(tmp_path, "scannet", "lseg", "x", 3).name == "x_3.pt"
+    assert O.features_path(tmp_path, "nuscenes", "openseg", "x", None) == (
+        tmp_path / "nuscenes_multiview_openseg" / "x.pt"
+    )
+    assert O.superpoints_path(tmp_path, "scannet", "x") == tmp_path / "scannet_superpoints" / "x.pt"
+
+
 def test_chunk_file_names(tmp_path: Path) -> None:
     for f in ("a_region1_0.pt", "a_region1_10.pt", "a_region1_2.pt", "a_region10_0.pt", "b.pt"):
         (tmp_path / f).write_bytes(b"")

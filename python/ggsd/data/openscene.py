@@ -124,6 +124,28 @@ def _as_numpy(value: Any, path: Path, key: str) -> np.ndarray:
     raise DataError(f"{path}: {key} must be an array or tensor, got {type(value).__name__}")
 
 
+# --- layout paths ----------------------------------------------------------------------------
+
+
+def scene_3d_path(root: PathLike, dataset: str, split: str, scene_name: str) -> Path:
+    """``<root>/<dataset>_3d/<split>/<scene>.pth`` (ScanNet: ``<scene>_vh_clean_2.pth``)."""
+    suffix = SCANNET_SUFFIX if dataset == "scannet" else ""
+    return Path(root) / f"{dataset}_3d" / split / f"{scene_name}{suffix}.pth"
+
+
+def features_path(
+    root: PathLike, dataset: str, teacher: str, scene_name: str, chunk: Optional[int] = 0
+) -> Path:
+    """``<root>/<dataset>_multiview_<teacher>/<scene>_<chunk>.pt`` (``<scene>.pt`` for None)."""
+    name = f"{scene_name}.pt" if chunk is None else f"{scene_name}_{int(chunk)}.pt"
+    return Path(root) / f"{dataset}_multiview_{teacher}" / name
+
+
+def superpoints_path(root: PathLike, dataset: str, scene_name: str) -> Path:
+    """``<root>/<dataset>_superpoints/<scene>.pt``."""
+    return Path(root) / f"{dataset}_superpoints" / f"{scene_name}.pt"
+
+
 # --- 3D scenes -------------------------------------------------------------------------------
 
 
@@ -486,12 +508,15 @@ __all__ = [
     "OpenSceneDataset",
     "SuperpointFile",
     "atomic_save",
+    "features_path",
     "fused_feature_paths",
     "read_fused_features",
     "read_scene_3d",
     "read_superpoints",
     "safe_load",
+    "scene_3d_path",
     "scene_name_from_path",
+    "superpoints_path",
     "write_fused_features",
     "write_scene_3d",
     "write_superpoints",

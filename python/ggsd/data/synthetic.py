@@ -588,7 +588,10 @@ def _lidar_rings(
         rel = p - np.array([0.0, 0.0, LIDAR_HEIGHT])
         rng_xy = np.hypot(rel[:, 0], rel[:, 1])
         elev = np.arctan2(rel[:, 2], rng_xy)
-        nearest = np.abs(elev[:, None] - LIDAR_ELEVATIONS[None, :]).min(1)
+        # The beams are evenly spaced: the nearest one is a rounding away (O(N), no N×32 table).
+        step = LIDAR_ELEVATIONS[1] - LIDAR_ELEVATIONS[0]
+        beam = np.clip(np.rint((elev - LIDAR_ELEVATIONS[0]) / step), 0, len(LIDAR_ELEVATIONS) - 1)
+        nearest = np.abs(elev - LIDAR_ELEVATIONS[beam.astype(np.int64)])
         # Area sampling within an angular band already thins with range ~1/r; this extra 1/r
         # thinning gives the ~1/r² density falloff of a real spinning sensor.
         keep = (nearest < tolerance) & (rng_xy > 1.0)
