@@ -1,6 +1,8 @@
-"""One explicit place that turns a :class:`ggsd.config.Config` into objects: the model, the scene
-sources, the text encoder and the class embeddings. Training, evaluation and inference all build
-through here, so a checkpoint's config rebuilds exactly the model it was trained with.
+"""Builders: a :class:`ggsd.config.Config` into objects.
+
+The model, the scene sources, the text encoder and the class embeddings. Training, evaluation
+and inference all build through here, so a checkpoint's config rebuilds exactly the model it
+was trained with.
 """
 
 from __future__ import annotations
@@ -71,8 +73,9 @@ class _Capped:
     def __len__(self) -> int:
         return self.limit
 
+    @property
     def names(self) -> list[str]:
-        return self.source.names()[: self.limit]
+        return self.source.names[: self.limit]
 
     def load(self, index: int, rng: Optional[np.random.Generator] = None) -> Scene:
         if not 0 <= index < self.limit:

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -115,7 +115,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
     config = load_config(args.config, args.overrides)
 
-    def validate(model, cfg):  # type: ignore[no-untyped-def]
+    def validate(model: Any, cfg: Any) -> dict[str, float]:
         report = evaluate(model, cfg, progress=not args.quiet)
         print(report.table())
         report.write(cfg.experiment.output_dir, "eval_val")

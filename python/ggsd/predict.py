@@ -162,8 +162,10 @@ class Segmenter:
 def save_segmentation(
     output_stem: Union[str, Path], points: np.ndarray, result: Segmentation
 ) -> tuple[Path, Path, Path]:
-    """Writes ``<stem>.ply`` (coloured, with label and score properties), ``<stem>.png`` (with a
-    legend) and ``<stem>_labels.npy``; returns the three paths.
+    """Writes the PLY, PNG and label files of a segmentation.
+
+    ``<stem>.ply`` (coloured, with label and score properties), ``<stem>.png`` (with a legend)
+    and ``<stem>_labels.npy``; returns the three paths.
     """
     from ggsd.io import atomic_save
 

@@ -178,7 +178,7 @@ def evaluate(
     progress: bool = True,
     cache_dir: Optional[Path] = None,
 ) -> EvalReport:
-    """Scores ``model`` (or the fused teacher, ``mode="fusion"``) on a split of ``config``'s data."""
+    """Scores ``model`` (or the fused teacher, ``mode="fusion"``) on a split of the data."""
     mode = mode or config.eval.mode
     split = split or config.eval.split
     tta = config.eval.tta if tta is None else tta

@@ -1,9 +1,10 @@
 """Checkpoints: everything needed to resume a run exactly, written atomically, read safely.
 
 ``last.pt`` is rewritten after every epoch (a killed run resumes from it) and ``stage1.pt`` is kept
-when stage 1 ends. A checkpoint holds the model, the EMA and frozen stage-1 copies (stage 2), optimiser and scheduler
-states, RNG states, the epoch, the metric history and the resolved config (TOML text). It is read
-with ``torch.load(weights_only=True)``: only tensors and plain Python values, never code.
+when stage 1 ends. A checkpoint holds the model, the EMA and frozen stage-1 copies (stage 2),
+optimiser and scheduler states, RNG states, the epoch, the metric history and the resolved config
+(TOML text). It is read with ``torch.load(weights_only=True)``: only tensors and plain Python
+values, never code.
 """
 
 from __future__ import annotations
@@ -85,17 +86,13 @@ def load_model(
         ``(model in eval mode, config)``.
     """
     from ggsd.builders import build_model
-    from ggsd.config import config_from_dict
+    from ggsd.config import config_from_dict, tomllib
 
     state = load_checkpoint(path, map_location="cpu")
     if weights not in ("model", "ema"):
         raise ValueError(f'weights must be "model" or "ema", got {weights!r}')
     if state.get(weights) is None:
         raise DataError(f"{path}: has no {weights!r} weights (EMA exists only after stage 1)")
-    try:
-        import tomllib
-    except ImportError:  # pragma: no cover - Python < 3.11
-        import tomli as tomllib
     config = config_from_dict(tomllib.loads(state["config"]))
     model = build_model(config)
     model.load_state_dict(state[weights])

@@ -16,13 +16,17 @@ class SceneSource(Protocol):
 
     def __len__(self) -> int: ...
 
-    def load(self, index: int, rng: Optional[np.random.Generator] = None) -> Scene: ...
+    def load(self, index: int, rng: Optional[np.random.Generator] = None) -> Scene:
+        """Scene ``index``; ``rng`` draws its fused-feature chunk (training)."""
+        ...
 
 
 class DistillationDataset(torch.utils.data.Dataset):
-    """Scene ``i`` of ``source``, with a fused-feature chunk and augmentations drawn from a
-    generator seeded by ``(seed, epoch, i)``: a sample is the same whatever the worker, process
-    count, or whether the run was resumed. Call :meth:`set_epoch` before each epoch's loader.
+    """The scenes of a source, augmented reproducibly.
+
+    Sample ``i`` has a fused-feature chunk and augmentations drawn from a generator seeded by
+    ``(seed, epoch, i)``: a sample is the same whatever the worker, process count, or whether the
+    run was resumed. Call :meth:`set_epoch` before each epoch's loader.
     """
 
     def __init__(
@@ -77,6 +81,7 @@ def make_loader(
     """
     sampler: Optional[torch.utils.data.Sampler[int]] = None
     if shuffle or world_size > 1:
+        distributed: torch.utils.data.distributed.DistributedSampler[int]
         distributed = torch.utils.data.distributed.DistributedSampler(
             dataset,
             num_replicas=world_size,

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import torch
 from torch import nn
 
 
 class ModelEMA(nn.Module):
-    """θ_ema ← m · θ_ema + (1 − m) · θ after every optimiser step; buffers (BatchNorm running
+    """Exponential moving average of a model's weights.
+
+    θ_ema ← m · θ_ema + (1 − m) · θ after every optimiser step; buffers (BatchNorm running
     statistics) are copied. The paper does not state m; the default 0.999 is the usual
     mean-teacher value (an effective window of ~1000 steps).
 
@@ -39,9 +42,10 @@ class ModelEMA(nn.Module):
         super().train(False)
         return self
 
-    def forward(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
         """Runs the averaged model."""
         return self.module(*args, **kwargs)
 
     def extra_repr(self) -> str:
+        """The momentum, in the module's repr."""
         return f"momentum={self.momentum}"

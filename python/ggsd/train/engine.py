@@ -331,7 +331,8 @@ def train(
     t = config.train
     if t.batch_size % info.world_size:
         raise ConfigError(
-            f"train.batch_size ({t.batch_size}) must be divisible by the {info.world_size} processes"
+            f"train.batch_size ({t.batch_size}) must be divisible by the "
+            f"{info.world_size} processes"
         )
     local_batch = t.batch_size // info.world_size
     if info.is_main:

@@ -19,7 +19,9 @@ from ggsd.data.scene import Scene
 class Transform(Protocol):
     """A seeded scene → scene augmentation."""
 
-    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene: ...
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """The augmented scene (``rng`` supplies every random choice)."""
+        ...
 
 
 def _with_points(scene: Scene, points: np.ndarray, linear: np.ndarray | None = None) -> Scene:
@@ -36,6 +38,7 @@ class RandomRotateZ:
     """Rotation by a uniform angle about the gravity (z) axis, around the scene centre."""
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """Applies the transform with draws from ``rng``."""
         angle = rng.uniform(0.0, 2.0 * np.pi)
         c, s = np.cos(angle), np.sin(angle)
         rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -48,6 +51,7 @@ class RandomFlip:
     """Mirrors x and y independently with probability 1/2 each."""
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """Applies the transform with draws from ``rng``."""
         signs = np.where(rng.random(2) < 0.5, -1.0, 1.0)
         linear = np.diag([signs[0], signs[1], 1.0])
         centre = scene.points.mean(axis=0)
@@ -62,6 +66,7 @@ class RandomScale:
     high: float = 1.1
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """Applies the transform with draws from ``rng``."""
         factor = rng.uniform(self.low, self.high)
         centre = scene.points.mean(axis=0)
         return _with_points(scene, (scene.points - centre) * factor + centre)
@@ -91,6 +96,7 @@ class ElasticDistortion:
     magnitude: float = 0.4
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """Applies the transform with draws from ``rng``."""
         points = scene.points.astype(np.float64)
         low = points.min(axis=0) - 3 * self.granularity
         shape = ((points.max(axis=0) - low) // self.granularity).astype(int) + 4
@@ -117,6 +123,7 @@ class ColorJitter:
     std: float = 0.05
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """Applies the transform with draws from ``rng``."""
         if scene.colors is None or self.std <= 0:
             return scene
         noisy = scene.colors + rng.normal(0.0, self.std, size=scene.colors.shape)
@@ -130,6 +137,7 @@ class RandomCrop:
     max_points: int
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """Applies the transform with draws from ``rng``."""
         n = scene.num_points
         if self.max_points <= 0 or n <= self.max_points:
             return scene
@@ -146,6 +154,7 @@ class Compose:
     transforms: Sequence[Transform] = ()
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """Applies the transform with draws from ``rng``."""
         for transform in self.transforms:
             scene = transform(scene, rng)
         return scene
