@@ -24,3 +24,15 @@ mod py;
 pub use error::{GeomError, Result};
 pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};
 pub use voxel::{downsample, voxelize, Voxelization};
+
+// Superpoints: normals, VCCS (indoor), RANSAC plane + Euclidean clustering (outdoor).
+pub mod cluster;
+mod grid;
+pub mod normals;
+pub mod ransac;
+pub mod vccs;
+
+pub use cluster::{euclidean_clusters, outdoor_superpoints, OutdoorSuperpoints};
+pub use normals::estimate_normals;
+pub use ransac::{ransac_plane, PlaneFit};
+pub use vccs::{vccs, Supervoxels, VccsParams};

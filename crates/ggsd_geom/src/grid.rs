@@ -1,0 +1,239 @@
+//! A uniform neighbour grid: the one spatial index shared by normal estimation, VCCS and
+//! Euclidean clustering.
+//!
+//! Points are binned into cubic cells of a fixed edge (relative to the cloud's minimum corner, so
+//! georeferenced coordinates work), the rows sorted by cell (a CSR layout) and the occupied cells
+//! hashed with [`KeyMap`]. A radius query visits the `(2r + 1)³` cells around the query's cell;
+//! choosing the cell edge close to the query radius makes that 27 cells. Built once, then shared
+//! read-only across threads; every query visits candidates in ascending row order within a cell,
+//! so results never depend on the thread count.
+
+use rayon::prelude::*;
+
+use crate::error::{GeomError, Result};
+use crate::hash::KeyMap;
+use crate::parallel;
+use crate::voxel::{pack, COORD_MAX, COORD_MIN};
+
+/// Largest relative cell index per axis (the packable span).
+const SPAN: i64 = COORD_MAX - COORD_MIN;
+
+/// Cell-sorted rows of a point cloud with a hash from cell to its rows.
+#[derive(Debug, Clone)]
+pub(crate) struct Grid {
+    origin: [f64; 3],
+    inv_cell: f64,
+    cell: f64,
+    cells: KeyMap,
+    /// `starts[c]..starts[c + 1]` are the positions in `rows` of cell `c`'s points.
+    starts: Vec<u32>,
+    /// Point rows sorted by (cell key, row).
+    rows: Vec<u32>,
+}
+
+/// Packs a relative cell index, `None` outside the grid.
+#[inline]
+fn key_of(c: [i64; 3]) -> Option<u64> {
+    if c.iter().any(|v| !(0..=SPAN).contains(v)) {
+        return None;
+    }
+    pack(0, c[0] + COORD_MIN, c[1] + COORD_MIN, c[2] + COORD_MIN)
+}
+
+impl Grid {
+    /// Bins `points` (`(N, 3)` row-major, finite, `N < u32::MAX`) into cells of edge `cell`.
+    pub(crate) fn new(name: &'static str, points: &[f32], cell: f64) -> Result<Self> {
+        let n = points.len() / 3;
+        if n >= u32::MAX as usize {
+            return Err(GeomError::value(
+                name,
+                format!("must have fewer than {} rows, got {n}", u32::MAX),
+            ));
+        }
+        let mut origin = [f64::INFINITY; 3];
+        let mut upper = [f64::NEG_INFINITY; 3];
+        for p in points.chunks_exact(3) {
+            for a in 0..3 {
+                origin[a] = origin[a].min(f64::from(p[a]));
+                upper[a] = upper[a].max(f64::from(p[a]));
+            }
+        }
+        if n == 0 {
+            origin = [0.0; 3];
+            upper = [0.0; 3];
+        }
+        let inv_cell = 1.0 / cell;
+        let extent = (0..3).map(|a| upper[a] - origin[a]).fold(0.0, f64::max);
+        if (extent * inv_cell).floor() > SPAN as f64 {
+            return Err(GeomError::value(
+                name,
+                format!(
+                    "spans {extent:.1} m, more than {SPAN} search cells of {cell} m; \
+                     use a larger radius or split the cloud"
+                ),
+            ));
+        }
+        let mut grid = Self {
+            origin,
+            inv_cell,
+            cell,
+            cells: KeyMap::with_capacity(0),
+            starts: vec![0],
+            rows: Vec::new(),
+        };
+        let mut keyed: Vec<(u64, u32)> = parallel::install(|| {
+            points
+                .par_chunks_exact(3)
+                .enumerate()
+                .map(|(i, p)| {
+                    let key = key_of(grid.cell_of(p)).unwrap_or(u64::MAX);
+                    (key, i as u32)
+                })
+                .collect()
+        });
+        parallel::install(|| keyed.par_sort_unstable());
+        let mut unique = Vec::new();
+        let mut starts = Vec::new();
+        for (pos, &(key, _)) in keyed.iter().enumerate() {
+            if unique.last() != Some(&key) {
+                unique.push(key);
+                starts.push(pos as u32);
+            }
+        }
+        starts.push(keyed.len() as u32);
+        grid.cells = KeyMap::from_keys(&unique);
+        grid.starts = starts;
+        grid.rows = keyed.into_iter().map(|(_, row)| row).collect();
+        Ok(grid)
+    }
+
+    /// The rows of every occupied cell, cells in key order.
+    pub(crate) fn occupied(&self) -> impl Iterator<Item = &[u32]> + '_ {
+        self.starts
+            .windows(2)
+            .map(|w| &self.rows[w[0] as usize..w[1] as usize])
+    }
+
+    /// Relative cell index of a point (may be outside the grid for foreign query points).
+    #[inline]
+    pub(crate) fn cell_of(&self, p: &[f32]) -> [i64; 3] {
+        let c = |a: usize| ((f64::from(p[a]) - self.origin[a]) * self.inv_cell).floor() as i64;
+        [c(0), c(1), c(2)]
+    }
+
+    /// The rows binned in relative cell `c` (empty when unoccupied or outside the grid).
+    #[inline]
+    pub(crate) fn rows_in(&self, c: [i64; 3]) -> &[u32] {
+        match key_of(c).and_then(|k| self.cells.get(k)) {
+            Some(cell) => {
+                let cell = cell as usize;
+                &self.rows[self.starts[cell] as usize..self.starts[cell + 1] as usize]
+            }
+            None => &[],
+        }
+    }
+
+    /// Calls `visit(row)` for every row in the cells within Chebyshev distance `reach` of the
+    /// query's cell (a superset of the rows within `reach · cell` metres of `p`).
+    #[inline]
+    pub(crate) fn for_each_near(&self, p: &[f32], reach: i64, mut visit: impl FnMut(u32)) {
+        let c = self.cell_of(p);
+        for dz in -reach..=reach {
+            for dy in -reach..=reach {
+                for dx in -reach..=reach {
+                    for &row in self.rows_in([c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        visit(row);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Calls `visit(row)` for the rows in the cells at Chebyshev distance exactly `k` from `c`.
+    fn for_each_in_shell(&self, c: [i64; 3], k: i64, mut visit: impl FnMut(u32)) {
+        for dz in -k..=k {
+            for dy in -k..=k {
+                let on_face = dz.abs() == k || dy.abs() == k;
+                let step = if on_face || k == 0 { 1 } else { 2 * k };
+                let mut dx = -k;
+                while dx <= k {
+                    for &row in self.rows_in([c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        visit(row);
+                    }
+                    dx += step;
+                }
+            }
+        }
+    }
+
+    /// The nearest row to `p` by squared distance `dist2(row)` (ties: the smaller row), or `None`
+    /// when the grid is empty. Searches shells of cells outwards until no closer row can exist.
+    pub(crate) fn nearest(&self, p: &[f32], dist2: impl Fn(u32) -> f64) -> Option<u32> {
+        if self.rows.is_empty() {
+            return None;
+        }
+        let c = self.cell_of(p);
+        // Beyond this reach every occupied cell has been visited.
+        let max_reach = (0..3)
+            .map(|a| c[a].abs().max((c[a] - SPAN).abs()))
+            .max()
+            .unwrap_or(0);
+        let mut best: Option<(f64, u32)> = None;
+        for k in 0..=max_reach {
+            self.for_each_in_shell(c, k, |row| {
+                let d = dist2(row);
+                if best.is_none_or(|(bd, br)| d.total_cmp(&bd).then(row.cmp(&br)).is_lt()) {
+                    best = Some((d, row));
+                }
+            });
+            if let Some((d, _)) = best {
+                // Every point outside the visited shells is more than k·cell away.
+                let covered = k as f64 * self.cell;
+                if d <= covered * covered {
+                    break;
+                }
+            }
+        }
+        best.map(|(_, row)| row)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Grid;
+
+    #[test]
+    fn finds_neighbours_and_nearest() {
+        let points: Vec<f32> = (0..1000)
+            .flat_map(|i| {
+                let t = i as f32;
+                [
+                    (t * 0.37).sin() * 3.0,
+                    (t * 0.11).cos() * 2.0,
+                    (t * 0.07).sin(),
+                ]
+            })
+            .collect();
+        let grid = Grid::new("points", &points, 0.3).unwrap();
+        let q = [0.1f32, 0.2, 0.0];
+        let d2 = |r: u32| {
+            let p = &points[3 * r as usize..3 * r as usize + 3];
+            (0..3).map(|a| f64::from(p[a] - q[a]).powi(2)).sum::<f64>()
+        };
+        let brute = (0..1000u32)
+            .min_by(|&a, &b| d2(a).total_cmp(&d2(b)).then(a.cmp(&b)))
+            .unwrap();
+        assert_eq!(grid.nearest(&q, d2), Some(brute));
+        let mut near = Vec::new();
+        grid.for_each_near(&q, 1, |r| {
+            if d2(r) < 0.09 {
+                near.push(r);
+            }
+        });
+        near.sort_unstable();
+        let expected: Vec<u32> = (0..1000u32).filter(|&r| d2(r) < 0.09).collect();
+        assert_eq!(near, expected);
+        let far = [100.0f32, 100.0, 100.0];
+        assert!(grid.nearest(&far, |_| 1.0).is_some());
+    }
+}

@@ -1,0 +1,189 @@
+//! Normal estimation by PCA over a radius-limited k-nearest-neighbour neighbourhood.
+//!
+//! Entry point: [`estimate_normals`]. It follows Open3D's `estimate_normals` with
+//! `KDTreeSearchParamHybrid(radius, max_nn)`: the neighbourhood of a point is its (at most
+//! `max_neighbors`) nearest points strictly within `radius` (the point itself included), the normal
+//! the eigenvector of the neighbourhood's covariance with the smallest eigenvalue (nalgebra's
+//! symmetric eigen-solver). Differences from Open3D, on purpose:
+//! * the sign is canonical instead of arbitrary: the largest-magnitude component of every normal is
+//!   positive (ties: z before y before x), so results are deterministic and comparable;
+//! * a point with fewer than 3 neighbours (no plane defined) gets `(0, 0, 1)`, as in Open3D.
+
+use parry3d::na::{Matrix3, SymmetricEigen, Vector3};
+use rayon::prelude::*;
+
+use crate::error::{check_finite, check_positive, rows_of, GeomError, Result};
+use crate::grid::Grid;
+use crate::parallel::{self, CHUNK};
+
+/// The normal given to points whose neighbourhood defines no plane.
+const FALLBACK: [f32; 3] = [0.0, 0.0, 1.0];
+
+/// Unit normals `(N, 3)` row-major of `points` (`(N, 3)` row-major, metres).
+///
+/// `radius` (metres, > 0) bounds the neighbourhood, `max_neighbors` (≥ 3) caps its size (the
+/// nearest ones are kept; ties by row). Empty input gives empty output.
+///
+/// ```
+/// // Points on the plane z = 0.5: normals are +z.
+/// let points: Vec<f32> = (0..100).flat_map(|i| [(i % 10) as f32 * 0.1, (i / 10) as f32 * 0.1, 0.5]).collect();
+/// let normals = ggsd_geom::estimate_normals(&points, 0.25, 30).unwrap();
+/// assert!(normals.chunks(3).all(|n| (n[2] - 1.0).abs() < 1e-5));
+/// ```
+pub fn estimate_normals(points: &[f32], radius: f32, max_neighbors: usize) -> Result<Vec<f32>> {
+    rows_of("points", points.len(), 3)?;
+    check_finite("points", points)?;
+    check_positive("radius", radius.into())?;
+    if max_neighbors < 3 {
+        return Err(GeomError::value(
+            "max_neighbors",
+            format!("must be >= 3 (a plane needs 3 points), got {max_neighbors}"),
+        ));
+    }
+    let grid = Grid::new("points", points, f64::from(radius))?;
+    Ok(normals_with_grid(points, &grid, radius, max_neighbors))
+}
+
+/// [`estimate_normals`] on validated input with a grid of cell edge `radius` built over `points`.
+pub(crate) fn normals_with_grid(
+    points: &[f32],
+    grid: &Grid,
+    radius: f32,
+    max_neighbors: usize,
+) -> Vec<f32> {
+    let r2 = f64::from(radius) * f64::from(radius);
+    parallel::install(|| {
+        points
+            .par_chunks_exact(3)
+            .with_min_len(CHUNK / 8)
+            .flat_map_iter(|p| {
+                let mut near: Vec<(f64, u32)> = Vec::new();
+                grid.for_each_near(p, 1, |row| {
+                    let q = &points[3 * row as usize..3 * row as usize + 3];
+                    let d2 = dist2(p, q);
+                    if d2 < r2 {
+                        near.push((d2, row));
+                    }
+                });
+                if near.len() > max_neighbors {
+                    near.select_nth_unstable_by(max_neighbors - 1, |a, b| {
+                        a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))
+                    });
+                    near.truncate(max_neighbors);
+                }
+                plane_normal(near.iter().map(|&(_, row)| {
+                    let q = &points[3 * row as usize..3 * row as usize + 3];
+                    [q[0], q[1], q[2]]
+                }))
+                .unwrap_or(FALLBACK)
+            })
+            .collect()
+    })
+}
+
+#[inline]
+pub(crate) fn dist2(p: &[f32], q: &[f32]) -> f64 {
+    (0..3).map(|a| f64::from(p[a] - q[a]).powi(2)).sum()
+}
+
+/// The least-squares plane normal of a set of points (the covariance eigenvector of the smallest
+/// eigenvalue), canonically signed, or `None` for fewer than 3 points or a degenerate covariance.
+///
+/// The covariance is accumulated in `f64`, centred on the first point: raw `f32` second moments of
+/// points metres away from the origin lose the centimetre-scale spread that defines the normal.
+pub(crate) fn plane_normal(points: impl Iterator<Item = [f32; 3]>) -> Option<[f32; 3]> {
+    let (_, cov) = centred_covariance(points)?;
+    smallest_eigenvector(&cov).map(|n| canonical([n[0] as f32, n[1] as f32, n[2] as f32]))
+}
+
+/// Mean and covariance (`f64`, see [`plane_normal`]) of at least 3 points, else `None`.
+pub(crate) fn centred_covariance(
+    points: impl Iterator<Item = [f32; 3]>,
+) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+    let mut anchor: Option<Vector3<f64>> = None;
+    let mut sum = Vector3::zeros();
+    let mut outer = Matrix3::zeros();
+    let mut count = 0usize;
+    for p in points {
+        let v = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let a = *anchor.get_or_insert(v);
+        let d = v - a;
+        sum += d;
+        outer += d * d.transpose();
+        count += 1;
+    }
+    if count < 3 {
+        return None;
+    }
+    let n = count as f64;
+    let mean = sum / n;
+    let cov = outer / n - mean * mean.transpose();
+    Some((anchor.unwrap_or_default() + mean, cov))
+}
+
+/// The unit eigenvector of the smallest eigenvalue of a symmetric 3×3 matrix; `None` when the
+/// matrix is zero or not finite (all points coincide).
+pub(crate) fn smallest_eigenvector(cov: &Matrix3<f64>) -> Option<Vector3<f64>> {
+    if !cov.iter().all(|v| v.is_finite()) || cov.iter().all(|&v| v == 0.0) {
+        return None;
+    }
+    let eigen = SymmetricEigen::new(*cov);
+    let mut best = 0;
+    for i in 1..3 {
+        if eigen.eigenvalues[i] < eigen.eigenvalues[best] {
+            best = i;
+        }
+    }
+    let v = eigen.eigenvectors.column(best).into_owned();
+    let norm = v.norm();
+    (norm.is_finite() && norm > 0.0).then(|| v / norm)
+}
+
+/// Flips `n` so that its largest-magnitude component is positive (ties: z, then y, then x).
+pub(crate) fn canonical(n: [f32; 3]) -> [f32; 3] {
+    let mut axis = 2;
+    for a in [1, 0] {
+        if n[a].abs() > n[axis].abs() {
+            axis = a;
+        }
+    }
+    if n[axis] < 0.0 {
+        [-n[0], -n[1], -n[2]]
+    } else {
+        n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plane_normal_of_tilted_plane() {
+        let normal = Vector3::new(1.0f64, 2.0, 2.0) / 3.0;
+        let u = Vector3::new(2.0f64, -1.0, 0.0).normalize();
+        let w = normal.cross(&u);
+        let points: Vec<[f32; 3]> = (0..50)
+            .map(|i| {
+                let (a, b) = (f64::from(i % 7) * 0.1, f64::from(i / 7) * 0.1);
+                let p = Vector3::new(100.0, -50.0, 3.0) + u * a + w * b;
+                [p[0] as f32, p[1] as f32, p[2] as f32]
+            })
+            .collect();
+        let n = plane_normal(points.into_iter()).unwrap();
+        let dot: f64 = (0..3).map(|a| f64::from(n[a]) * normal[a]).sum();
+        assert!(dot.abs() > 0.9999, "{n:?}");
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        assert!(estimate_normals(&[0.0; 4], 0.1, 30).is_err());
+        assert!(estimate_normals(&[f32::NAN, 0.0, 0.0], 0.1, 30).is_err());
+        assert!(estimate_normals(&[0.0; 3], 0.0, 30).is_err());
+        assert!(estimate_normals(&[0.0; 3], 0.1, 2).is_err());
+        assert_eq!(
+            estimate_normals(&[0.0; 3], 0.1, 3).unwrap(),
+            FALLBACK.to_vec()
+        );
+    }
+}

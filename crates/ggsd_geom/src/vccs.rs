@@ -1,0 +1,628 @@
+//! VCCS supervoxels (Papon et al., CVPR 2013) as PCL's `SupervoxelClustering` runs them, with
+//! every point labelled.
+//!
+//! Entry point: [`vccs`]. The steps, and where ggsd departs from PCL 1.13 (on purpose):
+//! 1. **Voxels.** The cloud is voxelized at `voxel_size` ([`crate::voxelize`]); a voxel carries
+//!    the mean position and colour of its points and a normal: the sign-aligned mean of the given
+//!    point normals, or (none given) the PCA normal of the voxel centroids within `normal_radius`
+//!    ([`crate::estimate_normals`]; PCL uses the voxel's 2-ring, about 3 voxels).
+//! 2. **Adjacency.** 26-neighbourhood of the voxel grid (hashed keys). PCL deletes voxels without
+//!    neighbours; ggsd keeps them (step 5).
+//! 3. **Seeds.** The voxel centroids are binned on a `seed_spacing` grid; per occupied cell the
+//!    voxel nearest the mean of the cell's centroids is a seed candidate, kept when more than
+//!    `0.05 · π (seed_spacing/2)² / voxel_size²` voxels lie within `seed_spacing / 2` of it (PCL's
+//!    rule: 1/20 of a planar slice through the search sphere). If no candidate passes (a tiny
+//!    cloud), all candidates are kept.
+//! 4. **Flow-constrained expansion.** `⌊1.8 · seed_spacing / voxel_size⌋ − 1` iterations at most
+//!    (PCL's depth; 17 at 5 cm voxels, 44 at 2 cm), stopping early when nothing changes. In each,
+//!    every voxel adjacent to a voxel that changed label in the previous iteration may join the
+//!    supervoxel of an adjacent voxel whose centroid is closer than its own, by
+//!    `D = w_n·(1 − |n·n_c|) + w_c·‖rgb − rgb_c‖ + w_s·‖xyz − xyz_c‖ / seed_spacing`
+//!    (PCL's distance; colours in `[0, 1]`, so `‖Δrgb‖` is PCL's `‖Δrgb‖/255`), and only within
+//!    `search_radius` of that centroid (the supplement's search sphere). Unlike PCL, which lets
+//!    supervoxels claim voxels one after another, all voxels decide at once from the previous
+//!    labels (a Jacobi step), so the result is deterministic and the decisions run in parallel.
+//!    Centroids are recomputed after every iteration.
+//! 5. **Every voxel labelled.** Voxels the expansion did not reach take the label of the
+//!    labelled voxel they are reached from by breadth-first search over the adjacency; voxels
+//!    with no path to any label (isolated voxels, seedless fragments) join the supervoxel of the
+//!    nearest labelled voxel centroid (exact nearest search on the neighbour grid).
+//!
+//! Ids are numbered `0..K-1` in the order of their first point.
+
+use std::collections::VecDeque;
+
+use parry3d::na::Vector3;
+use rayon::prelude::*;
+
+use crate::error::{check_finite, check_positive, rows_of, GeomError, Result};
+use crate::grid::Grid;
+use crate::hash::KeyMap;
+use crate::normals::{dist2, normals_with_grid};
+use crate::parallel::{self, CHUNK};
+use crate::voxel::pack;
+
+/// No supervoxel.
+const NONE: u32 = u32::MAX;
+/// Neighbours kept for the voxel normals (Open3D's default `max_nn`).
+const NORMAL_NEIGHBORS: usize = 30;
+
+/// Parameters of [`vccs`]; [`Default`] gives the paper's (supplement: 2 cm voxels, 50 cm seeds,
+/// `w_c` 0.2, `w_s` 0.4, `w_n` 1.0).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VccsParams {
+    /// Voxel edge in metres.
+    pub voxel_size: f32,
+    /// Seed grid spacing in metres (PCL's seed resolution).
+    pub seed_spacing: f32,
+    /// A supervoxel claims voxels only within this many metres of its centroid.
+    pub search_radius: f32,
+    /// Weight of the colour distance.
+    pub w_color: f32,
+    /// Weight of the spatial distance (normalised by `seed_spacing`).
+    pub w_spatial: f32,
+    /// Weight of the normal distance `1 − |n₁·n₂|`.
+    pub w_normal: f32,
+    /// Radius (metres) of the voxel-normal estimation when no normals are given; `None` means
+    /// `3 · voxel_size`.
+    pub normal_radius: Option<f32>,
+}
+
+impl Default for VccsParams {
+    fn default() -> Self {
+        Self {
+            voxel_size: 0.02,
+            seed_spacing: 0.5,
+            search_radius: 0.5,
+            w_color: 0.2,
+            w_spatial: 0.4,
+            w_normal: 1.0,
+            normal_radius: None,
+        }
+    }
+}
+
+/// The result of [`vccs`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Supervoxels {
+    /// `(N,)` supervoxel id of every input point, `0..num_superpoints`.
+    pub superpoint_ids: Vec<i64>,
+    /// Number of supervoxels K.
+    pub num_superpoints: usize,
+    /// Number of occupied voxels.
+    pub num_voxels: usize,
+    /// Seeds that passed the density filter.
+    pub num_seeds: usize,
+    /// Voxels the expansion did not reach, labelled by step 5.
+    pub num_attached: usize,
+    /// Expansion iterations run.
+    pub iterations: usize,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Feature {
+    xyz: Vector3<f32>,
+    rgb: Vector3<f32>,
+    normal: Vector3<f32>,
+}
+
+/// Running sums of a supervoxel's members (`f64` so that adding and removing members many
+/// times does not drift).
+#[derive(Debug, Clone, Copy, Default)]
+struct Sums {
+    xyz: Vector3<f64>,
+    rgb: Vector3<f64>,
+    normal: Vector3<f64>,
+    count: u32,
+}
+
+fn check_params(params: &VccsParams) -> Result<()> {
+    check_positive("voxel_size", params.voxel_size.into())?;
+    check_positive("seed_spacing", params.seed_spacing.into())?;
+    check_positive("search_radius", params.search_radius.into())?;
+    if let Some(r) = params.normal_radius {
+        check_positive("normal_radius", r.into())?;
+    }
+    for (name, w) in [
+        ("w_color", params.w_color),
+        ("w_spatial", params.w_spatial),
+        ("w_normal", params.w_normal),
+    ] {
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(GeomError::value(
+                name,
+                format!("must be finite and >= 0, got {w}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_same_rows(name: &'static str, values: &[f32], n: usize) -> Result<()> {
+    let rows = rows_of(name, values.len(), 3)?;
+    if rows != n {
+        return Err(GeomError::shape(
+            name,
+            format!("({n}, 3) like points"),
+            format!("({rows}, 3)"),
+        ));
+    }
+    check_finite(name, values)
+}
+
+/// Supervoxels of `points` (`(N, 3)` row-major, metres) with `colors` (`(N, 3)`, RGB in
+/// `[0, 1]`) and optional unit `normals` (`(N, 3)`, sign irrelevant). Every point gets an id.
+///
+/// Errors: empty input, mismatched lengths, non-finite values, colours outside `[0, 1]`,
+/// non-positive sizes or negative weights.
+pub fn vccs(
+    points: &[f32],
+    colors: &[f32],
+    normals: Option<&[f32]>,
+    params: &VccsParams,
+) -> Result<Supervoxels> {
+    let n = rows_of("points", points.len(), 3)?;
+    if n == 0 {
+        return Err(GeomError::value("points", "must not be empty"));
+    }
+    check_finite("points", points)?;
+    check_same_rows("colors", colors, n)?;
+    if let Some(i) = colors.iter().position(|c| !(0.0..=1.0).contains(c)) {
+        return Err(GeomError::value(
+            "colors",
+            format!("must be in [0, 1], got {} at flat index {i}", colors[i]),
+        ));
+    }
+    if let Some(normals) = normals {
+        check_same_rows("normals", normals, n)?;
+    }
+    check_params(params)?;
+
+    let voxels = VoxelData::new(points, colors, normals, params)?;
+    let m = voxels.features.len();
+    let adjacency = Adjacency::new(&voxels.coords);
+    let seeds = select_seeds(&voxels, params)?;
+    let mut state = Expansion::new(&voxels.features, &seeds, params);
+    let iterations = state.run(&adjacency);
+    let mut labels = state.labels;
+    let num_attached = attach_unreached(&mut labels, &adjacency, &voxels.features)?;
+
+    // Compact ids in the order of the first point.
+    let mut remap = vec![NONE; seeds.len()];
+    let mut next = 0u32;
+    let superpoint_ids = voxels
+        .inverse
+        .iter()
+        .map(|&v| {
+            let l = labels[v as usize] as usize;
+            if remap[l] == NONE {
+                remap[l] = next;
+                next += 1;
+            }
+            i64::from(remap[l])
+        })
+        .collect();
+    Ok(Supervoxels {
+        superpoint_ids,
+        num_superpoints: next as usize,
+        num_voxels: m,
+        num_seeds: seeds.len(),
+        num_attached,
+        iterations,
+    })
+}
+
+/// Voxel features and grid coordinates.
+struct VoxelData {
+    features: Vec<Feature>,
+    /// `(M,)` packed voxel keys.
+    coords: Vec<[i32; 3]>,
+    /// `(N,)` voxel row of every point.
+    inverse: Vec<i64>,
+    /// `(M, 3)` voxel centroids, row-major (for the neighbour grids).
+    centroids: Vec<f32>,
+}
+
+impl VoxelData {
+    fn new(
+        points: &[f32],
+        colors: &[f32],
+        normals: Option<&[f32]>,
+        params: &VccsParams,
+    ) -> Result<Self> {
+        let wide: Vec<f64> = points.iter().map(|&v| f64::from(v)).collect();
+        let v = crate::voxelize(&wide, params.voxel_size.into(), None)?;
+        let m = v.counts.len();
+        let mut sums = vec![Sums::default(); m];
+        for (i, &row) in v.inverse.iter().enumerate() {
+            let s = &mut sums[row as usize];
+            let at = |a: &[f32]| Vector3::new(a[3 * i], a[3 * i + 1], a[3 * i + 2]).map(f64::from);
+            s.xyz += at(points);
+            s.rgb += at(colors);
+            if let Some(normals) = normals {
+                // Normals are unoriented: align each with the voxel's running sum before adding.
+                let nv = at(normals);
+                s.normal += if s.normal.dot(&nv) < 0.0 { -nv } else { nv };
+            }
+            s.count += 1;
+        }
+        let mut features: Vec<Feature> = sums
+            .iter()
+            .map(|s| {
+                let c = f64::from(s.count);
+                let normal = s.normal.try_normalize(1e-12).unwrap_or(Vector3::z());
+                Feature {
+                    xyz: (s.xyz / c).map(|x| x as f32),
+                    rgb: (s.rgb / c).map(|x| x as f32),
+                    normal: normal.map(|x| x as f32),
+                }
+            })
+            .collect();
+        let centroids: Vec<f32> = features
+            .iter()
+            .flat_map(|f| [f.xyz[0], f.xyz[1], f.xyz[2]])
+            .collect();
+        if normals.is_none() {
+            let radius = params.normal_radius.unwrap_or(3.0 * params.voxel_size);
+            let grid = Grid::new("points", &centroids, f64::from(radius))?;
+            let estimated = normals_with_grid(&centroids, &grid, radius, NORMAL_NEIGHBORS);
+            for (f, n) in features.iter_mut().zip(estimated.chunks_exact(3)) {
+                f.normal = Vector3::new(n[0], n[1], n[2]);
+            }
+        }
+        let coords = v
+            .batch_coords
+            .chunks_exact(4)
+            .map(|r| [r[1], r[2], r[3]])
+            .collect();
+        Ok(Self {
+            features,
+            coords,
+            inverse: v.inverse,
+            centroids,
+        })
+    }
+}
+
+/// 26-neighbour voxel adjacency in CSR form.
+struct Adjacency {
+    starts: Vec<u32>,
+    neighbors: Vec<u32>,
+}
+
+impl Adjacency {
+    fn new(coords: &[[i32; 3]]) -> Self {
+        let key = |c: [i32; 3]| pack(0, c[0].into(), c[1].into(), c[2].into());
+        // Voxel coordinates come from `voxelize`, so they pack.
+        let keys: Vec<u64> = coords.iter().map(|&c| key(c).unwrap_or(u64::MAX)).collect();
+        let map = KeyMap::from_keys(&keys);
+        let lists: Vec<Vec<u32>> = parallel::install(|| {
+            coords
+                .par_iter()
+                .with_min_len(CHUNK / 4)
+                .map(|c| {
+                    let mut list = Vec::new();
+                    for dz in -1..=1 {
+                        for dy in -1..=1 {
+                            for dx in -1..=1 {
+                                if dx == 0 && dy == 0 && dz == 0 {
+                                    continue;
+                                }
+                                let q = [c[0] + dx, c[1] + dy, c[2] + dz];
+                                if let Some(row) = key(q).and_then(|k| map.get(k)) {
+                                    list.push(row);
+                                }
+                            }
+                        }
+                    }
+                    list
+                })
+                .collect()
+        });
+        let mut starts = Vec::with_capacity(coords.len() + 1);
+        starts.push(0u32);
+        let mut neighbors = Vec::new();
+        for list in lists {
+            neighbors.extend_from_slice(&list);
+            starts.push(neighbors.len() as u32);
+        }
+        Self { starts, neighbors }
+    }
+
+    #[inline]
+    fn of(&self, v: usize) -> &[u32] {
+        &self.neighbors[self.starts[v] as usize..self.starts[v + 1] as usize]
+    }
+}
+
+/// Seed voxels (step 3), in seed-cell order.
+fn select_seeds(voxels: &VoxelData, params: &VccsParams) -> Result<Vec<u32>> {
+    let spacing = f64::from(params.seed_spacing);
+    let grid = Grid::new("points", &voxels.centroids, spacing)?;
+    let at = |row: u32| &voxels.centroids[3 * row as usize..3 * row as usize + 3];
+    let candidates: Vec<u32> = grid
+        .occupied()
+        .filter_map(|rows| {
+            let mut mean = [0f64; 3];
+            for &r in rows {
+                for (a, m) in mean.iter_mut().enumerate() {
+                    *m += f64::from(at(r)[a]);
+                }
+            }
+            let mean = mean.map(|m| (m / rows.len() as f64) as f32);
+            rows.iter()
+                .copied()
+                .min_by(|&a, &b| dist2(at(a), &mean).total_cmp(&dist2(at(b), &mean)))
+        })
+        .collect();
+    // PCL: keep a seed when more than 1/20 of a planar slice through the search sphere is occupied.
+    let radius = 0.5 * spacing;
+    let voxel = f64::from(params.voxel_size);
+    let min_voxels = 0.05 * std::f64::consts::PI * radius * radius / (voxel * voxel);
+    let kept: Vec<u32> = parallel::install(|| {
+        candidates
+            .par_iter()
+            .copied()
+            .filter(|&s| {
+                let mut count = 0usize;
+                grid.for_each_near(at(s), 1, |r| {
+                    if dist2(at(r), at(s)) < radius * radius {
+                        count += 1;
+                    }
+                });
+                count as f64 > min_voxels
+            })
+            .collect()
+    });
+    Ok(if kept.is_empty() { candidates } else { kept })
+}
+
+/// The state of the flow-constrained expansion (step 4).
+struct Expansion<'a> {
+    features: &'a [Feature],
+    labels: Vec<u32>,
+    /// Each supervoxel's seed normal: member normals are sign-aligned to it before averaging.
+    reference: Vec<Vector3<f32>>,
+    sums: Vec<Sums>,
+    centers: Vec<Feature>,
+    frontier: Vec<u32>,
+    params: VccsParams,
+    max_iterations: usize,
+}
+
+impl<'a> Expansion<'a> {
+    fn new(features: &'a [Feature], seeds: &[u32], params: &VccsParams) -> Self {
+        let mut labels = vec![NONE; features.len()];
+        let reference: Vec<Vector3<f32>> =
+            seeds.iter().map(|&s| features[s as usize].normal).collect();
+        let mut state = Self {
+            features,
+            labels: Vec::new(),
+            reference,
+            sums: vec![Sums::default(); seeds.len()],
+            centers: seeds.iter().map(|&s| features[s as usize]).collect(),
+            frontier: Vec::new(),
+            params: *params,
+            // PCL's expansion depth (`1.8 · seed_resolution / voxel_resolution`, loop from 1).
+            max_iterations: ((1.8 * params.seed_spacing / params.voxel_size).floor() as usize)
+                .saturating_sub(1)
+                .max(1),
+        };
+        for (l, &s) in seeds.iter().enumerate() {
+            labels[s as usize] = l as u32;
+            state.add(s as usize, l);
+        }
+        state.labels = labels;
+        state.frontier = seeds.to_vec();
+        state.frontier.sort_unstable();
+        state
+    }
+
+    fn aligned_normal(&self, v: usize, l: usize) -> Vector3<f64> {
+        let n = self.features[v].normal.map(f64::from);
+        if n.dot(&self.reference[l].map(f64::from)) < 0.0 {
+            -n
+        } else {
+            n
+        }
+    }
+
+    fn add(&mut self, v: usize, l: usize) {
+        let normal = self.aligned_normal(v, l);
+        let f = self.features[v];
+        let s = &mut self.sums[l];
+        s.xyz += f.xyz.map(f64::from);
+        s.rgb += f.rgb.map(f64::from);
+        s.normal += normal;
+        s.count += 1;
+    }
+
+    fn remove(&mut self, v: usize, l: usize) {
+        let normal = self.aligned_normal(v, l);
+        let f = self.features[v];
+        let s = &mut self.sums[l];
+        s.xyz -= f.xyz.map(f64::from);
+        s.rgb -= f.rgb.map(f64::from);
+        s.normal -= normal;
+        s.count -= 1;
+    }
+
+    fn update_center(&mut self, l: usize) {
+        let s = self.sums[l];
+        if s.count == 0 {
+            return;
+        }
+        let c = f64::from(s.count);
+        self.centers[l] = Feature {
+            xyz: (s.xyz / c).map(|x| x as f32),
+            rgb: (s.rgb / c).map(|x| x as f32),
+            normal: s
+                .normal
+                .try_normalize(1e-12)
+                .map_or(self.reference[l], |n| n.map(|x| x as f32)),
+        };
+    }
+
+    /// The distance of voxel `v` to supervoxel `l`'s centroid, `None` beyond `search_radius`.
+    #[inline]
+    fn distance(&self, v: usize, l: usize) -> Option<f32> {
+        let f = &self.features[v];
+        let c = &self.centers[l];
+        let spatial = (f.xyz - c.xyz).norm();
+        if spatial > self.params.search_radius {
+            return None;
+        }
+        let p = &self.params;
+        Some(
+            p.w_normal * (1.0 - f.normal.dot(&c.normal).abs())
+                + p.w_color * (f.rgb - c.rgb).norm()
+                + p.w_spatial * spatial / p.seed_spacing,
+        )
+    }
+
+    /// The label voxel `v` should take from the current labels, if it differs from its own.
+    fn decide(&self, v: usize, adjacency: &Adjacency) -> Option<u32> {
+        let own = self.labels[v];
+        let mut best = own;
+        let mut best_d = if own == NONE {
+            f32::INFINITY
+        } else {
+            self.distance(v, own as usize).unwrap_or(f32::INFINITY)
+        };
+        let mut seen = [NONE; 26];
+        let mut num_seen = 0;
+        for &u in adjacency.of(v) {
+            let l = self.labels[u as usize];
+            if l == NONE || l == own || seen[..num_seen].contains(&l) {
+                continue;
+            }
+            seen[num_seen] = l;
+            num_seen += 1;
+            if let Some(d) = self.distance(v, l as usize) {
+                if d.total_cmp(&best_d).then(l.cmp(&best)).is_lt() {
+                    (best, best_d) = (l, d);
+                }
+            }
+        }
+        (best != own).then_some(best)
+    }
+
+    /// Runs the expansion; returns the number of iterations that changed something.
+    fn run(&mut self, adjacency: &Adjacency) -> usize {
+        let m = self.features.len();
+        let mut marked = vec![false; m];
+        let mut iterations = 0;
+        for _ in 0..self.max_iterations {
+            let mut candidates = Vec::new();
+            for &f in &self.frontier {
+                for &u in adjacency.of(f as usize) {
+                    if !marked[u as usize] {
+                        marked[u as usize] = true;
+                        candidates.push(u);
+                    }
+                }
+            }
+            for &c in &candidates {
+                marked[c as usize] = false;
+            }
+            candidates.sort_unstable();
+            let this = &*self;
+            let changes: Vec<(u32, u32)> = parallel::install(|| {
+                candidates
+                    .par_iter()
+                    .with_min_len(CHUNK / 16)
+                    .filter_map(|&v| this.decide(v as usize, adjacency).map(|l| (v, l)))
+                    .collect()
+            });
+            if changes.is_empty() {
+                break;
+            }
+            iterations += 1;
+            let mut touched = Vec::with_capacity(2 * changes.len());
+            for &(v, l) in &changes {
+                let old = self.labels[v as usize];
+                if old != NONE {
+                    self.remove(v as usize, old as usize);
+                    touched.push(old);
+                }
+                self.add(v as usize, l as usize);
+                self.labels[v as usize] = l;
+                touched.push(l);
+            }
+            touched.sort_unstable();
+            touched.dedup();
+            for l in touched {
+                self.update_center(l as usize);
+            }
+            self.frontier = changes.into_iter().map(|(v, _)| v).collect();
+        }
+        iterations
+    }
+}
+
+/// Step 5: labels every voxel the expansion left unlabelled; returns how many there were.
+fn attach_unreached(
+    labels: &mut [u32],
+    adjacency: &Adjacency,
+    features: &[Feature],
+) -> Result<usize> {
+    let unreached = labels.iter().filter(|&&l| l == NONE).count();
+    if unreached == 0 {
+        return Ok(0);
+    }
+    // Breadth-first from every labelled voxel, in voxel order (deterministic).
+    let mut queue: VecDeque<u32> = (0..labels.len() as u32)
+        .filter(|&v| labels[v as usize] != NONE)
+        .collect();
+    while let Some(v) = queue.pop_front() {
+        let l = labels[v as usize];
+        for &u in adjacency.of(v as usize) {
+            if labels[u as usize] == NONE {
+                labels[u as usize] = l;
+                queue.push_back(u);
+            }
+        }
+    }
+    // Voxels with no path to a label: the nearest labelled voxel centroid.
+    let labelled: Vec<u32> = (0..labels.len() as u32)
+        .filter(|&v| labels[v as usize] != NONE)
+        .collect();
+    let orphans: Vec<u32> = (0..labels.len() as u32)
+        .filter(|&v| labels[v as usize] == NONE)
+        .collect();
+    if orphans.is_empty() {
+        return Ok(unreached);
+    }
+    let xyz = |v: u32| {
+        let p = features[v as usize].xyz;
+        [p[0], p[1], p[2]]
+    };
+    let centroids: Vec<f32> = labelled.iter().flat_map(|&v| xyz(v)).collect();
+    // Cells of a few voxels' width: orphans usually sit next to labelled surfaces.
+    let extent = centroids
+        .chunks_exact(3)
+        .fold([f32::INFINITY, f32::NEG_INFINITY], |acc, p| {
+            [
+                acc[0].min(p[0].min(p[1]).min(p[2])),
+                acc[1].max(p[0].max(p[1]).max(p[2])),
+            ]
+        });
+    let cell = (f64::from(extent[1] - extent[0]) / 256.0).max(1e-3);
+    let grid = Grid::new("points", &centroids, cell)?;
+    let found: Vec<u32> = parallel::install(|| {
+        orphans
+            .par_iter()
+            .map(|&v| {
+                let q = xyz(v);
+                grid.nearest(&q, |row| {
+                    dist2(&q, &centroids[3 * row as usize..3 * row as usize + 3])
+                })
+                .map_or(NONE, |row| labels[labelled[row as usize] as usize])
+            })
+            .collect()
+    });
+    for (&v, l) in orphans.iter().zip(found) {
+        labels[v as usize] = l;
+    }
+    Ok(unreached)
+}
