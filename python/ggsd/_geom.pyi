@@ -37,3 +37,35 @@ def kernel_map(
 ) -> tuple[
     npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
 ]: ...
+
+# --- superpoints ---------------------------------------------------------------------------
+def estimate_normals(
+    points: npt.NDArray[np.float32], *, radius: float, max_neighbors: int
+) -> npt.NDArray[np.float32]: ...
+def vccs(
+    points: npt.NDArray[np.float32],
+    colors: npt.NDArray[np.float32],
+    normals: Optional[npt.NDArray[np.float32]] = None,
+    *,
+    voxel_size: float,
+    seed_spacing: float,
+    search_radius: float,
+    w_color: float,
+    w_spatial: float,
+    w_normal: float,
+    normal_radius: Optional[float] = None,
+) -> tuple[npt.NDArray[np.int64], int, int, int, int]: ...
+def ransac_plane(
+    points: npt.NDArray[np.float32], *, threshold: float, iterations: int, seed: int
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
+def euclidean_clusters(
+    points: npt.NDArray[np.float32], *, radius: float, min_size: int
+) -> npt.NDArray[np.int64]: ...
+def outdoor_superpoints(
+    points: npt.NDArray[np.float32],
+    *,
+    plane_threshold: float,
+    cluster_radius: float,
+    iterations: int,
+    seed: int,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...

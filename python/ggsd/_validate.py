@@ -99,3 +99,14 @@ def positive_int(name: str, value: Any, *, minimum: int = 1, maximum: int = INT3
     if not minimum <= int(value) <= maximum:
         raise GeomError(f"{name} must be in {minimum}..{maximum}, got {value}")
     return int(value)
+
+
+def non_negative(name: str, value: Any) -> float:
+    """``value`` as a finite float ≥ 0."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}") from None
+    if not (np.isfinite(number) and number >= 0):
+        raise GeomError(f"{name} must be finite and >= 0, got {value}")
+    return number

@@ -103,9 +103,9 @@ fn components(points: &[f32], grid: &Grid, radius: f64) -> Vec<u32> {
             .with_min_len(CHUNK / 4)
             .for_each(|i| {
                 let p = &points[3 * i..3 * i + 3];
-                grid.for_each_near(p, 1, |j| {
+                grid.for_each_near(p, 1, |j, q| {
                     let j = j as usize;
-                    if j > i && dist2(p, &points[3 * j..3 * j + 3]) < r2 {
+                    if j > i && dist2(p, q) < r2 {
                         union(&parent, i as u32, j as u32);
                     }
                 });

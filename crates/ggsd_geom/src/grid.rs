@@ -29,6 +29,9 @@ pub(crate) struct Grid {
     starts: Vec<u32>,
     /// Point rows sorted by (cell key, row).
     rows: Vec<u32>,
+    /// The points of `rows`, in the same order: a query scans memory sequentially instead of
+    /// gathering scattered rows (the difference is 2× on room scans).
+    sorted: Vec<[f32; 3]>,
 }
 
 /// Packs a relative cell index, `None` outside the grid.
@@ -80,6 +83,7 @@ impl Grid {
             cells: KeyMap::with_capacity(0),
             starts: vec![0],
             rows: Vec::new(),
+            sorted: Vec::new(),
         };
         let mut keyed: Vec<(u64, u32)> = parallel::install(|| {
             points
@@ -103,6 +107,13 @@ impl Grid {
         starts.push(keyed.len() as u32);
         grid.cells = KeyMap::from_keys(&unique);
         grid.starts = starts;
+        grid.sorted = keyed
+            .iter()
+            .map(|&(_, row)| {
+                let i = 3 * row as usize;
+                [points[i], points[i + 1], points[i + 2]]
+            })
+            .collect();
         grid.rows = keyed.into_iter().map(|(_, row)| row).collect();
         Ok(grid)
     }
@@ -121,54 +132,82 @@ impl Grid {
         [c(0), c(1), c(2)]
     }
 
-    /// The rows binned in relative cell `c` (empty when unoccupied or outside the grid).
+    /// Calls `visit(row, point)` for the rows binned in relative cell `c` (none when unoccupied
+    /// or outside the grid), in ascending row order.
     #[inline]
-    pub(crate) fn rows_in(&self, c: [i64; 3]) -> &[u32] {
-        match key_of(c).and_then(|k| self.cells.get(k)) {
-            Some(cell) => {
-                let cell = cell as usize;
-                &self.rows[self.starts[cell] as usize..self.starts[cell + 1] as usize]
+    fn visit_cell(&self, c: [i64; 3], visit: &mut impl FnMut(u32, &[f32; 3])) {
+        if let Some(cell) = key_of(c).and_then(|k| self.cells.get(k)) {
+            let cell = cell as usize;
+            let range = self.starts[cell] as usize..self.starts[cell + 1] as usize;
+            for (&row, q) in self.rows[range.clone()].iter().zip(&self.sorted[range]) {
+                visit(row, q);
             }
-            None => &[],
         }
     }
 
     /// Calls `visit(row)` for every row in the cells within Chebyshev distance `reach` of the
     /// query's cell (a superset of the rows within `reach · cell` metres of `p`).
     #[inline]
-    pub(crate) fn for_each_near(&self, p: &[f32], reach: i64, mut visit: impl FnMut(u32)) {
+    pub(crate) fn for_each_near(
+        &self,
+        p: &[f32],
+        reach: i64,
+        mut visit: impl FnMut(u32, &[f32; 3]),
+    ) {
         let c = self.cell_of(p);
         for dz in -reach..=reach {
             for dy in -reach..=reach {
                 for dx in -reach..=reach {
-                    for &row in self.rows_in([c[0] + dx, c[1] + dy, c[2] + dz]) {
-                        visit(row);
-                    }
+                    self.visit_cell([c[0] + dx, c[1] + dy, c[2] + dz], &mut visit);
+                }
+            }
+        }
+    }
+
+    /// Calls `visit(row)` for every row in the cells that overlap the axis-aligned box
+    /// `[p − radius, p + radius]` (a superset of the rows within `radius` metres of `p`).
+    #[inline]
+    pub(crate) fn for_each_in_box(
+        &self,
+        p: &[f32],
+        radius: f64,
+        mut visit: impl FnMut(u32, &[f32; 3]),
+    ) {
+        let range = |a: usize| {
+            let x = f64::from(p[a]) - self.origin[a];
+            (
+                ((x - radius) * self.inv_cell).floor() as i64,
+                ((x + radius) * self.inv_cell).floor() as i64,
+            )
+        };
+        let (rx, ry, rz) = (range(0), range(1), range(2));
+        for z in rz.0..=rz.1 {
+            for y in ry.0..=ry.1 {
+                for x in rx.0..=rx.1 {
+                    self.visit_cell([x, y, z], &mut visit);
                 }
             }
         }
     }
 
     /// Calls `visit(row)` for the rows in the cells at Chebyshev distance exactly `k` from `c`.
-    fn for_each_in_shell(&self, c: [i64; 3], k: i64, mut visit: impl FnMut(u32)) {
+    fn for_each_in_shell(&self, c: [i64; 3], k: i64, mut visit: impl FnMut(u32, &[f32; 3])) {
         for dz in -k..=k {
             for dy in -k..=k {
                 let on_face = dz.abs() == k || dy.abs() == k;
                 let step = if on_face || k == 0 { 1 } else { 2 * k };
                 let mut dx = -k;
                 while dx <= k {
-                    for &row in self.rows_in([c[0] + dx, c[1] + dy, c[2] + dz]) {
-                        visit(row);
-                    }
+                    self.visit_cell([c[0] + dx, c[1] + dy, c[2] + dz], &mut visit);
                     dx += step;
                 }
             }
         }
     }
 
-    /// The nearest row to `p` by squared distance `dist2(row)` (ties: the smaller row), or `None`
-    /// when the grid is empty. Searches shells of cells outwards until no closer row can exist.
-    pub(crate) fn nearest(&self, p: &[f32], dist2: impl Fn(u32) -> f64) -> Option<u32> {
+    /// The nearest row to `p` (ties: the smaller row), or `None` when the grid is empty.
+    /// Searches shells of cells outwards until no closer row can exist.
+    pub(crate) fn nearest(&self, p: &[f32]) -> Option<u32> {
         if self.rows.is_empty() {
             return None;
         }
@@ -180,8 +219,8 @@ impl Grid {
             .unwrap_or(0);
         let mut best: Option<(f64, u32)> = None;
         for k in 0..=max_reach {
-            self.for_each_in_shell(c, k, |row| {
-                let d = dist2(row);
+            self.for_each_in_shell(c, k, |row, q| {
+                let d = crate::normals::dist2(p, q);
                 if best.is_none_or(|(bd, br)| d.total_cmp(&bd).then(row.cmp(&br)).is_lt()) {
                     best = Some((d, row));
                 }
@@ -223,9 +262,9 @@ mod tests {
         let brute = (0..1000u32)
             .min_by(|&a, &b| d2(a).total_cmp(&d2(b)).then(a.cmp(&b)))
             .unwrap();
-        assert_eq!(grid.nearest(&q, d2), Some(brute));
+        assert_eq!(grid.nearest(&q), Some(brute));
         let mut near = Vec::new();
-        grid.for_each_near(&q, 1, |r| {
+        grid.for_each_near(&q, 1, |r, _| {
             if d2(r) < 0.09 {
                 near.push(r);
             }
@@ -234,6 +273,6 @@ mod tests {
         let expected: Vec<u32> = (0..1000u32).filter(|&r| d2(r) < 0.09).collect();
         assert_eq!(near, expected);
         let far = [100.0f32, 100.0, 100.0];
-        assert!(grid.nearest(&far, |_| 1.0).is_some());
+        assert!(grid.nearest(&far).is_some());
     }
 }

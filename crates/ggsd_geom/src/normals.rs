@@ -16,6 +16,10 @@ use crate::error::{check_finite, check_positive, rows_of, GeomError, Result};
 use crate::grid::Grid;
 use crate::parallel::{self, CHUNK};
 
+/// Grid cell edge in units of the search radius (measured fastest on room scans: fewer cell
+/// lookups outweigh the extra candidates).
+pub(crate) const GRID_CELLS_PER_RADIUS: f64 = 2.0;
+
 /// The normal given to points whose neighbourhood defines no plane.
 const FALLBACK: [f32; 3] = [0.0, 0.0, 1.0];
 
@@ -40,11 +44,11 @@ pub fn estimate_normals(points: &[f32], radius: f32, max_neighbors: usize) -> Re
             format!("must be >= 3 (a plane needs 3 points), got {max_neighbors}"),
         ));
     }
-    let grid = Grid::new("points", points, f64::from(radius))?;
+    let grid = Grid::new("points", points, GRID_CELLS_PER_RADIUS * f64::from(radius))?;
     Ok(normals_with_grid(points, &grid, radius, max_neighbors))
 }
 
-/// [`estimate_normals`] on validated input with a grid of cell edge `radius` built over `points`.
+/// [`estimate_normals`] on validated input with a grid built over `points`.
 pub(crate) fn normals_with_grid(
     points: &[f32],
     grid: &Grid,
@@ -56,10 +60,9 @@ pub(crate) fn normals_with_grid(
         points
             .par_chunks_exact(3)
             .with_min_len(CHUNK / 8)
-            .flat_map_iter(|p| {
-                let mut near: Vec<(f64, u32)> = Vec::new();
-                grid.for_each_near(p, 1, |row| {
-                    let q = &points[3 * row as usize..3 * row as usize + 3];
+            .map_init(Vec::new, |near: &mut Vec<(f64, u32)>, p| {
+                near.clear();
+                grid.for_each_in_box(p, f64::from(radius), |row, q| {
                     let d2 = dist2(p, q);
                     if d2 < r2 {
                         near.push((d2, row));
@@ -77,6 +80,7 @@ pub(crate) fn normals_with_grid(
                 }))
                 .unwrap_or(FALLBACK)
             })
+            .flatten_iter()
             .collect()
     })
 }

@@ -38,7 +38,7 @@ use rayon::prelude::*;
 use crate::error::{check_finite, check_positive, rows_of, GeomError, Result};
 use crate::grid::Grid;
 use crate::hash::KeyMap;
-use crate::normals::{dist2, normals_with_grid};
+use crate::normals::{dist2, normals_with_grid, GRID_CELLS_PER_RADIUS};
 use crate::parallel::{self, CHUNK};
 use crate::voxel::pack;
 
@@ -264,7 +264,8 @@ impl VoxelData {
             .collect();
         if normals.is_none() {
             let radius = params.normal_radius.unwrap_or(3.0 * params.voxel_size);
-            let grid = Grid::new("points", &centroids, f64::from(radius))?;
+            let cell = GRID_CELLS_PER_RADIUS * f64::from(radius);
+            let grid = Grid::new("points", &centroids, cell)?;
             let estimated = normals_with_grid(&centroids, &grid, radius, NORMAL_NEIGHBORS);
             for (f, n) in features.iter_mut().zip(estimated.chunks_exact(3)) {
                 f.normal = Vector3::new(n[0], n[1], n[2]);
@@ -291,40 +292,69 @@ struct Adjacency {
 }
 
 impl Adjacency {
+    /// `coords` are sorted lexicographically (as [`crate::voxelize`] returns them), so each
+    /// `(x, y)` column is a contiguous run sorted by z: 9 column lookups and short binary
+    /// searches replace 26 hash probes per voxel.
     fn new(coords: &[[i32; 3]]) -> Self {
-        let key = |c: [i32; 3]| pack(0, c[0].into(), c[1].into(), c[2].into());
-        // Voxel coordinates come from `voxelize`, so they pack.
-        let keys: Vec<u64> = coords.iter().map(|&c| key(c).unwrap_or(u64::MAX)).collect();
-        let map = KeyMap::from_keys(&keys);
-        let lists: Vec<Vec<u32>> = parallel::install(|| {
+        let column = |x: i32, y: i32| pack(0, x.into(), y.into(), 0);
+        let mut column_keys = Vec::new();
+        let mut column_starts = Vec::new();
+        for (row, c) in coords.iter().enumerate() {
+            let key = column(c[0], c[1]).unwrap_or(u64::MAX);
+            if column_keys.last() != Some(&key) {
+                column_keys.push(key);
+                column_starts.push(row as u32);
+            }
+        }
+        column_starts.push(coords.len() as u32);
+        let columns = KeyMap::from_keys(&column_keys);
+        // Chunks of rows, each one flat list plus per-row counts: no allocation per voxel.
+        let chunks: Vec<(Vec<u32>, Vec<u32>)> = parallel::install(|| {
             coords
-                .par_iter()
-                .with_min_len(CHUNK / 4)
-                .map(|c| {
-                    let mut list = Vec::new();
-                    for dz in -1..=1 {
-                        for dy in -1..=1 {
-                            for dx in -1..=1 {
-                                if dx == 0 && dy == 0 && dz == 0 {
+                .par_chunks(CHUNK)
+                .enumerate()
+                .map(|(chunk, rows)| {
+                    let mut list = Vec::with_capacity(12 * rows.len());
+                    let mut counts = Vec::with_capacity(rows.len());
+                    for (k, c) in rows.iter().enumerate() {
+                        let row = chunk * CHUNK + k;
+                        let before = list.len();
+                        for dx in -1..=1 {
+                            for dy in -1..=1 {
+                                let Some(col) =
+                                    column(c[0] + dx, c[1] + dy).and_then(|k| columns.get(k))
+                                else {
                                     continue;
-                                }
-                                let q = [c[0] + dx, c[1] + dy, c[2] + dz];
-                                if let Some(row) = key(q).and_then(|k| map.get(k)) {
-                                    list.push(row);
+                                };
+                                let lo = column_starts[col as usize] as usize;
+                                let hi = column_starts[col as usize + 1] as usize;
+                                let run = &coords[lo..hi];
+                                let first = run.partition_point(|q| q[2] < c[2] - 1);
+                                for (j, q) in run[first..].iter().enumerate() {
+                                    if q[2] > c[2] + 1 {
+                                        break;
+                                    }
+                                    if lo + first + j != row {
+                                        list.push((lo + first + j) as u32);
+                                    }
                                 }
                             }
                         }
+                        counts.push((list.len() - before) as u32);
                     }
-                    list
+                    (list, counts)
                 })
                 .collect()
         });
         let mut starts = Vec::with_capacity(coords.len() + 1);
         starts.push(0u32);
-        let mut neighbors = Vec::new();
-        for list in lists {
+        let mut neighbors = Vec::with_capacity(chunks.iter().map(|c| c.0.len()).sum());
+        for (list, counts) in chunks {
             neighbors.extend_from_slice(&list);
-            starts.push(neighbors.len() as u32);
+            for count in counts {
+                let last = starts[starts.len() - 1];
+                starts.push(last + count);
+            }
         }
         Self { starts, neighbors }
     }
@@ -365,8 +395,8 @@ fn select_seeds(voxels: &VoxelData, params: &VccsParams) -> Result<Vec<u32>> {
             .copied()
             .filter(|&s| {
                 let mut count = 0usize;
-                grid.for_each_near(at(s), 1, |r| {
-                    if dist2(at(r), at(s)) < radius * radius {
+                grid.for_each_near(at(s), 1, |_, q| {
+                    if dist2(q, at(s)) < radius * radius {
                         count += 1;
                     }
                 });
@@ -614,10 +644,8 @@ fn attach_unreached(
             .par_iter()
             .map(|&v| {
                 let q = xyz(v);
-                grid.nearest(&q, |row| {
-                    dist2(&q, &centroids[3 * row as usize..3 * row as usize + 3])
-                })
-                .map_or(NONE, |row| labels[labelled[row as usize] as usize])
+                grid.nearest(&q)
+                    .map_or(NONE, |row| labels[labelled[row as usize] as usize])
             })
             .collect()
     });

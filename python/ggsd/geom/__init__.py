@@ -21,6 +21,18 @@ from ggsd.geom.voxel import (
     voxelize,
 )
 
+from ggsd.geom.superpoints import (
+    PlaneFit,
+    Supervoxels,
+    estimate_normals,
+    euclidean_clusters,
+    normalize_colors,
+    outdoor_superpoints,
+    ransac_plane,
+    supervoxels,
+    vccs,
+)
+
 __all__ = [
     "KernelMap",
     "Voxelization",
@@ -30,4 +42,14 @@ __all__ = [
     "num_threads",
     "transposed_kernel_map",
     "voxelize",
+    # superpoints
+    "PlaneFit",
+    "Supervoxels",
+    "estimate_normals",
+    "euclidean_clusters",
+    "normalize_colors",
+    "outdoor_superpoints",
+    "ransac_plane",
+    "supervoxels",
+    "vccs",
 ]
