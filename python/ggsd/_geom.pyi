@@ -54,6 +54,7 @@ def vccs(
     w_spatial: float,
     w_normal: float,
     normal_radius: Optional[float] = None,
+    adjacency_radius: Optional[float] = None,
 ) -> tuple[npt.NDArray[np.int64], int, int, int, int]: ...
 def ransac_plane(
     points: npt.NDArray[np.float32], *, threshold: float, iterations: int, seed: int

@@ -6,8 +6,9 @@
 //!    the mean position and colour of its points and a normal: the sign-aligned mean of the given
 //!    point normals, or (none given) the PCA normal of the voxel centroids within `normal_radius`
 //!    ([`crate::estimate_normals`]; PCL uses the voxel's 2-ring, about 3 voxels).
-//! 2. **Adjacency.** 26-neighbourhood of the voxel grid (hashed keys). PCL deletes voxels without
-//!    neighbours; ggsd keeps them (step 5).
+//! 2. **Adjacency.** 26-neighbourhood of the voxel grid (PCL), or, with `adjacency_radius`, the
+//!    voxels whose centroids are closer than that radius (bridges the gaps of sparse scans). PCL
+//!    deletes voxels without neighbours; ggsd keeps them (step 5).
 //! 3. **Seeds.** The voxel centroids are binned on a `seed_spacing` grid; per occupied cell the
 //!    voxel nearest the mean of the cell's centroids is a seed candidate, kept when more than
 //!    `0.05 · π (seed_spacing/2)² / voxel_size²` voxels lie within `seed_spacing / 2` of it (PCL's
@@ -23,14 +24,15 @@
 //!    supervoxels claim voxels one after another, all voxels decide at once from the previous
 //!    labels (a Jacobi step), so the result is deterministic and the decisions run in parallel.
 //!    Centroids are recomputed after every iteration.
-//! 5. **Every voxel labelled.** Voxels the expansion did not reach take the label of the
-//!    labelled voxel they are reached from by breadth-first search over the adjacency; voxels
-//!    with no path to any label (isolated voxels, seedless fragments) join the supervoxel of the
-//!    nearest labelled voxel centroid (exact nearest search on the neighbour grid).
+//! 5. **Every voxel labelled.** At the paper's 2 cm most voxels of a real scan have no occupied
+//!    26-neighbour, so the expansion cannot reach them. Voxels left unlabelled are attached in
+//!    rings over the radius graph of the voxel centroids (`normal_radius`, default 3 voxels,
+//!    bridging the gaps of sparse scans): each ring, every unlabelled voxel with labelled voxels
+//!    within that radius joins the one of their supervoxels with the smallest `D` (all at once,
+//!    deterministic). Voxels no chain of such links reaches (far fragments) join the supervoxel
+//!    of the nearest labelled voxel. [`Supervoxels::num_attached`] counts them all.
 //!
 //! Ids are numbered `0..K-1` in the order of their first point.
-
-use std::collections::VecDeque;
 
 use parry3d::na::Vector3;
 use rayon::prelude::*;
@@ -66,6 +68,11 @@ pub struct VccsParams {
     /// Radius (metres) of the voxel-normal estimation when no normals are given; `None` means
     /// `3 · voxel_size`.
     pub normal_radius: Option<f32>,
+    /// `None`: the 26-neighbourhood of the voxel grid (PCL). `Some(r)`: voxels whose centroids
+    /// are closer than `r` metres are adjacent, which lets supervoxels grow across the gaps of
+    /// sparse scans (at 2 cm voxels most voxels of a ScanNet mesh have no occupied
+    /// 26-neighbour); `3 · voxel_size` is a good value there.
+    pub adjacency_radius: Option<f32>,
 }
 
 impl Default for VccsParams {
@@ -78,6 +85,7 @@ impl Default for VccsParams {
             w_spatial: 0.4,
             w_normal: 1.0,
             normal_radius: None,
+            adjacency_radius: None,
         }
     }
 }
@@ -122,6 +130,9 @@ fn check_params(params: &VccsParams) -> Result<()> {
     check_positive("search_radius", params.search_radius.into())?;
     if let Some(r) = params.normal_radius {
         check_positive("normal_radius", r.into())?;
+    }
+    if let Some(r) = params.adjacency_radius {
+        check_positive("adjacency_radius", r.into())?;
     }
     for (name, w) in [
         ("w_color", params.w_color),
@@ -180,12 +191,16 @@ pub fn vccs(
 
     let voxels = VoxelData::new(points, colors, normals, params)?;
     let m = voxels.features.len();
-    let adjacency = Adjacency::new(&voxels.coords);
+    let adjacency = match params.adjacency_radius {
+        None => Adjacency::new(&voxels.coords),
+        Some(radius) => Adjacency::within(&voxels.centroids, radius.into())?,
+    };
     let seeds = select_seeds(&voxels, params)?;
     let mut state = Expansion::new(&voxels.features, &seeds, params);
     let iterations = state.run(&adjacency);
-    let mut labels = state.labels;
-    let num_attached = attach_unreached(&mut labels, &adjacency, &voxels.features)?;
+    let link_radius = params.normal_radius.unwrap_or(3.0 * params.voxel_size);
+    let num_attached = attach_unreached(&mut state, &voxels.centroids, link_radius)?;
+    let labels = state.labels;
 
     // Compact ids in the order of the first point.
     let mut remap = vec![NONE; seeds.len()];
@@ -359,6 +374,45 @@ impl Adjacency {
         Self { starts, neighbors }
     }
 
+    /// Links between voxel centroids closer than `radius` (symmetric), sorted per voxel.
+    fn within(centroids: &[f32], radius: f64) -> Result<Self> {
+        let grid = Grid::new("points", centroids, GRID_CELLS_PER_RADIUS * radius)?;
+        let m = centroids.len() / 3;
+        let chunks: Vec<(Vec<u32>, Vec<u32>)> = parallel::install(|| {
+            (0..m)
+                .collect::<Vec<usize>>()
+                .par_chunks(CHUNK)
+                .map(|rows| {
+                    let mut list = Vec::with_capacity(16 * rows.len());
+                    let mut counts = Vec::with_capacity(rows.len());
+                    for &v in rows {
+                        let p = &centroids[3 * v..3 * v + 3];
+                        let before = list.len();
+                        grid.for_each_in_box(p, radius, |u, q| {
+                            if u as usize != v && dist2(p, q) < radius * radius {
+                                list.push(u);
+                            }
+                        });
+                        list[before..].sort_unstable();
+                        counts.push((list.len() - before) as u32);
+                    }
+                    (list, counts)
+                })
+                .collect()
+        });
+        let mut starts = Vec::with_capacity(m + 1);
+        starts.push(0u32);
+        let mut neighbors = Vec::with_capacity(chunks.iter().map(|c| c.0.len()).sum());
+        for (list, counts) in chunks {
+            neighbors.extend_from_slice(&list);
+            for count in counts {
+                let last = starts[starts.len() - 1];
+                starts.push(last + count);
+            }
+        }
+        Ok(Self { starts, neighbors })
+    }
+
     #[inline]
     fn of(&self, v: usize) -> &[u32] {
         &self.neighbors[self.starts[v] as usize..self.starts[v + 1] as usize]
@@ -496,18 +550,19 @@ impl<'a> Expansion<'a> {
     /// The distance of voxel `v` to supervoxel `l`'s centroid, `None` beyond `search_radius`.
     #[inline]
     fn distance(&self, v: usize, l: usize) -> Option<f32> {
+        let spatial = (self.features[v].xyz - self.centers[l].xyz).norm();
+        (spatial <= self.params.search_radius).then(|| self.feature_distance(v, l))
+    }
+
+    /// PCL's distance `D` of voxel `v` to supervoxel `l`'s centroid.
+    #[inline]
+    fn feature_distance(&self, v: usize, l: usize) -> f32 {
         let f = &self.features[v];
         let c = &self.centers[l];
-        let spatial = (f.xyz - c.xyz).norm();
-        if spatial > self.params.search_radius {
-            return None;
-        }
         let p = &self.params;
-        Some(
-            p.w_normal * (1.0 - f.normal.dot(&c.normal).abs())
-                + p.w_color * (f.rgb - c.rgb).norm()
-                + p.w_spatial * spatial / p.seed_spacing,
-        )
+        p.w_normal * (1.0 - f.normal.dot(&c.normal).abs())
+            + p.w_color * (f.rgb - c.rgb).norm()
+            + p.w_spatial * (f.xyz - c.xyz).norm() / p.seed_spacing
     }
 
     /// The label voxel `v` should take from the current labels, if it differs from its own.
@@ -519,11 +574,11 @@ impl<'a> Expansion<'a> {
         } else {
             self.distance(v, own as usize).unwrap_or(f32::INFINITY)
         };
-        let mut seen = [NONE; 26];
+        let mut seen = [NONE; 64];
         let mut num_seen = 0;
         for &u in adjacency.of(v) {
             let l = self.labels[u as usize];
-            if l == NONE || l == own || seen[..num_seen].contains(&l) {
+            if l == NONE || l == own || seen[..num_seen].contains(&l) || num_seen == seen.len() {
                 continue;
             }
             seen[num_seen] = l;
@@ -591,66 +646,83 @@ impl<'a> Expansion<'a> {
 }
 
 /// Step 5: labels every voxel the expansion left unlabelled; returns how many there were.
+///
+/// First in rings over the radius graph of the voxel centroids (`link_radius`, a few voxels, so
+/// that the gaps of a sparse scan are bridged): in each ring, every unlabelled voxel with
+/// labelled voxels within `link_radius` joins the one of their supervoxels with the smallest
+/// distance `D` to its centroid (all decide at once, deterministic). Voxels that no chain of
+/// such links reaches join the supervoxel of the nearest labelled voxel.
 fn attach_unreached(
-    labels: &mut [u32],
-    adjacency: &Adjacency,
-    features: &[Feature],
+    state: &mut Expansion<'_>,
+    centroids: &[f32],
+    link_radius: f32,
 ) -> Result<usize> {
-    let unreached = labels.iter().filter(|&&l| l == NONE).count();
+    let mut orphans: Vec<u32> = (0..state.labels.len() as u32)
+        .filter(|&v| state.labels[v as usize] == NONE)
+        .collect();
+    let unreached = orphans.len();
     if unreached == 0 {
         return Ok(0);
     }
-    // Breadth-first from every labelled voxel, in voxel order (deterministic).
-    let mut queue: VecDeque<u32> = (0..labels.len() as u32)
-        .filter(|&v| labels[v as usize] != NONE)
-        .collect();
-    while let Some(v) = queue.pop_front() {
-        let l = labels[v as usize];
-        for &u in adjacency.of(v as usize) {
-            if labels[u as usize] == NONE {
-                labels[u as usize] = l;
-                queue.push_back(u);
+    let at = |v: u32| &centroids[3 * v as usize..3 * v as usize + 3];
+    let radius = f64::from(link_radius);
+    let grid = Grid::new("points", centroids, GRID_CELLS_PER_RADIUS * radius)?;
+    while !orphans.is_empty() {
+        let this = &*state;
+        let found: Vec<u32> = parallel::install(|| {
+            orphans
+                .par_iter()
+                .map(|&v| {
+                    let p = at(v);
+                    let mut best = (f32::INFINITY, NONE);
+                    grid.for_each_in_box(p, radius, |u, q| {
+                        let l = this.labels[u as usize];
+                        if l != NONE && dist2(p, q) < radius * radius {
+                            let d = this.feature_distance(v as usize, l as usize);
+                            if d.total_cmp(&best.0).then(l.cmp(&best.1)).is_lt() {
+                                best = (d, l);
+                            }
+                        }
+                    });
+                    best.1
+                })
+                .collect()
+        });
+        if found.iter().all(|&l| l == NONE) {
+            break;
+        }
+        let mut left = Vec::new();
+        for (&v, l) in orphans.iter().zip(found) {
+            if l == NONE {
+                left.push(v);
+            } else {
+                state.labels[v as usize] = l;
             }
         }
+        orphans = left;
     }
-    // Voxels with no path to a label: the nearest labelled voxel centroid.
-    let labelled: Vec<u32> = (0..labels.len() as u32)
-        .filter(|&v| labels[v as usize] != NONE)
-        .collect();
-    let orphans: Vec<u32> = (0..labels.len() as u32)
-        .filter(|&v| labels[v as usize] == NONE)
-        .collect();
     if orphans.is_empty() {
         return Ok(unreached);
     }
-    let xyz = |v: u32| {
-        let p = features[v as usize].xyz;
-        [p[0], p[1], p[2]]
-    };
-    let centroids: Vec<f32> = labelled.iter().flat_map(|&v| xyz(v)).collect();
-    // Cells of a few voxels' width: orphans usually sit next to labelled surfaces.
-    let extent = centroids
-        .chunks_exact(3)
-        .fold([f32::INFINITY, f32::NEG_INFINITY], |acc, p| {
-            [
-                acc[0].min(p[0].min(p[1]).min(p[2])),
-                acc[1].max(p[0].max(p[1]).max(p[2])),
-            ]
-        });
-    let cell = (f64::from(extent[1] - extent[0]) / 256.0).max(1e-3);
-    let grid = Grid::new("points", &centroids, cell)?;
+    // Fragments out of reach: the nearest labelled voxel, found on a coarse grid (few cells to
+    // search even when the fragment is far away).
+    let labelled: Vec<u32> = (0..state.labels.len() as u32)
+        .filter(|&v| state.labels[v as usize] != NONE)
+        .collect();
+    let points: Vec<f32> = labelled.iter().flat_map(|&v| at(v).to_vec()).collect();
+    let coarse = Grid::new("points", &points, 8.0 * radius)?;
     let found: Vec<u32> = parallel::install(|| {
         orphans
             .par_iter()
             .map(|&v| {
-                let q = xyz(v);
-                grid.nearest(&q)
-                    .map_or(NONE, |row| labels[labelled[row as usize] as usize])
+                coarse
+                    .nearest(at(v))
+                    .map_or(NONE, |row| state.labels[labelled[row as usize] as usize])
             })
             .collect()
     });
     for (&v, l) in orphans.iter().zip(found) {
-        labels[v as usize] = l;
+        state.labels[v as usize] = l;
     }
     Ok(unreached)
 }

@@ -21,14 +21,14 @@ impl Rng {
 
 /// Oracle: O(N²) union-find, then the canonical partition (label of the first point of each).
 fn brute_clusters(points: &[f32], radius: f32) -> Vec<i64> {
-    let n = points.len() / 3;
-    let mut parent: Vec<usize> = (0..n).collect();
     fn find(parent: &mut [usize], mut x: usize) -> usize {
         while parent[x] != x {
             x = parent[x];
         }
         x
     }
+    let n = points.len() / 3;
+    let mut parent: Vec<usize> = (0..n).collect();
     for i in 0..n {
         for j in i + 1..n {
             let d2: f64 = (0..3)
@@ -40,7 +40,11 @@ fn brute_clusters(points: &[f32], radius: f32) -> Vec<i64> {
             }
         }
     }
-    canonical(&(0..n).map(|i| find(&mut parent, i) as i64).collect::<Vec<_>>())
+    canonical(
+        &(0..n)
+            .map(|i| find(&mut parent, i) as i64)
+            .collect::<Vec<_>>(),
+    )
 }
 
 /// Relabels ids in order of first appearance (compares partitions up to permutation).
@@ -99,7 +103,11 @@ fn normals_of_a_sphere_are_radial() {
     let mut rng = Rng(3);
     let points: Vec<f32> = (0..5000)
         .flat_map(|_| {
-            let v = [rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.5];
+            let v = [
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+            ];
             let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
             v.map(|x| x / n)
         })
@@ -144,7 +152,10 @@ fn vccs_labels_every_point_and_respects_boundaries() {
     assert_eq!(sv.superpoint_ids.len(), labels.len());
     let k = sv.num_superpoints;
     assert!(k > 4, "{k}");
-    assert!(sv.superpoint_ids.iter().all(|&i| (0..k as i64).contains(&i)));
+    assert!(sv
+        .superpoint_ids
+        .iter()
+        .all(|&i| (0..k as i64).contains(&i)));
     // Contiguous ids in order of first appearance.
     assert_eq!(canonical(&sv.superpoint_ids), sv.superpoint_ids);
     // No superpoint mixes the two objects (they do not even touch at 5 cm voxels).
@@ -160,7 +171,12 @@ fn vccs_labels_every_point_and_respects_boundaries() {
         seed_spacing: 0.8,
         ..params
     };
-    assert!(vccs(&points, &colors, None, &coarse).unwrap().num_superpoints < k);
+    assert!(
+        vccs(&points, &colors, None, &coarse)
+            .unwrap()
+            .num_superpoints
+            < k
+    );
 }
 
 #[test]
@@ -171,6 +187,8 @@ fn vccs_labels_isolated_points() {
     let sv = vccs(&points, &colors, None, &VccsParams::default()).unwrap();
     assert_eq!(sv.superpoint_ids.len(), 50);
     assert!(sv.superpoint_ids.iter().all(|&i| i >= 0));
+    assert_eq!(canonical(&sv.superpoint_ids), sv.superpoint_ids);
+    assert!(sv.num_attached > 0);
 }
 
 #[test]
@@ -191,10 +209,7 @@ fn vccs_rejects_bad_input() {
             seed_spacing: -1.0,
             ..p
         },
-        VccsParams {
-            w_color: -0.1,
-            ..p
-        },
+        VccsParams { w_color: -0.1, ..p },
         VccsParams {
             w_normal: f32::NAN,
             ..p

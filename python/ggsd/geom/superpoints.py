@@ -157,13 +157,14 @@ def supervoxels(
     w_spatial: float = 0.4,
     w_normal: float = 1.0,
     normal_radius: Optional[float] = None,
+    adjacency_radius: Optional[float] = None,
     color_range: str = "auto",
 ) -> Supervoxels:
     """VCCS supervoxels (Papon et al. 2013) as PCL's ``SupervoxelClustering``, every point labelled.
 
     Steps (details in the Rust module ``vccs.rs``): voxelize at ``voxel_size``; voxel normals from
     ``normals`` (sign-aligned mean) or estimated on the voxel centroids within ``normal_radius``;
-    26-neighbour voxel adjacency; one seed per occupied ``seed_spacing`` cell (the voxel nearest
+    26-neighbour voxel adjacency (or centroid links within ``adjacency_radius``); one seed per occupied ``seed_spacing`` cell (the voxel nearest
     the cell's mean), kept when more than ``0.05·π(seed_spacing/2)²/voxel_size²`` voxels lie within
     ``seed_spacing/2`` (PCL's rule); then at most ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations
     (PCL's depth) of flow-constrained expansion over the adjacency with centroid updates, by
@@ -172,8 +173,9 @@ def supervoxels(
     what the PCL code the paper's recipe ran computes), within ``search_radius`` of the centroid.
     All voxels decide together from the previous iteration's labels (deterministic, parallel).
     Unlike PCL, which drops voxels without neighbours (and points with z == 0), every voxel ends
-    labelled: unreached voxels take the label they are reached from by breadth-first search over
-    the adjacency; voxels with no path to a label join the nearest labelled voxel.
+    labelled: unreached voxels are attached in rings over centroid links within
+    ``normal_radius`` (each joins the adjacent supervoxel with the smallest ``D``); fragments no
+    link reaches join the supervoxel of the nearest labelled voxel.
 
     Args:
         points: (N, 3) float point coordinates, metres (float32 precision: recentre
@@ -188,7 +190,13 @@ def supervoxels(
         w_spatial: spatial weight (paper: 0.4).
         w_normal: normal weight (paper: 1.0).
         normal_radius: radius of the voxel-normal estimation when ``normals`` is None, metres;
-            default ``3 * voxel_size`` (about PCL's 2-ring of voxels).
+            default ``3 * voxel_size`` (about PCL's 2-ring of voxels); also the link radius that
+            attaches voxels the expansion did not reach.
+        adjacency_radius: None (default): voxels are adjacent when they are 26-neighbours on the
+            voxel grid (PCL). A radius in metres: voxels whose centroids are closer than it are
+            adjacent, so supervoxels grow across the gaps of sparse scans (at 2 cm most voxels
+            of a ScanNet mesh have no occupied 26-neighbour); ``3 * voxel_size`` works well
+            there and raises purity on dense rooms too, at about 1.3× the run time.
         color_range: ``"auto"``, ``"uint8"``, ``"unit"`` or ``"signed"``.
 
     Returns:
@@ -212,6 +220,9 @@ def supervoxels(
         "w_spatial": non_negative("w_spatial", w_spatial),
         "w_normal": non_negative("w_normal", w_normal),
         "normal_radius": None if normal_radius is None else positive("normal_radius", normal_radius),
+        "adjacency_radius": None
+        if adjacency_radius is None
+        else positive("adjacency_radius", adjacency_radius),
     }
     ids, num_voxels, num_seeds, num_attached, iterations = _geom.vccs(array, rgb, unit, **params)
     return Supervoxels(
@@ -237,6 +248,7 @@ def vccs(
     w_spatial: float = 0.4,
     w_normal: float = 1.0,
     normal_radius: Optional[float] = None,
+    adjacency_radius: Optional[float] = None,
     color_range: str = "auto",
 ) -> np.ndarray:
     """VCCS superpoint id per point: ``supervoxels(...).superpoint_ids``.
@@ -257,6 +269,7 @@ def vccs(
         w_spatial=w_spatial,
         w_normal=w_normal,
         normal_radius=normal_radius,
+        adjacency_radius=adjacency_radius,
         color_range=color_range,
     ).superpoint_ids
 

@@ -27,7 +27,7 @@ pub fn estimate_normals<'py>(
 #[pyfunction]
 #[pyo3(signature = (
     points, colors, normals=None, *, voxel_size, seed_spacing, search_radius, w_color, w_spatial,
-    w_normal, normal_radius=None
+    w_normal, normal_radius=None, adjacency_radius=None
 ))]
 #[allow(clippy::too_many_arguments)]
 pub fn vccs<'py>(
@@ -42,6 +42,7 @@ pub fn vccs<'py>(
     w_spatial: f32,
     w_normal: f32,
     normal_radius: Option<f32>,
+    adjacency_radius: Option<f32>,
 ) -> PyResult<(Array1<'py, i64>, usize, usize, usize, usize)> {
     let p = slice("points", &points, Some(3))?;
     let c = slice("colors", &colors, Some(3))?;
@@ -57,6 +58,7 @@ pub fn vccs<'py>(
         w_spatial,
         w_normal,
         normal_radius,
+        adjacency_radius,
     };
     let s = detached(py, || crate::vccs(p, c, nr, &params))?;
     Ok((
