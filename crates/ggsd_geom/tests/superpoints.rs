@@ -181,14 +181,15 @@ fn vccs_labels_every_point_and_respects_boundaries() {
 
 #[test]
 fn vccs_labels_isolated_points() {
-    // Points 1 m apart: every voxel is isolated and seedless except where seeds land.
+    // Points 1 m apart: every voxel is isolated.
     let points: Vec<f32> = (0..50).flat_map(|i| [i as f32, 0.0, 0.0]).collect();
     let colors = vec![0.5; points.len()];
     let sv = vccs(&points, &colors, None, &VccsParams::default()).unwrap();
     assert_eq!(sv.superpoint_ids.len(), 50);
     assert!(sv.superpoint_ids.iter().all(|&i| i >= 0));
     assert_eq!(canonical(&sv.superpoint_ids), sv.superpoint_ids);
-    assert!(sv.num_attached > 0);
+    // No seed passes the density filter, so all candidates are kept (documented fallback).
+    assert_eq!(sv.num_seeds, 50);
 }
 
 #[test]
