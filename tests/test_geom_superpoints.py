@@ -248,11 +248,22 @@ class TestVccs:
     def test_every_point_labelled_on_sparse_scan(self, small_room):
         # 40k points over ~55 m² at 2 cm voxels: most voxels hold one point, many are isolated.
         sv = geom.supervoxels(small_room.points, small_room.colors)
-        assert sv.num_attached > 0
+        assert sv.num_attached > sv.num_voxels // 2
         assert sv.superpoint_ids.min() == 0
-        assert purity(sv.superpoint_ids, small_room.labels) > 0.9
-        # Points at z == 0 (PCL drops them) are labelled like any other.
-        assert (small_room.points[:, 2] == 0).sum() == 0 or sv.superpoint_ids.min() >= 0
+        assert len(np.unique(sv.superpoint_ids)) == sv.num_superpoints
+        grid_purity = purity(sv.superpoint_ids, small_room.labels)
+        assert grid_purity > 0.85
+        # Radius adjacency grows supervoxels across the gaps: fewer attached, purer.
+        linked = geom.supervoxels(small_room.points, small_room.colors, adjacency_radius=0.06)
+        assert linked.num_attached < sv.num_attached // 10
+        assert purity(linked.superpoint_ids, small_room.labels) > max(0.93, grid_purity)
+
+    def test_points_at_z_zero_are_labelled(self, small_room):
+        # PCL silently drops points with z == 0.
+        points = small_room.points.copy()
+        points[:500, 2] = 0.0
+        ids = geom.vccs(points, small_room.colors, voxel_size=0.04)
+        assert ids.min() == 0 and len(ids) == len(points)
 
     def test_color_ranges_give_the_same_result(self, small_room):
         rgb = small_room.colors

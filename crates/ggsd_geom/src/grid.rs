@@ -118,6 +118,12 @@ impl Grid {
         Ok(grid)
     }
 
+    /// Point rows in cell order: visiting queries in this order keeps the cells they touch in
+    /// cache (consecutive queries share most of their cells).
+    pub(crate) fn order(&self) -> &[u32] {
+        &self.rows
+    }
+
     /// The rows of every occupied cell, cells in key order.
     pub(crate) fn occupied(&self) -> impl Iterator<Item = &[u32]> + '_ {
         self.starts

@@ -56,11 +56,13 @@ pub(crate) fn normals_with_grid(
     max_neighbors: usize,
 ) -> Vec<f32> {
     let r2 = f64::from(radius) * f64::from(radius);
-    parallel::install(|| {
-        points
-            .par_chunks_exact(3)
+    // Queries run in the grid's cell order (cache-friendly) and are scattered back by row.
+    let in_cell_order: Vec<[f32; 3]> = parallel::install(|| {
+        grid.order()
+            .par_iter()
             .with_min_len(CHUNK / 8)
-            .map_init(Vec::new, |near: &mut Vec<(f64, u32)>, p| {
+            .map_init(Vec::new, |near: &mut Vec<(f64, u32)>, &row| {
+                let p = &points[3 * row as usize..3 * row as usize + 3];
                 near.clear();
                 grid.for_each_in_box(p, f64::from(radius), |row, q| {
                     let d2 = dist2(p, q);
@@ -80,9 +82,13 @@ pub(crate) fn normals_with_grid(
                 }))
                 .unwrap_or(FALLBACK)
             })
-            .flatten_iter()
             .collect()
-    })
+    });
+    let mut normals = vec![0f32; points.len()];
+    for (&row, n) in grid.order().iter().zip(in_cell_order) {
+        normals[3 * row as usize..3 * row as usize + 3].copy_from_slice(&n);
+    }
+    normals
 }
 
 #[inline]
