@@ -86,16 +86,46 @@ def room(
     boxes.append((lo_small, lo_small + np.array([0.3, 0.25, 0.2]) * s, BOX, (240, 130, 200)))
 
     surfaces = [  # (origin, u, v, normal, label, rgb)
-        (np.zeros(3), np.array([w, 0, 0]), np.array([0, d, 0]), np.array([0, 0, 1.0]), FLOOR,
-         (170, 170, 160)),
-        (np.zeros(3), np.array([w, 0, 0]), np.array([0, 0, h]), np.array([0, 1.0, 0]), WALL,
-         (230, 225, 215)),
-        (np.array([0, d, 0]), np.array([w, 0, 0]), np.array([0, 0, h]), np.array([0, -1.0, 0]),
-         WALL, (225, 230, 215)),
-        (np.zeros(3), np.array([0, d, 0]), np.array([0, 0, h]), np.array([1.0, 0, 0]), WALL,
-         (215, 225, 230)),
-        (np.array([w, 0, 0]), np.array([0, d, 0]), np.array([0, 0, h]), np.array([-1.0, 0, 0]),
-         WALL, (230, 215, 225)),
+        (
+            np.zeros(3),
+            np.array([w, 0, 0]),
+            np.array([0, d, 0]),
+            np.array([0, 0, 1.0]),
+            FLOOR,
+            (170, 170, 160),
+        ),
+        (
+            np.zeros(3),
+            np.array([w, 0, 0]),
+            np.array([0, 0, h]),
+            np.array([0, 1.0, 0]),
+            WALL,
+            (230, 225, 215),
+        ),
+        (
+            np.array([0, d, 0]),
+            np.array([w, 0, 0]),
+            np.array([0, 0, h]),
+            np.array([0, -1.0, 0]),
+            WALL,
+            (225, 230, 215),
+        ),
+        (
+            np.zeros(3),
+            np.array([0, d, 0]),
+            np.array([0, 0, h]),
+            np.array([1.0, 0, 0]),
+            WALL,
+            (215, 225, 230),
+        ),
+        (
+            np.array([w, 0, 0]),
+            np.array([0, d, 0]),
+            np.array([0, 0, h]),
+            np.array([-1.0, 0, 0]),
+            WALL,
+            (230, 215, 225),
+        ),
     ]
     for lo, hi, label, rgb in boxes:
         for origin, u, v, normal in _box_faces(lo, hi):

@@ -26,9 +26,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _rooms  # noqa: E402
-
-from ggsd import geom  # noqa: E402
+import _rooms
+from ggsd import geom
 
 # PCL 1.13 SupervoxelClustering on a 200k-point generated room at the paper's parameters,
 # measured earlier on this machine (quoted from the issue; PCL is not installed here).

@@ -14,7 +14,7 @@ from ggsd import geom
 from ggsd.errors import GeomError, ShapeError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import _rooms  # noqa: E402
+import _rooms
 
 
 def canonical(ids):
@@ -113,7 +113,7 @@ class TestRansacPlane:
         np.testing.assert_array_equal(fit.inliers, distance < 0.1)
 
     def test_at_least_open3d_inliers(self, o3d, rng):
-        points, normal = planted_plane(rng)
+        points, _ = planted_plane(rng)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         o3d.utility.random.seed(0)
         model, inliers = cloud.segment_plane(0.1, 3, 200)
@@ -178,9 +178,7 @@ class TestColors:
         signed = rgb / 127.5 - 1.0
         np.testing.assert_allclose(geom.normalize_colors(signed, 100), unit, atol=1e-6)
         floats255 = rgb.astype(np.float64)
-        np.testing.assert_allclose(
-            geom.normalize_colors(floats255, 100, "uint8"), unit, atol=1e-7
-        )
+        np.testing.assert_allclose(geom.normalize_colors(floats255, 100, "uint8"), unit, atol=1e-7)
 
     def test_auto_refuses_to_guess(self, rng):
         with pytest.raises(GeomError, match="uint8"):

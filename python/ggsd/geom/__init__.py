@@ -10,17 +10,6 @@ Conventions: ``points`` are (N, 3) metres; voxel coordinates are int32 ``[batch,
 ``TypeError``. ``GGSD_NUM_THREADS`` sets the core's thread count (1 = single-threaded).
 """
 
-from ggsd.geom.voxel import (
-    KernelMap,
-    Voxelization,
-    downsample,
-    kernel_map,
-    kernel_offsets,
-    num_threads,
-    transposed_kernel_map,
-    voxelize,
-)
-
 from ggsd.geom.superpoints import (
     PlaneFit,
     Supervoxels,
@@ -32,24 +21,33 @@ from ggsd.geom.superpoints import (
     supervoxels,
     vccs,
 )
+from ggsd.geom.voxel import (
+    KernelMap,
+    Voxelization,
+    downsample,
+    kernel_map,
+    kernel_offsets,
+    num_threads,
+    transposed_kernel_map,
+    voxelize,
+)
 
 __all__ = [
     "KernelMap",
-    "Voxelization",
-    "downsample",
-    "kernel_map",
-    "kernel_offsets",
-    "num_threads",
-    "transposed_kernel_map",
-    "voxelize",
-    # superpoints
     "PlaneFit",
     "Supervoxels",
+    "Voxelization",
+    "downsample",
     "estimate_normals",
     "euclidean_clusters",
+    "kernel_map",
+    "kernel_offsets",
     "normalize_colors",
+    "num_threads",
     "outdoor_superpoints",
     "ransac_plane",
     "supervoxels",
+    "transposed_kernel_map",
     "vccs",
+    "voxelize",
 ]

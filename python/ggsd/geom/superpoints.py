@@ -164,7 +164,8 @@ def supervoxels(
 
     Steps (details in the Rust module ``vccs.rs``): voxelize at ``voxel_size``; voxel normals from
     ``normals`` (sign-aligned mean) or estimated on the voxel centroids within ``normal_radius``;
-    26-neighbour voxel adjacency (or centroid links within ``adjacency_radius``); one seed per occupied ``seed_spacing`` cell (the voxel nearest
+    26-neighbour voxel adjacency (or centroid links within ``adjacency_radius``); one seed per
+    occupied ``seed_spacing`` cell (the voxel nearest
     the cell's mean), kept when more than ``0.05·π(seed_spacing/2)²/voxel_size²`` voxels lie within
     ``seed_spacing/2`` (PCL's rule); then at most ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations
     (PCL's depth) of flow-constrained expansion over the adjacency with centroid updates, by
@@ -219,7 +220,9 @@ def supervoxels(
         "w_color": non_negative("w_color", w_color),
         "w_spatial": non_negative("w_spatial", w_spatial),
         "w_normal": non_negative("w_normal", w_normal),
-        "normal_radius": None if normal_radius is None else positive("normal_radius", normal_radius),
+        "normal_radius": None
+        if normal_radius is None
+        else positive("normal_radius", normal_radius),
         "adjacency_radius": None
         if adjacency_radius is None
         else positive("adjacency_radius", adjacency_radius),
