@@ -24,6 +24,8 @@ pub(crate) struct Grid {
     origin: [f64; 3],
     inv_cell: f64,
     cell: f64,
+    /// Largest occupied relative cell index per axis (the bounding box is `0..=top`).
+    top: [i64; 3],
     cells: KeyMap,
     /// `starts[c]..starts[c + 1]` are the positions in `rows` of cell `c`'s points.
     starts: Vec<u32>,
@@ -80,11 +82,13 @@ impl Grid {
             origin,
             inv_cell,
             cell,
+            top: [0; 3],
             cells: KeyMap::with_capacity(0),
             starts: vec![0],
             rows: Vec::new(),
             sorted: Vec::new(),
         };
+        grid.top = [0, 1, 2].map(|a| ((upper[a] - origin[a]) * inv_cell).floor() as i64);
         let mut keyed: Vec<(u64, u32)> = parallel::install(|| {
             points
                 .par_chunks_exact(3)
@@ -196,35 +200,47 @@ impl Grid {
         }
     }
 
-    /// Calls `visit(row)` for the rows in the cells at Chebyshev distance exactly `k` from `c`.
+    /// Calls `visit(row, point)` for the rows in the occupied region's cells at Chebyshev
+    /// distance exactly `k` from cell `c` (the shell clipped to the grid's bounding box).
     fn for_each_in_shell(&self, c: [i64; 3], k: i64, mut visit: impl FnMut(u32, &[f32; 3])) {
-        for dz in -k..=k {
-            for dy in -k..=k {
-                let on_face = dz.abs() == k || dy.abs() == k;
-                let step = if on_face || k == 0 { 1 } else { 2 * k };
-                let mut dx = -k;
-                while dx <= k {
-                    self.visit_cell([c[0] + dx, c[1] + dy, c[2] + dz], &mut visit);
-                    dx += step;
+        let lo = |a: usize| (c[a] - k).max(0);
+        let hi = |a: usize| (c[a] + k).min(self.top[a]);
+        for z in lo(2)..=hi(2) {
+            for y in lo(1)..=hi(1) {
+                if (z - c[2]).abs() == k || (y - c[1]).abs() == k {
+                    for x in lo(0)..=hi(0) {
+                        self.visit_cell([x, y, z], &mut visit);
+                    }
+                } else {
+                    for x in [c[0] - k, c[0] + k] {
+                        if (0..=self.top[0]).contains(&x) {
+                            self.visit_cell([x, y, z], &mut visit);
+                        }
+                    }
                 }
             }
         }
     }
 
     /// The nearest row to `p` (ties: the smaller row), or `None` when the grid is empty.
-    /// Searches shells of cells outwards until no closer row can exist.
+    /// Searches shells of cells outwards, clipped to the occupied bounding box, until no closer
+    /// row can exist.
     pub(crate) fn nearest(&self, p: &[f32]) -> Option<u32> {
         if self.rows.is_empty() {
             return None;
         }
         let c = self.cell_of(p);
-        // Beyond this reach every occupied cell has been visited.
-        let max_reach = (0..3)
-            .map(|a| c[a].abs().max((c[a] - SPAN).abs()))
+        // Shells closer than `first` miss the bounding box; beyond `last` every cell was seen.
+        let first = (0..3)
+            .map(|a| (-c[a]).max(c[a] - self.top[a]).max(0))
+            .max()
+            .unwrap_or(0);
+        let last = (0..3)
+            .map(|a| c[a].abs().max((c[a] - self.top[a]).abs()))
             .max()
             .unwrap_or(0);
         let mut best: Option<(f64, u32)> = None;
-        for k in 0..=max_reach {
+        for k in first..=last {
             self.for_each_in_shell(c, k, |row, q| {
                 let d = crate::normals::dist2(p, q);
                 if best.is_none_or(|(bd, br)| d.total_cmp(&bd).then(row.cmp(&br)).is_lt()) {
@@ -278,7 +294,17 @@ mod tests {
         near.sort_unstable();
         let expected: Vec<u32> = (0..1000u32).filter(|&r| d2(r) < 0.09).collect();
         assert_eq!(near, expected);
-        let far = [100.0f32, 100.0, 100.0];
-        assert!(grid.nearest(&far).is_some());
+        // Far outside the grid: the shells are clipped to the occupied box.
+        let far = [100.0f32, -100.0, 100.0];
+        let d2far = |r: u32| {
+            let p = &points[3 * r as usize..3 * r as usize + 3];
+            (0..3)
+                .map(|a| f64::from(p[a] - far[a]).powi(2))
+                .sum::<f64>()
+        };
+        let brute = (0..1000u32)
+            .min_by(|&a, &b| d2far(a).total_cmp(&d2far(b)).then(a.cmp(&b)))
+            .unwrap();
+        assert_eq!(grid.nearest(&far), Some(brute));
     }
 }
