@@ -55,19 +55,21 @@ pub(crate) fn normals_with_grid(
     radius: f32,
     max_neighbors: usize,
 ) -> Vec<f32> {
-    let r2 = f64::from(radius) * f64::from(radius);
+    let r2 = radius * radius;
     // Queries run in the grid's cell order (cache-friendly) and are scattered back by row.
     let in_cell_order: Vec<[f32; 3]> = parallel::install(|| {
         grid.order()
             .par_iter()
             .with_min_len(CHUNK / 8)
-            .map_init(Vec::new, |near: &mut Vec<(f64, u32)>, &row| {
+            .map_init(Vec::new, |near: &mut Vec<(f32, u32, [f32; 3])>, &row| {
                 let p = &points[3 * row as usize..3 * row as usize + 3];
                 near.clear();
+                // Keep the coordinates with the candidates: gathering them again by row would
+                // be a cache miss per neighbour.
                 grid.for_each_in_box(p, f64::from(radius), |row, q| {
-                    let d2 = dist2(p, q);
+                    let d2 = dist2_f32(p, q);
                     if d2 < r2 {
-                        near.push((d2, row));
+                        near.push((d2, row, *q));
                     }
                 });
                 if near.len() > max_neighbors {
@@ -76,11 +78,7 @@ pub(crate) fn normals_with_grid(
                     });
                     near.truncate(max_neighbors);
                 }
-                plane_normal(near.iter().map(|&(_, row)| {
-                    let q = &points[3 * row as usize..3 * row as usize + 3];
-                    [q[0], q[1], q[2]]
-                }))
-                .unwrap_or(FALLBACK)
+                plane_normal(near.iter().map(|&(_, _, q)| q)).unwrap_or(FALLBACK)
             })
             .collect()
     });
@@ -89,6 +87,13 @@ pub(crate) fn normals_with_grid(
         normals[3 * row as usize..3 * row as usize + 3].copy_from_slice(&n);
     }
     normals
+}
+
+/// Squared distance in `f32` (neighbour selection: an `f32` cloud's own precision).
+#[inline]
+fn dist2_f32(p: &[f32], q: &[f32; 3]) -> f32 {
+    let (x, y, z) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+    x * x + y * y + z * z
 }
 
 #[inline]
