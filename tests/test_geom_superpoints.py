@@ -121,6 +121,13 @@ class TestRansacPlane:
         assert fit.num_inliers >= len(inliers)
         assert abs(float(fit.normal @ np.asarray(model[:3]))) > 0.999
 
+    def test_early_termination_keeps_the_plane(self, rng):
+        points, normal = planted_plane(rng)
+        early = geom.ransac_plane(points, threshold=0.1)
+        full = geom.ransac_plane(points, threshold=0.1, probability=1.0)
+        assert abs(float(early.normal @ normal)) > 0.999
+        assert early.num_inliers >= 0.999 * full.num_inliers
+
     def test_deterministic_for_a_seed(self, rng):
         points, _ = planted_plane(rng)
         a = geom.ransac_plane(points, seed=3)
@@ -138,6 +145,9 @@ class TestRansacPlane:
             geom.ransac_plane(np.eye(3), threshold=-1)
         with pytest.raises(GeomError, match="iterations"):
             geom.ransac_plane(np.eye(3), iterations=0)
+        for probability in (0.0, 1.5, float("nan")):
+            with pytest.raises(GeomError, match="probability"):
+                geom.ransac_plane(np.eye(3), probability=probability)
         with pytest.raises(GeomError, match="finite"):
             geom.ransac_plane(np.array([[np.nan, 0, 0], [1, 0, 0], [0, 1, 0]]))
 

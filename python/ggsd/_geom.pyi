@@ -57,7 +57,12 @@ def vccs(
     adjacency_radius: Optional[float] = None,
 ) -> tuple[npt.NDArray[np.int64], int, int, int, int]: ...
 def ransac_plane(
-    points: npt.NDArray[np.float32], *, threshold: float, iterations: int, seed: int
+    points: npt.NDArray[np.float32],
+    *,
+    threshold: float,
+    iterations: int,
+    probability: float,
+    seed: int,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
 def euclidean_clusters(
     points: npt.NDArray[np.float32], *, radius: float, min_size: int
@@ -68,5 +73,6 @@ def outdoor_superpoints(
     plane_threshold: float,
     cluster_radius: float,
     iterations: int,
+    probability: float,
     seed: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...

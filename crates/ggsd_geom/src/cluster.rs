@@ -53,17 +53,18 @@ pub struct OutdoorSuperpoints {
 }
 
 /// The supplement's outdoor recipe: the largest RANSAC plane ([`ransac_plane`] with
-/// `plane_threshold`, `iterations`, `seed`) is one superpoint, the remaining points are split
+/// `plane_threshold`, `iterations`, `probability`, `seed`) is one superpoint, the remaining points are split
 /// into [`euclidean_clusters`] at `cluster_radius` (every point labelled).
 pub fn outdoor_superpoints(
     points: &[f32],
     plane_threshold: f32,
     cluster_radius: f32,
     iterations: usize,
+    probability: f64,
     seed: u64,
 ) -> Result<OutdoorSuperpoints> {
     check_positive("cluster_radius", cluster_radius.into())?;
-    let plane = ransac_plane(points, plane_threshold, iterations, seed)?;
+    let plane = ransac_plane(points, plane_threshold, iterations, probability, seed)?;
     let rest: Vec<f32> = points
         .chunks_exact(3)
         .zip(&plane.inliers)

@@ -86,7 +86,7 @@ fn ransac_finds_planted_plane() {
             rng.uniform() * 6.0 + 3.0,
         ]);
     }
-    let fit = ransac_plane(&points, 0.05, 500, 0).unwrap();
+    let fit = ransac_plane(&points, 0.05, 500, 0.999_999_99, 0).unwrap();
     let truth = [-0.3f32, 0.2, 1.0];
     let norm = truth.iter().map(|v| v * v).sum::<f32>().sqrt();
     let dot: f32 = (0..3).map(|a| fit.plane[a] * truth[a] / norm).sum();
@@ -95,7 +95,10 @@ fn ransac_finds_planted_plane() {
     assert_eq!(planted, 3000);
     assert!(fit.num_inliers >= 3000 && fit.num_inliers < 3050);
     // Deterministic for a seed.
-    assert_eq!(ransac_plane(&points, 0.05, 500, 0).unwrap(), fit);
+    assert_eq!(
+        ransac_plane(&points, 0.05, 500, 0.999_999_99, 0).unwrap(),
+        fit
+    );
 }
 
 #[test]
@@ -237,7 +240,7 @@ fn outdoor_road_is_one_superpoint() {
             ]);
         }
     }
-    let out = outdoor_superpoints(&points, 0.2, 0.3, 200, 0).unwrap();
+    let out = outdoor_superpoints(&points, 0.2, 0.3, 200, 0.999_999_99, 0).unwrap();
     assert!(out.superpoint_ids[..4000].iter().all(|&i| i == 0));
     let rest: Vec<f32> = points
         .chunks(3)

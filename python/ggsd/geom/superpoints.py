@@ -301,20 +301,36 @@ class PlaneFit:
         return int(self.inliers.sum())
 
 
+def _probability(value: Any) -> float:
+    number = positive("probability", value)
+    if number > 1.0:
+        raise GeomError(f"probability must be in (0, 1], got {value}")
+    return number
+
+
 def ransac_plane(
-    points: Any, *, threshold: float = 0.2, iterations: int = 1000, seed: int = 0
+    points: Any,
+    *,
+    threshold: float = 0.2,
+    iterations: int = 1000,
+    probability: float = 0.99999999,
+    seed: int = 0,
 ) -> PlaneFit:
     """The plane with the most points within ``threshold`` of it, by RANSAC + least squares.
 
-    ``iterations`` 3-point hypotheses are drawn from ``seed`` (collinear or repeated samples are
-    skipped) and scored in parallel; the best (ties: the earliest) is refitted by least squares
+    At most ``iterations`` 3-point hypotheses are drawn from ``seed`` (collinear or repeated
+    samples are skipped) and scored in parallel batches; like Open3D's ``segment_plane`` the
+    search stops once an all-inlier sample has been drawn with ``probability`` (the RANSAC bound
+    ``log(1 − p) / log(1 − w³)`` for the best inlier share ``w``; ``1.0`` runs all iterations).
+    The best (ties: the earliest) is refitted by least squares
     on its inliers (kept while it does not lose inliers). The mask is exactly the points within
     ``threshold`` of the returned plane.
 
     Args:
         points: (N, 3) float point coordinates, metres, N ≥ 3.
         threshold: inlier distance, metres, > 0 (supplement: 0.2).
-        iterations: number of hypotheses, ≥ 1.
+        iterations: most hypotheses, ≥ 1.
+        probability: early-termination confidence in (0, 1] (Open3D's default).
         seed: random seed, 0 ≤ seed < 2⁶⁴.
 
     Raises:
@@ -325,6 +341,7 @@ def ransac_plane(
         array,
         threshold=positive("threshold", threshold),
         iterations=positive_int("iterations", iterations),
+        probability=_probability(probability),
         seed=positive_int("seed", seed, minimum=0, maximum=_SEED_MAX),
     )
     return PlaneFit(plane, inliers)
@@ -356,6 +373,7 @@ def outdoor_superpoints(
     plane_threshold: float = 0.2,
     cluster_radius: float = 0.2,
     iterations: int = 1000,
+    probability: float = 0.99999999,
     seed: int = 0,
 ) -> np.ndarray:
     """The supplement's outdoor superpoints: the largest RANSAC plane + Euclidean clusters.
@@ -368,7 +386,8 @@ def outdoor_superpoints(
         points: (N, 3) float point coordinates, metres, N ≥ 3.
         plane_threshold: RANSAC inlier distance, metres (supplement: 0.2).
         cluster_radius: Euclidean linking distance, metres (supplement: 0.2).
-        iterations: RANSAC hypotheses.
+        iterations: most RANSAC hypotheses.
+        probability: RANSAC early-termination confidence (see :func:`ransac_plane`).
         seed: RANSAC seed.
 
     Returns:
@@ -380,6 +399,7 @@ def outdoor_superpoints(
         plane_threshold=positive("plane_threshold", plane_threshold),
         cluster_radius=positive("cluster_radius", cluster_radius),
         iterations=positive_int("iterations", iterations),
+        probability=_probability(probability),
         seed=positive_int("seed", seed, minimum=0, maximum=_SEED_MAX),
     )
     return ids

@@ -72,16 +72,19 @@ pub fn vccs<'py>(
 
 /// `(plane (4,) float32, inliers (N,) bool)`.
 #[pyfunction]
-#[pyo3(signature = (points, *, threshold, iterations, seed))]
+#[pyo3(signature = (points, *, threshold, iterations, probability, seed))]
 pub fn ransac_plane<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f32>,
     threshold: f32,
     iterations: usize,
+    probability: f64,
     seed: u64,
 ) -> PyResult<(Array1<'py, f32>, Array1<'py, bool>)> {
     let p = slice("points", &points, Some(3))?;
-    let fit = detached(py, || crate::ransac_plane(p, threshold, iterations, seed))?;
+    let fit = detached(py, || {
+        crate::ransac_plane(p, threshold, iterations, probability, seed)
+    })?;
     Ok((vector(py, fit.plane.to_vec()), vector(py, fit.inliers)))
 }
 
@@ -101,18 +104,26 @@ pub fn euclidean_clusters<'py>(
 
 /// `(superpoint_ids (N,) int64, plane (4,) float32, inliers (N,) bool)`.
 #[pyfunction]
-#[pyo3(signature = (points, *, plane_threshold, cluster_radius, iterations, seed))]
+#[pyo3(signature = (points, *, plane_threshold, cluster_radius, iterations, probability, seed))]
 pub fn outdoor_superpoints<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f32>,
     plane_threshold: f32,
     cluster_radius: f32,
     iterations: usize,
+    probability: f64,
     seed: u64,
 ) -> PyResult<(Array1<'py, i64>, Array1<'py, f32>, Array1<'py, bool>)> {
     let p = slice("points", &points, Some(3))?;
     let out = detached(py, || {
-        crate::outdoor_superpoints(p, plane_threshold, cluster_radius, iterations, seed)
+        crate::outdoor_superpoints(
+            p,
+            plane_threshold,
+            cluster_radius,
+            iterations,
+            probability,
+            seed,
+        )
     })?;
     Ok((
         vector(py, out.superpoint_ids),
