@@ -230,7 +230,7 @@ pub fn vccs(
 /// Voxel features and grid coordinates.
 struct VoxelData {
     features: Vec<Feature>,
-    /// `(M,)` packed voxel keys.
+    /// `(M,)` voxel grid coordinates `[x, y, z]`, sorted lexicographically.
     coords: Vec<[i32; 3]>,
     /// `(N,)` voxel row of every point.
     inverse: Vec<i64>,
