@@ -32,6 +32,9 @@ from ggsd import geom
 # PCL 1.13 SupervoxelClustering on a 200k-point generated room at the paper's parameters,
 # measured earlier on this machine (quoted from the issue; PCL is not installed here).
 PCL_REFERENCE = {"ms": 839.0, "superpoints": 606, "purity": 0.944, "unlabelled": 0.015}
+# Open3D estimate_normals on 200k points, measured on this machine in the same earlier session:
+# this run's Open3D time over it says how much slower the (shared) machine is now.
+OPEN3D_NORMALS_REFERENCE_MS = 497.0
 
 
 def best_time(function, repeats):
@@ -70,6 +73,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     o3d = load_open3d()
     rows = []
+    load_factor = None
 
     def row(task, impl, ms, ratio="", k="", pur="", unl="", note=""):
         rows.append((task, impl, ms, ratio, k, pur, unl, note))
@@ -125,6 +129,7 @@ def main(argv=None) -> int:
             return np.asarray(c.normals)
 
         ms_o3d, reference = best_time(o3d_normals, args.repeats)
+        load_factor = ms_o3d / OPEN3D_NORMALS_REFERENCE_MS
         agree = np.abs((normals * reference).sum(1))
         row("normals, 200k", "Open3D estimate_normals", f"{ms_o3d:.0f}", "1.00")
         row(
@@ -201,6 +206,13 @@ def main(argv=None) -> int:
     )
     for r in [header, *rows]:
         print(" | ".join(str(v).ljust(w) for v, w in zip(r, widths)))
+    if load_factor is not None:
+        print(
+            f"Machine load: Open3D estimate_normals took {load_factor:.2f}× its "
+            f"{OPEN3D_NORMALS_REFERENCE_MS:.0f} ms of the session that measured PCL; PCL's "
+            f"{PCL_REFERENCE['ms']:.0f} ms scaled alike would be ~"
+            f"{PCL_REFERENCE['ms'] * load_factor:.0f} ms (an estimate, not a measurement)."
+        )
     return 0
 
 
