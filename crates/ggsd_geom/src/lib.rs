@@ -6,6 +6,8 @@
 //! Entry points:
 //! * [`voxelize`], [`downsample`]: voxel hashing of (batched) point clouds.
 //! * [`kernel_map`], [`transposed_kernel_map`], [`kernel_offsets`]: sparse-convolution maps.
+//! * [`vccs`] (indoor), [`ransac_plane`] + [`euclidean_clusters`] = [`outdoor_superpoints`]
+//!   (outdoor): superpoints; [`estimate_normals`]: PCA normals.
 //!
 //! Conventions: points are `(N, 3)` row-major slices in metres; voxel coordinates are `(M, 4)`
 //! row-major `i32` `[batch, x, y, z]`; row indices are `i64`. Errors are [`GeomError`], never
