@@ -170,6 +170,12 @@ class TestEstimateNormals:
         agreement = np.abs((normals * small_room.normals).sum(1))
         assert np.median(agreement) > 0.99
 
+    def test_empty_and_isolated(self):
+        assert geom.estimate_normals(np.zeros((0, 3)), radius=0.1).shape == (0, 3)
+        # Fewer than 3 neighbours: (0, 0, 1), as Open3D.
+        far = np.array([[0, 0, 0], [5, 0, 0]], np.float32)
+        np.testing.assert_array_equal(geom.estimate_normals(far, radius=0.1), [[0, 0, 1]] * 2)
+
     def test_bad_input(self):
         with pytest.raises(GeomError, match="radius"):
             geom.estimate_normals(np.zeros((3, 3)), radius=0)

@@ -165,9 +165,9 @@ def supervoxels(
     Steps (details in the Rust module ``vccs.rs``): voxelize at ``voxel_size``; voxel normals from
     ``normals`` (sign-aligned mean) or estimated on the voxel centroids within ``normal_radius``;
     26-neighbour voxel adjacency (or centroid links within ``adjacency_radius``); one seed per
-    occupied ``seed_spacing`` cell (the voxel nearest
-    the cell's mean), kept when more than ``0.05·π(seed_spacing/2)²/voxel_size²`` voxels lie within
-    ``seed_spacing/2`` (PCL's rule); then at most ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations
+    occupied ``seed_spacing`` cell (the voxel nearest the cell's mean), kept when more than
+    ``0.05·π(seed_spacing/2)²/voxel_size²`` voxels lie within ``seed_spacing/2`` (PCL's rule;
+    all candidates are kept when none passes); then at most ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations
     (PCL's depth) of flow-constrained expansion over the adjacency with centroid updates, by
     PCL's distance ``D = w_normal·(1 − |n·n_c|) + w_color·‖rgb − rgb_c‖ + w_spatial·‖xyz −
     xyz_c‖/seed_spacing`` (rgb in [0, 1]; the supplement's formula lost its exponents; this is
@@ -197,7 +197,7 @@ def supervoxels(
             voxel grid (PCL). A radius in metres: voxels whose centroids are closer than it are
             adjacent, so supervoxels grow across the gaps of sparse scans (at 2 cm most voxels
             of a ScanNet mesh have no occupied 26-neighbour); ``3 * voxel_size`` works well
-            there and raises purity on dense rooms too, at about 1.3× the run time.
+            there and raises purity on dense rooms too, at 1.2–1.4× the run time.
         color_range: ``"auto"``, ``"uint8"``, ``"unit"`` or ``"signed"``.
 
     Returns:
