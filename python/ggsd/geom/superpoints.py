@@ -167,8 +167,9 @@ def supervoxels(
     26-neighbour voxel adjacency (or centroid links within ``adjacency_radius``); one seed per
     occupied ``seed_spacing`` cell (the voxel nearest the cell's mean), kept when more than
     ``0.05·π(seed_spacing/2)²/voxel_size²`` voxels lie within ``seed_spacing/2`` (PCL's rule;
-    all candidates are kept when none passes); then at most ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations
-    (PCL's depth) of flow-constrained expansion over the adjacency with centroid updates, by
+    all candidates are kept when none passes); then at most
+    ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations (PCL's depth) of flow-constrained
+    expansion over the adjacency with centroid updates, by
     PCL's distance ``D = w_normal·(1 − |n·n_c|) + w_color·‖rgb − rgb_c‖ + w_spatial·‖xyz −
     xyz_c‖/seed_spacing`` (rgb in [0, 1]; the supplement's formula lost its exponents; this is
     what the PCL code the paper's recipe ran computes), within ``search_radius`` of the centroid.
