@@ -6,6 +6,8 @@
 //! Entry points:
 //! * [`voxelize`], [`downsample`]: voxel hashing of (batched) point clouds.
 //! * [`kernel_map`], [`transposed_kernel_map`], [`kernel_offsets`]: sparse-convolution maps.
+//! * [`vccs`] (indoor), [`ransac_plane`] + [`euclidean_clusters`] = [`outdoor_superpoints`]
+//!   (outdoor): superpoints; [`estimate_normals`]: PCA normals.
 //!
 //! Conventions: points are `(N, 3)` row-major slices in metres; voxel coordinates are `(M, 4)`
 //! row-major `i32` `[batch, x, y, z]`; row indices are `i64`. Errors are [`GeomError`], never
@@ -24,3 +26,15 @@ mod py;
 pub use error::{GeomError, Result};
 pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};
 pub use voxel::{downsample, voxelize, Voxelization};
+
+// Superpoints: normals, VCCS (indoor), RANSAC plane + Euclidean clustering (outdoor).
+pub mod cluster;
+mod grid;
+pub mod normals;
+pub mod ransac;
+pub mod vccs;
+
+pub use cluster::{euclidean_clusters, outdoor_superpoints, OutdoorSuperpoints};
+pub use normals::estimate_normals;
+pub use ransac::{ransac_plane, PlaneFit};
+pub use vccs::{vccs, Supervoxels, VccsParams};

@@ -10,6 +10,17 @@ Conventions: ``points`` are (N, 3) metres; voxel coordinates are int32 ``[batch,
 ``TypeError``. ``GGSD_NUM_THREADS`` sets the core's thread count (1 = single-threaded).
 """
 
+from ggsd.geom.superpoints import (
+    PlaneFit,
+    Supervoxels,
+    estimate_normals,
+    euclidean_clusters,
+    normalize_colors,
+    outdoor_superpoints,
+    ransac_plane,
+    supervoxels,
+    vccs,
+)
 from ggsd.geom.voxel import (
     KernelMap,
     Voxelization,
@@ -23,11 +34,20 @@ from ggsd.geom.voxel import (
 
 __all__ = [
     "KernelMap",
+    "PlaneFit",
+    "Supervoxels",
     "Voxelization",
     "downsample",
+    "estimate_normals",
+    "euclidean_clusters",
     "kernel_map",
     "kernel_offsets",
+    "normalize_colors",
     "num_threads",
+    "outdoor_superpoints",
+    "ransac_plane",
+    "supervoxels",
     "transposed_kernel_map",
+    "vccs",
     "voxelize",
 ]
