@@ -163,66 +163,37 @@ def mesh_vertex_normals(vertices: Any, faces: Any) -> np.ndarray:
 
 
 def estimate_normals(
-    points: Any, radius: float = 0.05, *, viewpoint: Optional[Any] = None
+    points: Any, radius: float = 0.05, *, viewpoint: Optional[Any] = None, max_neighbors: int = 30
 ) -> np.ndarray:
-    """Unit normals of a point cloud by PCA over a voxel neighbourhood.
+    """Unit normals of a point cloud, oriented towards a viewpoint.
 
-    Points are binned into cubes of edge ``radius``; each cube's covariance is accumulated over
-    its 3×3×3 neighbouring cubes (so a neighbourhood spans 1.5–3 · radius) and its smallest
-    eigenvector becomes the normal of every point in it. Fully vectorised (sort + search),
-    deterministic, no Open3D needed; the resolution is one cube.
+    The normals are :func:`ggsd.geom.estimate_normals` (PCA over the ``max_neighbors`` nearest
+    points within ``radius``, in Rust); this adds the orientation a scene wants.
 
     Args:
         points: (N, 3) float coordinates, metres.
-        radius: cube edge, metres (> 0); ~2–3× the point spacing.
+        radius: neighbourhood radius, metres (> 0); ~2–3× the point spacing.
         viewpoint: (3,) position the normals are flipped to face (e.g. the sensor); default
-            the flip makes them face the cloud's centroid + 10 m up (walls/floors face inwards).
+            the cloud's centroid + 10 m up (walls and floors face inwards, tops face up).
+        max_neighbors: nearest neighbours used at most.
 
     Returns:
-        (N, 3) float32 unit normals; points whose neighbourhood has < 3 points get (0, 0, 1).
+        (N, 3) float32 unit normals; points with < 3 neighbours get (0, 0, 1).
     """
-    from ggsd._validate import positive
+    from ggsd import geom
 
     p = float_array("points", points, (None, 3), np.float64)
-    size = positive("radius", radius)
+    normals = geom.estimate_normals(p, radius=radius, max_neighbors=max_neighbors)
     if p.shape[0] == 0:
-        return np.zeros((0, 3), np.float32)
-    cell = np.floor((p - p.min(0)) / size).astype(np.int64) + 1  # ≥ 1, so offsets stay ≥ 0
-    dims = cell.max(0) + 2
-    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    uniq, inverse = np.unique(key, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    m = len(uniq)
-    count = np.bincount(inverse, minlength=m).astype(np.float64)
-    first = np.stack([np.bincount(inverse, p[:, i], m) for i in range(3)], 1)
-    outer = (p[:, :, None] * p[:, None, :]).reshape(-1, 9)
-    second = np.stack([np.bincount(inverse, outer[:, i], m) for i in range(9)], 1)
-    acc_n, acc_1, acc_2 = count.copy(), first.copy(), second.copy()
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                if dx == dy == dz == 0:
-                    continue
-                shifted = uniq + (dx * dims[1] + dy) * dims[2] + dz
-                pos = np.searchsorted(uniq, shifted).clip(0, m - 1)
-                hit = uniq[pos] == shifted
-                acc_n[hit] += count[pos[hit]]
-                acc_1[hit] += first[pos[hit]]
-                acc_2[hit] += second[pos[hit]]
-    mean = acc_1 / acc_n[:, None]
-    cov = acc_2.reshape(-1, 3, 3) / acc_n[:, None, None] - mean[:, :, None] * mean[:, None, :]
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0]
-    normals[acc_n < 3] = (0.0, 0.0, 1.0)
-    out = normals[inverse]
+        return normals
     target = (
         p.mean(0) + np.array([0.0, 0.0, 10.0])
         if viewpoint is None
         else float_array("viewpoint", viewpoint, (3,), np.float64)
     )
-    flip = ((target - p) * out).sum(1) < 0
-    out[flip] *= -1
-    return out.astype(np.float32)
+    flip = ((target - p) * normals).sum(1) < 0
+    normals[flip] *= -1
+    return normals.astype(np.float32)
 
 
 __all__ = ["Scene", "estimate_normals", "mesh_vertex_normals"]
