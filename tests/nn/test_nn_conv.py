@@ -48,8 +48,17 @@ def at_sites(dense, coords, tensor_stride):
 
 @pytest.mark.parametrize(
     ("kernel_size", "stride", "dilation", "tensor_stride"),
-    [(3, 1, 1, 1), (3, 1, 2, 1), (2, 1, 1, 1), (5, 1, 1, 1), (2, 2, 1, 1), (3, 2, 1, 1),
-     (2, 2, 1, 2), (3, 1, 1, 4), (1, 2, 1, 1)],
+    [
+        (3, 1, 1, 1),
+        (3, 1, 2, 1),
+        (2, 1, 1, 1),
+        (5, 1, 1, 1),
+        (2, 2, 1, 1),
+        (3, 2, 1, 1),
+        (2, 2, 1, 2),
+        (3, 1, 1, 4),
+        (1, 2, 1, 1),
+    ],
 )
 def test_conv_equals_dense(rng, kernel_size, stride, dilation, tensor_stride):
     torch.manual_seed(0)
@@ -71,8 +80,9 @@ def test_conv_equals_dense(rng, kernel_size, stride, dilation, tensor_stride):
     pad = d * (k - 1) // 2 if k % 2 else 0
     margin = d * (k - 1)
     grid = dense_grid(coords, features, batches, size + margin, tensor_stride)
-    dense = F.conv3d(grid, torch_weight(conv.weight, k), conv.bias, stride=stride, padding=pad,
-                     dilation=d)
+    dense = F.conv3d(
+        grid, torch_weight(conv.weight, k), conv.bias, stride=stride, padding=pad, dilation=d
+    )
     out_coords = out.coords.numpy()
     expected_coords = geom.downsample(coords, tensor_stride=tensor_stride, stride=stride)
     np.testing.assert_array_equal(out_coords, expected_coords if stride > 1 else coords)
@@ -126,7 +136,9 @@ def test_gradcheck(rng, transposed, kernel_size):
     features = torch.randn(kmap.num_in, 3, dtype=torch.float64, requires_grad=True)
     weight = torch.randn(kernel_size**3, 3, 2, dtype=torch.float64, requires_grad=True)
     bias = torch.randn(2, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda f, w, b: sparse_conv(f, w, kmap, b), (features, weight, bias))
+    assert torch.autograd.gradcheck(
+        lambda f, w, b: sparse_conv(f, w, kmap, b), (features, weight, bias)
+    )
 
 
 def test_identity_offset_is_used_and_correct(rng):
@@ -146,7 +158,8 @@ def test_flop_count(rng):
     with count_flops() as flops:
         conv(x)
     kmap = x.context.kernel_map(MapKey(1, 3))
-    assert flops[0] == 2 * kmap.num_pairs * 4 * 6
+    assert flops.flops == 2 * kmap.num_pairs * 4 * 6
+    assert sum(m[0] for m in flops.matmuls) == kmap.num_pairs
 
 
 def test_conv_reuses_cached_map(rng):

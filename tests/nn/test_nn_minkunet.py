@@ -31,7 +31,9 @@ def generated_room(seed, size=(2.0, 1.6, 1.2), spacing=0.03):
     plane(np.array([w, 0, 0]), np.array([0, d, 0]), np.array([0, 0, h]), (0.9, 0.8, 0.9))
     plane(np.array([0, d, 0]), np.array([w, 0, 0]), np.array([0, 0, h]), (0.7, 0.7, 0.9))
     box = np.array([w * 0.3, d * 0.3, 0.0])
-    plane(box + [0, 0, 0.5], np.array([0.5, 0, 0]), np.array([0, 0.4, 0]), (0.2, 0.3, 0.8))
+    plane(
+        box + np.array([0, 0, 0.5]), np.array([0.5, 0, 0]), np.array([0, 0.4, 0]), (0.2, 0.3, 0.8)
+    )
     plane(box, np.array([0.5, 0, 0]), np.array([0, 0, 0.5]), (0.2, 0.3, 0.7))
     points = np.concatenate([f[0] for f in faces])
     colors = np.concatenate([f[1] for f in faces]) + rng.normal(0, 0.02, (len(points), 3))
@@ -146,7 +148,9 @@ def test_points_and_batch_equal_list():
     fa, fb = rng.normal(size=(300, 2)), rng.normal(size=(200, 2))
     listed = SparseTensor.from_points([a, b], [fa, fb], voxel_size=0.1)
     batched = SparseTensor.from_points(
-        np.concatenate([a, b]), np.concatenate([fa, fb]), voxel_size=0.1,
+        np.concatenate([a, b]),
+        np.concatenate([fa, fb]),
+        voxel_size=0.1,
         batch=np.repeat([0, 1], [300, 200]),
     )
     assert torch.equal(listed.coords, batched.coords)

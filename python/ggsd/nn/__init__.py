@@ -16,7 +16,8 @@ Typical use (training engine)::
         [colors_0, colors_1],          # per-point (N_i, C) features (None: constant 1)
         voxel_size=0.02,
         reduce="mean",                 # or "first"
-    ).precompute(model)                # or .precompute(model.kernel_map_keys()); plain tensors: pickles
+    ).precompute(model)                # or .precompute(model.kernel_map_keys())
+    # (plain tensors and dataclasses: it pickles back to the main process)
 
     # In the main process:
     st = st.to(device, non_blocking=True)   # a new tensor; coords and kernel maps move with it

@@ -20,27 +20,40 @@ import torch
 
 from ggsd.nn.sparse_tensor import TorchKernelMap
 
-_FLOPS: Optional[list[int]] = None
+
+class FlopCounter:
+    """Matmul work of the sparse convolutions run inside :func:`count_flops`.
+
+    Attributes:
+        flops: multiply-add FLOPs, 2·rows·C_in·C_out per matmul, forward only (a backward pass
+            does twice as many).
+        matmuls: ``(rows, C_in, C_out)`` of every forward matmul, in order (one per non-empty
+            kernel offset).
+    """
+
+    def __init__(self) -> None:
+        self.flops = 0
+        self.matmuls: list[tuple[int, int, int]] = []
+
+
+_COUNTER: Optional[FlopCounter] = None
 
 
 @contextlib.contextmanager
-def count_flops() -> Iterator[list[int]]:
-    """Counts the multiply-add FLOPs (2·rows·C_in·C_out per matmul) of sparse convs in the block.
-
-    Yields a one-element list holding the running total (forward matmuls only; a backward pass
-    does twice as many).
-    """
-    global _FLOPS
-    previous, _FLOPS = _FLOPS, [0]
+def count_flops() -> Iterator[FlopCounter]:
+    """Records the forward matmuls of the sparse convolutions run in the block (benchmarks)."""
+    global _COUNTER
+    previous, _COUNTER = _COUNTER, FlopCounter()
     try:
-        yield _FLOPS
+        yield _COUNTER
     finally:
-        _FLOPS = previous
+        _COUNTER = previous
 
 
 def _add_flops(rows: int, c_in: int, c_out: int) -> None:
-    if _FLOPS is not None:
-        _FLOPS[0] += 2 * rows * c_in * c_out
+    if _COUNTER is not None and rows:
+        _COUNTER.flops += 2 * rows * c_in * c_out
+        _COUNTER.matmuls.append((rows, c_in, c_out))
 
 
 def _gather_mm_scatter(
@@ -91,7 +104,7 @@ def _weight_grad(
 
 class _SparseConv(torch.autograd.Function):
     @staticmethod
-    def forward(  # type: ignore[override]
+    def forward(
         ctx: Any, features: torch.Tensor, weight: torch.Tensor, kmap: TorchKernelMap
     ) -> torch.Tensor:
         ctx.save_for_backward(features, weight)
@@ -99,7 +112,7 @@ class _SparseConv(torch.autograd.Function):
         return _gather_mm_scatter(features, weight, kmap, kmap.num_out, transpose=False)
 
     @staticmethod
-    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[Any, ...]:  # type: ignore[override]
+    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[Any, ...]:
         features, weight = ctx.saved_tensors
         kmap: TorchKernelMap = ctx.kmap
         grad_out = grad_out.contiguous()
@@ -143,7 +156,9 @@ def sparse_conv(
         raise ValueError(f"weight has {weight.shape[0]} offsets, the kernel map {kmap.volume}")
     if features.shape[0] != kmap.num_in:
         raise ValueError(f"features have {features.shape[0]} rows, the kernel map {kmap.num_in}")
-    _add_flops(kmap.num_pairs, weight.shape[1], weight.shape[2])
+    if _COUNTER is not None:
+        for k in range(kmap.volume):
+            _add_flops(kmap.starts[k + 1] - kmap.starts[k], weight.shape[1], weight.shape[2])
     with torch.autocast(device_type, enabled=False):
         out = _SparseConv.apply(features.contiguous(), weight, kmap)
     if bias is not None:
@@ -162,4 +177,4 @@ def linear(
     return out
 
 
-__all__ = ["count_flops", "linear", "sparse_conv"]
+__all__ = ["FlopCounter", "count_flops", "linear", "sparse_conv"]

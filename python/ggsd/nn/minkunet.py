@@ -84,7 +84,9 @@ class MinkUNet(nn.Module):
             setattr(self, name, SparseConvTranspose3d(width, planes[4 + j], 2, stride=2))
             setattr(self, f"bntr{j + 4}", SparseBatchNorm(planes[4 + j], momentum=m))
             block_in = planes[4 + j] + skips[j]
-            setattr(self, f"block{j + 5}", self._make_layer(block_in, planes[4 + j], layers[4 + j], m))
+            setattr(
+                self, f"block{j + 5}", self._make_layer(block_in, planes[4 + j], layers[4 + j], m)
+            )
             width = planes[4 + j]
         self.final = SparseConv3d(width, out_channels, kernel_size=1, bias=head_bias)
         self.relu = SparseReLU()
@@ -142,6 +144,7 @@ class MinkUNet(nn.Module):
         return self.final(out)
 
     def extra_repr(self) -> str:
+        """The channel widths."""
         return f"in_channels={self.in_channels}, out_channels={self.out_channels}"
 
 

@@ -283,9 +283,7 @@ class SparseTensor:
             if tensor_stride != 1:
                 raise GeomError("a SparseTensor built from coords has tensor_stride 1")
             device = features.device if isinstance(features, torch.Tensor) else None
-            context = SparseContext(
-                torch.from_numpy(array).to(device), int(array[:, 0].max()) + 1
-            )
+            context = SparseContext(torch.from_numpy(array).to(device), int(array[:, 0].max()) + 1)
         elif coords is not None:
             raise TypeError("give either coords or context, not both")
         if tensor_stride not in context.coords:
@@ -301,7 +299,7 @@ class SparseTensor:
     def from_points(
         cls,
         points: Union[Any, Sequence[Any]],
-        features: Union[None, Any, Sequence[Any]] = None,
+        features: Union[Any, Sequence[Any], None] = None,
         *,
         voxel_size: float,
         batch: Optional[Any] = None,
@@ -333,7 +331,9 @@ class SparseTensor:
                 raise TypeError("batch is only for a single points array, not a list of scenes")
             if len(points) == 0:
                 raise GeomError("points is an empty list: a batch needs at least one scene")
-            arrays = [float_array(f"points[{i}]", p, (None, 3), np.float64) for i, p in enumerate(points)]
+            arrays = [
+                float_array(f"points[{i}]", p, (None, 3), np.float64) for i, p in enumerate(points)
+            ]
             sizes = [a.shape[0] for a in arrays]
             all_points = np.concatenate(arrays, axis=0)
             batch_index = np.repeat(np.arange(len(arrays)), sizes)
@@ -342,7 +342,10 @@ class SparseTensor:
                     raise ShapeError(
                         f"features has {len(features)} scenes but points has {len(arrays)}"
                     )
-                parts = [_features(f"features[{i}]", f, n) for i, (f, n) in enumerate(zip(features, sizes))]
+                parts = [
+                    _features(f"features[{i}]", f, n)
+                    for i, (f, n) in enumerate(zip(features, sizes))
+                ]
                 features = torch.cat(parts, dim=0) if parts else None
             num_batches = len(arrays)
         else:

@@ -1,0 +1,323 @@
+"""MinkUNet18A on CPU: kernel maps vs network time, GFLOP/s vs torch.mm, peak memory, spconv peer.
+
+    python benchmarks/bench_sparse.py [--sizes 30000,100000] [--repeats 3] [--no-spconv]
+
+Each (size, engine) case runs in a fresh subprocess so that its peak RSS is its own. The scene is
+a seeded generated room (floor, four walls, a box) sampled at 1 cm and voxelized at 2 cm; the room
+is scaled to reach about the requested voxel count.
+
+Columns: ``maps`` = building every kernel map of the network (Rust, ``SparseTensor.precompute``);
+``fwd`` / ``fwd+bwd`` = median wall time of the network; GFLOP/s counts the convolution matmuls
+(2·rows·C_in·C_out per kernel offset; backward = 2× forward); ``mm ref`` = the same machine's
+``torch.mm`` GFLOP/s on exactly the network's matmul shapes (contiguous operands, no gather or
+scatter), measured in the same run; ``peak MB`` = peak RSS growth of the case's process over its
+state before the model first ran. The spconv peer (2.3.8, CPU) runs the same architecture
+forward-only, single-threaded, with ggsd also at one thread for that comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+import torch
+
+VOXEL = 0.02
+
+
+def generated_room(target_voxels: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded room whose surface holds about ``target_voxels`` 2 cm voxels; points, colours."""
+    rng = np.random.default_rng(seed)
+    area = target_voxels * VOXEL**2 * 1.05  # ~1 voxel per 4 cm² of surface
+    # Room w × 0.8w × 0.45w with a box: area ≈ w²(0.8 + 2·1.8·0.45) + box.
+    w = float(np.sqrt(area / (0.8 + 1.62 + 0.12)))
+    d, h = 0.8 * w, 0.45 * w
+    faces = []
+
+    def plane(origin, u, v):
+        n = int(np.linalg.norm(np.cross(u, v)) / 0.01**2)
+        a, b = rng.uniform(0, 1, (2, n))
+        faces.append(origin + a[:, None] * u + b[:, None] * v)
+
+    z = np.zeros(3)
+    ex, ey, ez = np.array([w, 0, 0]), np.array([0, d, 0]), np.array([0, 0, h])
+    plane(z, ex, ey)
+    plane(z, ex, ez)
+    plane(z, ey, ez)
+    plane(ex, ey, ez)
+    plane(ey, ex, ez)
+    box = np.array([0.3 * w, 0.3 * d, 0.0])
+    s = 0.2 * w
+    plane(box + np.array([0, 0, s]), np.array([s, 0, 0]), np.array([0, s, 0]))
+    plane(box, np.array([s, 0, 0]), np.array([0, 0, s]))
+    plane(box, np.array([0, s, 0]), np.array([0, 0, s]))
+    points = np.concatenate(faces)
+    colors = rng.uniform(0, 1, (len(points), 3)).astype(np.float32)
+    return points, colors
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def median_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def mm_reference(matmuls: list[tuple[int, int, int]], repeats: int) -> float:
+    """Seconds torch.mm needs for exactly these (rows, in, out) products, contiguous operands."""
+    operands = [(torch.randn(r, i), torch.randn(i, o)) for r, i, o in matmuls]
+    outs = [torch.empty(r, o) for r, _, o in matmuls]
+
+    def run():
+        for (a, b), c in zip(operands, outs):
+            torch.mm(a, b, out=c)
+
+    return median_time(run, repeats)
+
+
+def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
+    from ggsd.nn import SparseTensor, build_backbone
+    from ggsd.nn.functional import count_flops
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    points, colors = generated_room(voxels)
+    model = build_backbone("MinkUNet18A", 3, 512)
+    start = time.perf_counter()
+    st = SparseTensor.from_points(points, colors, voxel_size=VOXEL)
+    voxelize_s = time.perf_counter() - start
+    start = time.perf_counter()
+    st.precompute(model)
+    maps_s = time.perf_counter() - start
+    before = rss_mb()
+    with count_flops() as counter, torch.no_grad():
+        model(st)
+    result = {
+        "voxels": st.num_sites,
+        "points": len(points),
+        "voxelize_s": voxelize_s,
+        "maps_s": maps_s,
+        "flops": counter.flops,
+    }
+    with torch.no_grad():
+        result["fwd_s"] = median_time(lambda: model(st), repeats)
+    result["fwd_peak_mb"] = rss_mb() - before
+    if backward:
+
+        def step():
+            model.zero_grad(set_to_none=True)
+            model(st).features.square().mean().backward()
+
+        result["fwdbwd_s"] = median_time(step, repeats)
+        result["fwdbwd_peak_mb"] = rss_mb() - before
+    result["mm_s"] = mm_reference(counter.matmuls, repeats)
+    return result
+
+
+def spconv_minkunet18a(in_channels: int, out_channels: int) -> torch.nn.Module:
+    """MinkUNet18A built from spconv modules (same layers, widths and kernel maps)."""
+    import spconv.pytorch as spconv
+    from torch import nn
+
+    planes, layers, init = (32, 64, 128, 256, 128, 128, 96, 96), (2,) * 8, 32
+
+    class Block(nn.Module):
+        def __init__(self, cin, cout, key):
+            super().__init__()
+            self.conv1 = spconv.SubMConv3d(cin, cout, 3, bias=False, indice_key=key)
+            self.bn1 = nn.BatchNorm1d(cout)
+            self.conv2 = spconv.SubMConv3d(cout, cout, 3, bias=False, indice_key=key)
+            self.bn2 = nn.BatchNorm1d(cout)
+            self.down = None
+            if cin != cout:
+                self.down = spconv.SparseSequential(
+                    spconv.SubMConv3d(cin, cout, 1, bias=False), nn.BatchNorm1d(cout)
+                )
+
+        def forward(self, x):
+            out = self.conv1(x)
+            out = out.replace_feature(torch.relu(self.bn1(out.features)))
+            out = self.conv2(out)
+            out = out.replace_feature(self.bn2(out.features))
+            res = x if self.down is None else self.down(x)
+            return out.replace_feature(torch.relu(out.features + res.features))
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.stem = spconv.SubMConv3d(in_channels, init, 5, bias=False, indice_key="k5")
+            self.bn0 = nn.BatchNorm1d(init)
+            self.downs, self.dbn, self.enc = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
+            width = init
+            for i in range(4):
+                self.downs.append(
+                    spconv.SparseConv3d(width, width, 2, 2, bias=False, indice_key=f"down{i}")
+                )
+                self.dbn.append(nn.BatchNorm1d(width))
+                blocks = [Block(width, planes[i], f"sub{i + 1}")]
+                blocks += [Block(planes[i], planes[i], f"sub{i + 1}") for _ in range(layers[i] - 1)]
+                self.enc.append(nn.Sequential(*blocks))
+                width = planes[i]
+            skips = (planes[2], planes[1], planes[0], init)
+            self.ups, self.ubn, self.dec = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
+            for j in range(4):
+                p = planes[4 + j]
+                self.ups.append(
+                    spconv.SparseInverseConv3d(width, p, 2, bias=False, indice_key=f"down{3 - j}")
+                )
+                self.ubn.append(nn.BatchNorm1d(p))
+                key = f"sub{3 - j}" if j < 3 else "sub0"
+                blocks = [Block(p + skips[j], p, key)]
+                blocks += [Block(p, p, key) for _ in range(layers[4 + j] - 1)]
+                self.dec.append(nn.Sequential(*blocks))
+                width = p
+            self.final = nn.Linear(width, out_channels)
+
+        def forward(self, x):
+            out = self.stem(x)
+            out = out.replace_feature(torch.relu(self.bn0(out.features)))
+            skips = [out]
+            for i in range(4):
+                out = self.downs[i](out)
+                out = out.replace_feature(torch.relu(self.dbn[i](out.features)))
+                out = self.enc[i](out)
+                skips.append(out)
+            for j in range(4):
+                out = self.ups[j](out)
+                out = out.replace_feature(torch.relu(self.ubn[j](out.features)))
+                out = out.replace_feature(torch.cat([out.features, skips[3 - j].features], 1))
+                out = self.dec[j](out)
+            return self.final(out.features)
+
+    return Net()
+
+
+def spconv_input(coords: np.ndarray, features: torch.Tensor):
+    import spconv.pytorch as spconv
+
+    xyz = coords[:, 1:] - coords[:, 1:].min(axis=0)
+    shape = (xyz.max(axis=0) + 1 + 16).tolist()
+    indices = torch.from_numpy(np.concatenate([coords[:, :1], xyz], axis=1).astype(np.int32))
+    return spconv.SparseConvTensor(features, indices, shape, int(coords[:, 0].max()) + 1)
+
+
+def case_spconv(voxels: int, repeats: int) -> dict:
+    from ggsd.nn import SparseTensor
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    points, colors = generated_room(voxels)
+    st = SparseTensor.from_points(points, colors, voxel_size=VOXEL)
+    net = spconv_minkunet18a(3, 512).eval()
+    coords = st.coords.numpy()
+    before = rss_mb()
+    with torch.no_grad():
+        # spconv builds its index pairs inside the forward pass (cached per call by indice_key).
+        fwd = median_time(lambda: net(spconv_input(coords, st.features)), repeats)
+        out1 = net(spconv_input(coords, st.features))
+        torch.set_num_threads(2)
+        out2 = net(spconv_input(coords, st.features))
+        torch.set_num_threads(1)
+    differing = int((~torch.isclose(out1, out2, rtol=1e-4, atol=1e-4)).any(dim=1).sum())
+    result = {"voxels": st.num_sites, "fwd_s": fwd, "fwd_peak_mb": rss_mb() - before}
+    result["rows_differing_1_vs_2_threads"] = differing
+    try:
+        net.train()
+        net(spconv_input(coords, st.features)).square().mean().backward()
+        result["backward"] = "ok"
+    except Exception as err:
+        result["backward"] = f"{type(err).__name__}: {str(err).splitlines()[0][:60]}"
+    return result
+
+
+def run_child(args: list[str]) -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", *args], capture_output=True, text=True, check=False
+    )
+    if out.returncode:
+        raise RuntimeError(f"case {args} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="30000,100000")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-spconv", action="store_true")
+    parser.add_argument("--child", nargs="*")
+    args = parser.parse_args()
+    if args.child:
+        kind, voxels, threads = args.child[0], int(args.child[1]), int(args.child[2])
+        if kind == "ggsd":
+            result = case_ggsd(voxels, args.repeats, threads, backward=threads > 1)
+        else:
+            result = case_spconv(voxels, args.repeats)
+        print(json.dumps(result))
+        return 0
+    threads = torch.get_num_threads()
+    have_spconv = not args.no_spconv
+    if have_spconv:
+        try:
+            import spconv  # noqa: F401
+        except ImportError:
+            have_spconv = False
+    print(
+        f"MinkUNet18A (3 → 512), 2 cm voxels, CPU, torch {torch.__version__}, "
+        f"{threads} threads (GGSD_NUM_THREADS={os.environ.get('GGSD_NUM_THREADS', 'all')}), "
+        f"median of {args.repeats}"
+    )
+    header = (
+        f"{'voxels':>7} {'thr':>3} {'maps s':>7} {'fwd s':>7} {'fwd GF/s':>8} "
+        f"{'fwd+bwd s':>9} {'f+b GF/s':>8} {'mm GF/s':>8} {'fwd/mm':>6} {'f+b/mm':>6} "
+        f"{'peak MB':>8} {'spconv fwd s':>12} {'ggsd/spconv':>11}"
+    )
+    print(header)
+    print("-" * len(header))
+    for size in (int(s) for s in args.sizes.split(",")):
+        for t in sorted({threads, 1}, reverse=True):
+            r = run_child(["ggsd", str(size), str(t)])
+            gf = r["flops"] / 1e9
+            fwd_gfs = gf / r["fwd_s"]
+            mm_gfs = gf / r["mm_s"]
+            fb = r.get("fwdbwd_s")
+            fb_cols = f"{fb:9.3f} {3 * gf / fb:8.1f}" if fb else f"{'-':>9} {'-':>8}"
+            fb_ratio = f"{3 * gf / fb / mm_gfs:6.0%}" if fb else f"{'-':>6}"
+            peak = r.get("fwdbwd_peak_mb", r["fwd_peak_mb"])
+            sp = ""
+            if t == 1 and have_spconv:
+                s = run_child(["spconv", str(size), "1"])
+                sp = f"{s['fwd_s']:12.3f} {r['fwd_s'] / s['fwd_s']:11.2f}"
+                notes = (
+                    f"spconv @ {s['voxels']} voxels: backward on CPU -> {s['backward']}; "
+                    f"rows differing 1 vs 2 threads: {s['rows_differing_1_vs_2_threads']}; "
+                    f"fwd peak {s['fwd_peak_mb']:.0f} MB"
+                )
+            print(
+                f"{r['voxels']:7d} {t:3d} {r['maps_s']:7.3f} {r['fwd_s']:7.3f} {fwd_gfs:8.1f} "
+                f"{fb_cols} {mm_gfs:8.1f} {fwd_gfs / mm_gfs:6.0%} {fb_ratio} {peak:8.0f} {sp}"
+            )
+            if sp:
+                print(f"    {notes}")
+    print(
+        "GFLOP per forward is counted from the kernel maps; 'mm GF/s' times torch.mm on the "
+        "same shapes; fwd+bwd does 3x the forward FLOPs."
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
