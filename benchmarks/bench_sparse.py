@@ -7,7 +7,8 @@ a seeded generated room (floor, four walls, a box) sampled at 1 cm and voxelized
 is scaled to reach about the requested voxel count.
 
 Columns: ``maps`` = building every kernel map of the network (Rust, ``SparseTensor.precompute``);
-``fwd`` / ``fwd+bwd`` = median wall time of the network; GFLOP/s counts the convolution matmuls
+``fwd`` / ``fwd+bwd`` = best wall time of the network over the repeats (the machine may be
+shared: the best run is the least disturbed one, and the same rule times the torch.mm reference); GFLOP/s counts the convolution matmuls
 (2·rows·C_in·C_out per kernel offset; backward = 2× forward); ``mm ref`` = the same machine's
 ``torch.mm`` GFLOP/s on exactly the network's matmul shapes (contiguous operands, no gather or
 scatter), measured in the same run; ``peak MB`` = peak RSS growth of the case's process over its
@@ -21,7 +22,6 @@ import argparse
 import json
 import os
 import resource
-import statistics
 import subprocess
 import sys
 import time
@@ -67,14 +67,14 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def median_time(fn, repeats: int) -> float:
+def best_time(fn, repeats: int) -> float:
     fn()  # warm-up
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return min(times)
 
 
 def mm_reference(matmuls: list[tuple[int, int, int]], repeats: int) -> float:
@@ -86,7 +86,7 @@ def mm_reference(matmuls: list[tuple[int, int, int]], repeats: int) -> float:
         for (a, b), c in zip(operands, outs):
             torch.mm(a, b, out=c)
 
-    return median_time(run, repeats)
+    return best_time(run, repeats)
 
 
 def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
@@ -114,7 +114,7 @@ def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
         "flops": counter.flops,
     }
     with torch.no_grad():
-        result["fwd_s"] = median_time(lambda: model(st), repeats)
+        result["fwd_s"] = best_time(lambda: model(st), repeats)
     result["fwd_peak_mb"] = rss_mb() - before
     if backward:
 
@@ -122,7 +122,7 @@ def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
             model.zero_grad(set_to_none=True)
             model(st).features.square().mean().backward()
 
-        result["fwdbwd_s"] = median_time(step, repeats)
+        result["fwdbwd_s"] = best_time(step, repeats)
         result["fwdbwd_peak_mb"] = rss_mb() - before
     result["mm_s"] = mm_reference(counter.matmuls, repeats)
     return result
@@ -227,7 +227,7 @@ def case_spconv(voxels: int, repeats: int) -> dict:
     before = rss_mb()
     with torch.no_grad():
         # spconv builds its index pairs inside the forward pass (cached per call by indice_key).
-        fwd = median_time(lambda: net(spconv_input(coords, st.features)), repeats)
+        fwd = best_time(lambda: net(spconv_input(coords, st.features)), repeats)
         out1 = net(spconv_input(coords, st.features))
         torch.set_num_threads(2)
         out2 = net(spconv_input(coords, st.features))
@@ -278,7 +278,7 @@ def main() -> int:
     print(
         f"MinkUNet18A (3 → 512), 2 cm voxels, CPU, torch {torch.__version__}, "
         f"{threads} threads (GGSD_NUM_THREADS={os.environ.get('GGSD_NUM_THREADS', 'all')}), "
-        f"median of {args.repeats}"
+        f"best of {args.repeats}, load average {os.getloadavg()[0]:.1f}"
     )
     header = (
         f"{'voxels':>7} {'thr':>3} {'maps s':>7} {'fwd s':>7} {'fwd GF/s':>8} "

@@ -162,7 +162,7 @@ def sparse_conv(
     with torch.autocast(device_type, enabled=False):
         out = _SparseConv.apply(features.contiguous(), weight, kmap)
     if bias is not None:
-        out = out + bias
+        out = out.add_(bias)  # in place: the sum's backward needs neither operand
     return out
 
 
@@ -171,10 +171,9 @@ def linear(
 ) -> torch.Tensor:
     """A 1×1×1 convolution: ``features @ weight[0] (+ bias)``, weight (1, C_in, C_out)."""
     _add_flops(features.shape[0], weight.shape[1], weight.shape[2])
-    out = features @ weight[0]
-    if bias is not None:
-        out = out + bias
-    return out
+    if bias is None:
+        return features @ weight[0]
+    return torch.addmm(bias, features, weight[0])  # the bias inside the GEMM: one pass
 
 
 __all__ = ["FlopCounter", "count_flops", "linear", "sparse_conv"]

@@ -25,7 +25,11 @@ class SparseBatchNorm(nn.BatchNorm1d):
 
 
 class SparseReLU(nn.ReLU):
-    """ReLU of the features of a sparse tensor."""
+    """ReLU of the features of a sparse tensor.
+
+    Args:
+        inplace: overwrite the input features (autograd raises if they are still needed).
+    """
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
         """Applies ReLU to the (M, C) features of ``x``."""
@@ -61,7 +65,7 @@ class BasicBlock(nn.Module):
         self.norm1 = SparseBatchNorm(out_channels, momentum=bn_momentum)
         self.conv2 = SparseConv3d(out_channels, out_channels, 3, stride=1, dilation=dilation)
         self.norm2 = SparseBatchNorm(out_channels, momentum=bn_momentum)
-        self.relu = SparseReLU()
+        self.relu = SparseReLU(inplace=True)
         if downsample is None and (stride != 1 or in_channels != out_channels):
             downsample = nn.Sequential(
                 SparseConv3d(in_channels, out_channels, 1, stride=stride),
@@ -80,7 +84,9 @@ class BasicBlock(nn.Module):
         out = self.relu(self.norm1(self.conv1(x)))
         out = self.norm2(self.conv2(out))
         residual = x if self.downsample is None else self.downsample(x)
-        return self.relu(out.replace_features(out.features + residual.features))
+        # In place: BatchNorm's backward keeps its input, not its output, and ReLU keeps its own.
+        out.features.add_(residual.features)
+        return self.relu(out)
 
 
 __all__ = ["BasicBlock", "SparseBatchNorm", "SparseReLU"]

@@ -89,7 +89,7 @@ class MinkUNet(nn.Module):
             )
             width = planes[4 + j]
         self.final = SparseConv3d(width, out_channels, kernel_size=1, bias=head_bias)
-        self.relu = SparseReLU()
+        self.relu = SparseReLU(inplace=True)
         self.reset_parameters()
 
     @staticmethod
