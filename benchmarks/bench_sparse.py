@@ -8,12 +8,15 @@ is scaled to reach about the requested voxel count.
 
 Columns: ``maps`` = building every kernel map of the network (Rust, ``SparseTensor.precompute``);
 ``fwd`` / ``fwd+bwd`` = best wall time of the network over the repeats (the machine may be
-shared: the best run is the least disturbed one, and the same rule times the torch.mm reference); GFLOP/s counts the convolution matmuls
-(2·rows·C_in·C_out per kernel offset; backward = 2× forward); ``mm ref`` = the same machine's
+shared: the best run is the least disturbed one, and the same rule times the torch.mm
+reference); GFLOP/s counts the convolution matmuls (2·rows·C_in·C_out per kernel offset;
+backward = 2× forward); ``mm GF/s`` = the same machine's
 ``torch.mm`` GFLOP/s on exactly the network's matmul shapes (contiguous operands, no gather or
 scatter), measured in the same run; ``peak MB`` = peak RSS growth of the case's process over its
 state before the model first ran. The spconv peer (2.3.8, CPU) runs the same architecture
-forward-only, single-threaded, with ggsd also at one thread for that comparison.
+forward-only, single-threaded, with ggsd also at one thread for that comparison; its CPU
+correctness is checked layer-wise (one SubMConv3d with ggsd's weights against ggsd's output, at 1
+and 2 threads).
 """
 
 from __future__ import annotations
@@ -93,7 +96,8 @@ def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
     from ggsd.nn import SparseTensor, build_backbone
     from ggsd.nn.functional import count_flops
 
-    torch.set_num_threads(threads)
+    if threads != torch.get_num_threads():
+        torch.set_num_threads(threads)
     torch.manual_seed(0)
     points, colors = generated_room(voxels)
     model = build_backbone("MinkUNet18A", 3, 512)
@@ -215,6 +219,32 @@ def spconv_input(coords: np.ndarray, features: torch.Tensor):
     return spconv.SparseConvTensor(features, indices, shape, int(coords[:, 0].max()) + 1)
 
 
+def spconv_layer_check(st, tries: int = 3) -> dict:
+    """Rows where spconv's SubMConv3d (k3, 32 → 32) disagrees with ggsd's, 1 and 2 threads."""
+    import spconv.pytorch as spconv
+
+    from ggsd.nn import SparseConv3d
+
+    x = st.replace_features(torch.randn(st.num_sites, 32))
+    ours = SparseConv3d(32, 32, 3)
+    with torch.no_grad():
+        reference = ours(x).features
+    layer = spconv.SubMConv3d(32, 32, 3, bias=False, indice_key="check")
+    # ggsd (27, in, out) with x fastest → spconv (out, kx, ky, kz, in) for [b, x, y, z] indices.
+    weight = ours.weight.detach().reshape(3, 3, 3, 32, 32).permute(4, 2, 1, 0, 3)
+    layer.weight.data = weight.contiguous()
+    tolerance = 1e-4 * float(reference.abs().max())
+    wrong: dict[str, list[int]] = {"1": [], "2": []}
+    for threads in (1, 2) * tries:
+        torch.set_num_threads(threads)
+        with torch.no_grad():
+            out = layer(spconv_input(st.coords.numpy(), x.features)).features
+        error = (out - reference).abs().amax(dim=1)
+        wrong[str(threads)].append(int((error > tolerance).sum()))
+    torch.set_num_threads(1)
+    return wrong
+
+
 def case_spconv(voxels: int, repeats: int) -> dict:
     from ggsd.nn import SparseTensor
 
@@ -228,19 +258,14 @@ def case_spconv(voxels: int, repeats: int) -> dict:
     with torch.no_grad():
         # spconv builds its index pairs inside the forward pass (cached per call by indice_key).
         fwd = best_time(lambda: net(spconv_input(coords, st.features)), repeats)
-        out1 = net(spconv_input(coords, st.features))
-        torch.set_num_threads(2)
-        out2 = net(spconv_input(coords, st.features))
-        torch.set_num_threads(1)
-    differing = int((~torch.isclose(out1, out2, rtol=1e-4, atol=1e-4)).any(dim=1).sum())
     result = {"voxels": st.num_sites, "fwd_s": fwd, "fwd_peak_mb": rss_mb() - before}
-    result["rows_differing_1_vs_2_threads"] = differing
+    result["wrong_rows"] = spconv_layer_check(st)
     try:
         net.train()
         net(spconv_input(coords, st.features)).square().mean().backward()
         result["backward"] = "ok"
     except Exception as err:
-        result["backward"] = f"{type(err).__name__}: {str(err).splitlines()[0][:60]}"
+        result["backward"] = f"{type(err).__name__}: {str(err).splitlines()[0][:50]}"
     return result
 
 
@@ -303,7 +328,8 @@ def main() -> int:
                 sp = f"{s['fwd_s']:12.3f} {r['fwd_s'] / s['fwd_s']:11.2f}"
                 notes = (
                     f"spconv @ {s['voxels']} voxels: backward on CPU -> {s['backward']}; "
-                    f"rows differing 1 vs 2 threads: {s['rows_differing_1_vs_2_threads']}; "
+                    f"SubMConv3d rows != ggsd, 1 thread {s['wrong_rows']['1']}, "
+                    f"2 threads {s['wrong_rows']['2']}; "
                     f"fwd peak {s['fwd_peak_mb']:.0f} MB"
                 )
             print(
@@ -313,8 +339,9 @@ def main() -> int:
             if sp:
                 print(f"    {notes}")
     print(
-        "GFLOP per forward is counted from the kernel maps; 'mm GF/s' times torch.mm on the "
-        "same shapes; fwd+bwd does 3x the forward FLOPs."
+        "GFLOP/s count the convolution matmuls (from the kernel maps); 'mm GF/s' times torch.mm "
+        "on the same shapes; fwd+bwd does 3x the forward FLOPs; spconv = same architecture, "
+        "forward only, 1 thread (ggsd/spconv < 1: ggsd faster)."
     )
     return 0
 

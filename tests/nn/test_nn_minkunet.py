@@ -224,3 +224,24 @@ class TestBadInputs:
             model(st)
         with pytest.raises(TypeError, match="expects a SparseTensor"):
             model(torch.zeros(2, 3))
+
+
+def test_autocast_minkunet(device):
+    points, colors = generated_room(6, size=(1.0, 0.8, 0.6))
+    model = build_backbone("MinkUNet14A", 3, 8).to(device)
+    st = SparseTensor.from_points([points], [colors], voxel_size=0.05).to(device)
+    reference = model(st).features.detach().float()
+    dtype = torch.float16 if device == "cuda" else torch.bfloat16
+    with torch.autocast(device, dtype=dtype):
+        out = model(st).features
+    assert out.dtype == dtype
+    out.float().square().mean().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in model.parameters())
+    scale = reference.abs().max()
+    torch.testing.assert_close(out.float() / scale, reference / scale, rtol=0.1, atol=0.1)
+
+
+def test_features_on_another_device_than_coords():
+    st = SparseTensor.from_points(np.zeros((2, 3)), voxel_size=0.1)
+    with pytest.raises(GeomError, match="but the coordinates on"):
+        SparseTensor(torch.zeros(1, 1, device="meta"), context=st.context)

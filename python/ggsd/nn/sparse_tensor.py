@@ -11,8 +11,9 @@ the point → voxel inverse map. Everything is plain tensors and dataclasses, so
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
-from typing import Any, Iterable, NamedTuple, Optional, Sequence, Union
+from typing import Any, Callable, Iterable, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -83,11 +84,11 @@ class TorchKernelMap:
 
     def to(self, device: Union[str, torch.device], non_blocking: bool = False) -> TorchKernelMap:
         """A copy on ``device``."""
-        return replace(
-            self,
-            in_rows=self.in_rows.to(device, non_blocking=non_blocking),
-            out_rows=self.out_rows.to(device, non_blocking=non_blocking),
-        )
+        return self.apply(lambda t: t.to(device, non_blocking=non_blocking))
+
+    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> TorchKernelMap:
+        """A copy with ``fn`` applied to the index tensors (``.to``, ``.pin_memory``)."""
+        return replace(self, in_rows=fn(self.in_rows), out_rows=fn(self.out_rows))
 
     @classmethod
     def from_geom(cls, kmap: geom.KernelMap, num_in: int, submanifold: bool) -> TorchKernelMap:
@@ -162,12 +163,16 @@ class SparseContext:
 
     def to(self, device: Union[str, torch.device], non_blocking: bool = False) -> SparseContext:
         """A new context with every tensor on ``device`` (maps included, nothing rebuilt)."""
+        return self.apply(lambda t: t.to(device, non_blocking=non_blocking))
+
+    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> SparseContext:
+        """A new context with ``fn`` applied to every tensor (coordinates, maps, inverse)."""
         moved = SparseContext.__new__(SparseContext)
         moved.__dict__.update(self.__dict__)
-        moved.coords = {s: c.to(device, non_blocking=non_blocking) for s, c in self.coords.items()}
-        moved.maps = {k: m.to(device, non_blocking=non_blocking) for k, m in self.maps.items()}
+        moved.coords = {s: fn(c) for s, c in self.coords.items()}
+        moved.maps = {k: m.apply(fn) for k, m in self.maps.items()}
         if self.inverse is not None:
-            moved.inverse = self.inverse.to(device, non_blocking=non_blocking)
+            moved.inverse = fn(self.inverse)
         return moved
 
     def kernel_map(self, key: MapKey) -> TorchKernelMap:
@@ -180,8 +185,6 @@ class SparseContext:
         found = self.maps.get(key)
         if found is not None:
             return found
-        import time
-
         start = time.perf_counter()
         ts = key.tensor_stride
         if ts not in self.coords:
@@ -290,6 +293,11 @@ class SparseTensor:
             raise GeomError(f"the context has no coordinates at tensor stride {tensor_stride}")
         rows = int(context.coords[tensor_stride].shape[0])
         self.features = _features("features", features, rows)
+        if self.features.device != context.device:
+            raise GeomError(
+                f"features are on {self.features.device} but the coordinates on "
+                f"{context.device}: move the whole tensor with SparseTensor.to(device)"
+            )
         self.tensor_stride = tensor_stride
         self.context = context
 
@@ -436,6 +444,18 @@ class SparseTensor:
             self.features.to(device, non_blocking=non_blocking),
             tensor_stride=self.tensor_stride,
             context=self.context.to(device, non_blocking=non_blocking),
+        )
+
+    def pin_memory(self) -> SparseTensor:
+        """A copy in page-locked memory, for ``.to("cuda", non_blocking=True)``.
+
+        ``DataLoader(pin_memory=True)`` calls it on every batch, so the host-to-device copy of the
+        features, coordinates and kernel maps overlaps with compute.
+        """
+        return SparseTensor(
+            self.features.pin_memory(),
+            tensor_stride=self.tensor_stride,
+            context=self.context.apply(lambda t: t.pin_memory()),
         )
 
     def precompute(self, keys: Union[Iterable[MapKey], Any]) -> SparseTensor:
