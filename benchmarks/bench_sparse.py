@@ -288,7 +288,7 @@ def main() -> int:
     if args.child:
         kind, voxels, threads = args.child[0], int(args.child[1]), int(args.child[2])
         if kind == "ggsd":
-            result = case_ggsd(voxels, args.repeats, threads, backward=threads > 1)
+            result = case_ggsd(voxels, args.repeats, threads, backward=True)
         else:
             result = case_spconv(voxels, args.repeats)
         print(json.dumps(result))
