@@ -12,8 +12,9 @@ shared: the best run is the least disturbed one, and the same rule times the tor
 reference); GFLOP/s counts the convolution matmuls (2·rows·C_in·C_out per kernel offset;
 backward = 2× forward); ``mm GF/s`` = the same machine's
 ``torch.mm`` GFLOP/s on exactly the network's matmul shapes (contiguous operands, no gather or
-scatter), measured in the same run; ``peak MB`` = peak RSS growth of the case's process over its
-state before the model first ran. The spconv peer (2.3.8, CPU) runs the same architecture
+scatter), measured in the same run; ``fwd MB`` / ``f+b MB`` = peak RSS growth of the case's
+process over its state before the model first ran, after the forward runs / after the training
+steps (``sp MB``: spconv's forward). The spconv peer (2.3.8, CPU) runs the same architecture
 forward-only, single-threaded, with ggsd also at one thread for that comparison; its CPU
 correctness is checked layer-wise (one SubMConv3d with ggsd's weights against ggsd's output, at 1
 and 2 threads).
@@ -308,7 +309,7 @@ def main() -> int:
     header = (
         f"{'voxels':>7} {'thr':>3} {'maps s':>7} {'fwd s':>7} {'fwd GF/s':>8} "
         f"{'fwd+bwd s':>9} {'f+b GF/s':>8} {'mm GF/s':>8} {'fwd/mm':>6} {'f+b/mm':>6} "
-        f"{'peak MB':>8} {'spconv fwd s':>12} {'ggsd/spconv':>11}"
+        f"{'fwd MB':>6} {'f+b MB':>6} {'spconv fwd s':>12} {'sp MB':>5} {'ggsd/spconv':>11}"
     )
     print(header)
     print("-" * len(header))
@@ -321,20 +322,19 @@ def main() -> int:
             fb = r.get("fwdbwd_s")
             fb_cols = f"{fb:9.3f} {3 * gf / fb:8.1f}" if fb else f"{'-':>9} {'-':>8}"
             fb_ratio = f"{3 * gf / fb / mm_gfs:6.0%}" if fb else f"{'-':>6}"
-            peak = r.get("fwdbwd_peak_mb", r["fwd_peak_mb"])
             sp = ""
             if t == 1 and have_spconv:
                 s = run_child(["spconv", str(size), "1"])
-                sp = f"{s['fwd_s']:12.3f} {r['fwd_s'] / s['fwd_s']:11.2f}"
+                sp = f"{s['fwd_s']:12.3f} {s['fwd_peak_mb']:5.0f} {r['fwd_s'] / s['fwd_s']:11.2f}"
                 notes = (
                     f"spconv @ {s['voxels']} voxels: backward on CPU -> {s['backward']}; "
                     f"SubMConv3d rows != ggsd, 1 thread {s['wrong_rows']['1']}, "
-                    f"2 threads {s['wrong_rows']['2']}; "
-                    f"fwd peak {s['fwd_peak_mb']:.0f} MB"
+                    f"2 threads {s['wrong_rows']['2']}"
                 )
             print(
                 f"{r['voxels']:7d} {t:3d} {r['maps_s']:7.3f} {r['fwd_s']:7.3f} {fwd_gfs:8.1f} "
-                f"{fb_cols} {mm_gfs:8.1f} {fwd_gfs / mm_gfs:6.0%} {fb_ratio} {peak:8.0f} {sp}"
+                f"{fb_cols} {mm_gfs:8.1f} {fwd_gfs / mm_gfs:6.0%} {fb_ratio} "
+                f"{r['fwd_peak_mb']:6.0f} {r['fwdbwd_peak_mb']:6.0f} {sp}"
             )
             if sp:
                 print(f"    {notes}")
