@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -83,7 +84,11 @@ def _generated_room(rng, n: int):
 
 
 def _config_args(p: argparse.ArgumentParser, required: bool = True) -> None:
-    p.add_argument("--config", required=required, help="experiment TOML file (see configs/)")
+    p.add_argument(
+        "--config",
+        required=required,
+        help="experiment TOML file (see configs/); without it the defaults",
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -101,7 +106,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         description="Two-stage GGSD training. Multi-GPU / multi-node: "
         "torchrun --nproc_per_node=N -m ggsd train --config ...",
     )
-    _config_args(p)
+    _config_args(p, required=False)
     p.add_argument("--resume", action="store_true", help="continue from <output_dir>/checkpoints")
     p.add_argument("--no-eval", action="store_true", help="skip the validation at the end")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -126,11 +131,14 @@ def _run_train(args: argparse.Namespace) -> int:
         resume=args.resume,
         progress=not args.quiet,
         evaluate_fn=None if args.no_eval else validate,
-        on_epoch_end=lambda epoch, m: print(
+        on_epoch_end=None
+        if os.environ.get("RANK", "0") != "0"
+        else lambda epoch, m: print(
             f"epoch {epoch}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items())
         ),
     )
-    print(f"checkpoint: {result.checkpoint}")
+    if os.environ.get("RANK", "0") == "0":
+        print(f"checkpoint: {result.checkpoint}")
     return 0
 
 

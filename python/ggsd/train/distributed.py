@@ -46,9 +46,14 @@ def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
     return device
 
 
+def world_size_from_env() -> int:
+    """The number of processes torchrun started (1 without torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
 def setup(device_spec: str = "auto") -> DistInfo:
     """Initialises the process group from torchrun's environment (idempotent)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    world = world_size_from_env()
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = resolve_device(device_spec, local_rank)

@@ -33,6 +33,7 @@ from ggsd.builders import build_model, build_source, class_embeddings, label_set
 from ggsd.config import Config, save_config, to_toml
 from ggsd.errors import ConfigError
 from ggsd.io import atomic_write_text
+from ggsd.nn.sync_batchnorm import convert_sync_batchnorm
 from ggsd.train import checkpoint as ckpt
 from ggsd.train import distributed
 from ggsd.train.batch import DistillBatch, collate
@@ -208,7 +209,14 @@ def train_one_epoch(
             sums[name] = sums.get(name, 0.0) + float(value.detach())
         sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
         steps += 1
-        bar.set_postfix(loss=f"{float(loss):.4f}")
+        bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+    if info.distributed:
+        # Each process's terms are its share of the global mean: their average over processes
+        # is the global batch's value.
+        names = sorted(sums)
+        total = torch.tensor([sums[n] for n in names], dtype=torch.float64, device=device)
+        total = distributed.all_reduce_sum(total, info) / info.world_size
+        sums = dict(zip(names, total.tolist()))
     metrics = {name: value / max(steps, 1) for name, value in sums.items()}
     metrics["seconds"] = time.perf_counter() - start
     metrics["lr"] = float(state.optimizer.param_groups[0]["lr"])
@@ -260,6 +268,8 @@ def build_state(config: Config, info: distributed.DistInfo, total_steps: int) ->
     torch.manual_seed(config.experiment.seed)
     model: nn.Module = build_model(config).to(info.device)
     if info.distributed:
+        # Batch statistics over the global batch, as in a single process (CPU and CUDA).
+        model = convert_sync_batchnorm(model)
         model = nn.parallel.DistributedDataParallel(
             model, device_ids=[info.device.index] if info.device.type == "cuda" else None
         )
@@ -325,15 +335,15 @@ def train(
     Returns:
         The output folder, the final checkpoint and the per-epoch history.
     """
+    t = config.train
+    world = distributed.world_size_from_env()
+    if t.batch_size % world:
+        raise ConfigError(
+            f"train.batch_size ({t.batch_size}) must be divisible by the {world} processes"
+        )
     info = distributed.setup(config.experiment.device)
     seed_everything(config.experiment.seed, config.experiment.deterministic)
     output = Path(config.experiment.output_dir)
-    t = config.train
-    if t.batch_size % info.world_size:
-        raise ConfigError(
-            f"train.batch_size ({t.batch_size}) must be divisible by the "
-            f"{info.world_size} processes"
-        )
     local_batch = t.batch_size // info.world_size
     if info.is_main:
         output.mkdir(parents=True, exist_ok=True)
