@@ -1,0 +1,444 @@
+//! Pinhole cameras and the occlusion-tested projection of points to pixels (OpenScene's fusion,
+//! GGSD paper §3.1).
+//!
+//! Entry points: [`Camera::new`] (validated intrinsics + world-to-camera pose + image size) and
+//! [`project_points`].
+//!
+//! Conventions (`DESIGN.md`): intrinsics `K` are 3×3 row-major `[[fx, s, cx], [0, fy, cy], [0, 0,
+//! 1]]`; the pose is a 4×4 row-major world-to-camera matrix (camera looks down +Z, +X right, +Y
+//! down); images are `(height, width)`; a point at camera coordinates `(x, y, z)` lands at the
+//! continuous pixel `u = (fx·x + s·y)/z + cx` (column), `v = fy·y/z + cy` (row), and on the
+//! pixel `(row, col) = (round(v), round(u))`, rounding half to even (NumPy's `np.round`, as
+//! OpenScene). Pixel centres are at integer coordinates.
+//!
+//! Projection runs in `f64`: the pixel a point rounds to, and whether it passes the depth test,
+//! are exactly those of a float64 NumPy implementation of the same formulas (tests rely on it).
+
+use rayon::prelude::*;
+
+use crate::error::{check_finite, rows_of, GeomError, Result};
+use crate::parallel::{self, CHUNK};
+
+/// A validated pinhole camera: intrinsics, world-to-camera pose and the image it sees.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Camera {
+    /// Focal lengths in pixels, > 0.
+    pub fx: f64,
+    /// Focal length along rows, pixels, > 0.
+    pub fy: f64,
+    /// Principal point column, pixels.
+    pub cx: f64,
+    /// Principal point row, pixels.
+    pub cy: f64,
+    /// Skew `K[0, 1]` (0 for every dataset ggsd reads).
+    pub skew: f64,
+    /// The top 3×4 of the world-to-camera matrix, row-major.
+    pub world_to_camera: [f64; 12],
+    /// Image `(height, width)` in pixels.
+    pub image_size: [usize; 2],
+}
+
+impl Camera {
+    /// Validates `intrinsics` (9 values, 3×3 row-major), `world_to_camera` (16 values, 4×4
+    /// row-major) and `image_size` `(height, width)`.
+    ///
+    /// Errors: wrong lengths, non-finite values, focal lengths ≤ 0, a `K` whose bottom rows are
+    /// not `[0, fy, cy], [0, 0, 1]`, a pose whose last row is not `[0, 0, 0, 1]` or whose 3×3
+    /// part is singular, an empty image.
+    ///
+    /// ```
+    /// let k = [500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0];
+    /// let eye = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+    /// let cam = ggsd_geom::Camera::new(&k, &eye, [480, 640]).unwrap();
+    /// let p = ggsd_geom::project_points(&[0.0, 0.0, 2.0, 0.0, 0.0, -1.0], &cam, None, 0).unwrap();
+    /// assert_eq!(p.pixels, vec![240, 320, -1, -1]);
+    /// assert_eq!(p.visible, vec![true, false]);
+    /// ```
+    pub fn new(intrinsics: &[f64], world_to_camera: &[f64], image_size: [usize; 2]) -> Result<Self> {
+        if intrinsics.len() != 9 {
+            return Err(GeomError::shape(
+                "intrinsics",
+                "(3, 3)",
+                format!("{} values", intrinsics.len()),
+            ));
+        }
+        if world_to_camera.len() != 16 {
+            return Err(GeomError::shape(
+                "world_to_camera",
+                "(4, 4)",
+                format!("{} values", world_to_camera.len()),
+            ));
+        }
+        check_finite("intrinsics", intrinsics)?;
+        check_finite("world_to_camera", world_to_camera)?;
+        let k = intrinsics;
+        for (name, value) in [("fx = intrinsics[0, 0]", k[0]), ("fy = intrinsics[1, 1]", k[4])] {
+            if value <= 0.0 {
+                return Err(GeomError::value(
+                    "intrinsics",
+                    format!("focal length {name} must be > 0, got {value}"),
+                ));
+            }
+        }
+        if k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || k[8] != 1.0 {
+            return Err(GeomError::value(
+                "intrinsics",
+                format!(
+                    "must be a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got bottom rows \
+                     [{}, _, _], [{}, {}, {}]",
+                    k[3], k[6], k[7], k[8]
+                ),
+            ));
+        }
+        let m = world_to_camera;
+        if m[12] != 0.0 || m[13] != 0.0 || m[14] != 0.0 || m[15] != 1.0 {
+            return Err(GeomError::value(
+                "world_to_camera",
+                format!(
+                    "must be an affine 4×4 matrix with last row [0, 0, 0, 1], got [{}, {}, {}, {}]",
+                    m[12], m[13], m[14], m[15]
+                ),
+            ));
+        }
+        check_invertible("world_to_camera", m)?;
+        if image_size[0] == 0 || image_size[1] == 0 {
+            return Err(GeomError::value(
+                "image_size",
+                format!("must be positive (height, width), got {image_size:?}"),
+            ));
+        }
+        let mut rt = [0.0; 12];
+        rt.copy_from_slice(&m[..12]);
+        Ok(Self {
+            fx: k[0],
+            fy: k[4],
+            cx: k[2],
+            cy: k[5],
+            skew: k[1],
+            world_to_camera: rt,
+            image_size,
+        })
+    }
+
+    /// Camera coordinates `(x, y, z)` of a world point (metres). Evaluated left to right without
+    /// fused multiply-adds, like NumPy's elementwise expression `m00*x + m01*y + m02*z + m03`.
+    #[inline]
+    #[must_use]
+    pub fn to_camera(&self, p: [f64; 3]) -> [f64; 3] {
+        let m = &self.world_to_camera;
+        [
+            m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3],
+            m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7],
+            m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11],
+        ]
+    }
+
+    /// Continuous `(u, v)` = (column, row) of camera coordinates with `z != 0`.
+    #[inline]
+    #[must_use]
+    pub fn to_pixel(&self, c: [f64; 3]) -> [f64; 2] {
+        [
+            (self.fx * c[0] + self.skew * c[1]) / c[2] + self.cx,
+            (self.fy * c[1]) / c[2] + self.cy,
+        ]
+    }
+
+    /// The camera centre and the world direction of the ray through continuous pixel `(u, v)`,
+    /// scaled so that its camera `z` component is 1 (a ray parameter `t` is then the depth `z`).
+    #[must_use]
+    pub fn ray(&self, u: f64, v: f64) -> ([f64; 3], [f64; 3]) {
+        let y = (v - self.cy) / self.fy;
+        let x = (u - self.cx - self.skew * y) / self.fx;
+        let inv = self.rotation_inverse();
+        let direction = mat3_mul(&inv, [x, y, 1.0]);
+        (self.center(), direction)
+    }
+
+    /// The camera centre in world coordinates, `-A⁻¹ t` for the pose `[A | t]`.
+    #[must_use]
+    pub fn center(&self) -> [f64; 3] {
+        let m = &self.world_to_camera;
+        let c = mat3_mul(&self.rotation_inverse(), [m[3], m[7], m[11]]);
+        [-c[0], -c[1], -c[2]]
+    }
+
+    /// Inverse of the (validated, invertible) 3×3 part of the pose, row-major.
+    fn rotation_inverse(&self) -> [f64; 9] {
+        let m = &self.world_to_camera;
+        let a = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+        let det = det3(&a);
+        let cof = [
+            a[4] * a[8] - a[5] * a[7],
+            a[2] * a[7] - a[1] * a[8],
+            a[1] * a[5] - a[2] * a[4],
+            a[5] * a[6] - a[3] * a[8],
+            a[0] * a[8] - a[2] * a[6],
+            a[2] * a[3] - a[0] * a[5],
+            a[3] * a[7] - a[4] * a[6],
+            a[1] * a[6] - a[0] * a[7],
+            a[0] * a[4] - a[1] * a[3],
+        ];
+        cof.map(|c| c / det)
+    }
+
+    /// Image height in pixels.
+    #[must_use]
+    pub fn height(&self) -> usize {
+        self.image_size[0]
+    }
+
+    /// Image width in pixels.
+    #[must_use]
+    pub fn width(&self) -> usize {
+        self.image_size[1]
+    }
+}
+
+fn det3(a: &[f64; 9]) -> f64 {
+    a[0] * (a[4] * a[8] - a[5] * a[7]) - a[1] * (a[3] * a[8] - a[5] * a[6])
+        + a[2] * (a[3] * a[7] - a[4] * a[6])
+}
+
+fn mat3_mul(a: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
+    [
+        a[0] * v[0] + a[1] * v[1] + a[2] * v[2],
+        a[3] * v[0] + a[4] * v[1] + a[5] * v[2],
+        a[6] * v[0] + a[7] * v[1] + a[8] * v[2],
+    ]
+}
+
+/// Rejects a 4×4 whose 3×3 part is (numerically) singular: `|det| / Π‖rowᵢ‖ < 1e-9` (the ratio is
+/// 1 for a rotation and scale-free, so rigid poses in any unit pass).
+fn check_invertible(name: &'static str, m: &[f64]) -> Result<()> {
+    let a = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+    let norms: f64 = (0..3)
+        .map(|r| (a[3 * r].powi(2) + a[3 * r + 1].powi(2) + a[3 * r + 2].powi(2)).sqrt())
+        .product();
+    let det = det3(&a);
+    if norms == 0.0 || !(det.abs() / norms >= 1e-9) {
+        return Err(GeomError::value(
+            name,
+            format!("must be invertible, its 3×3 part has determinant {det}"),
+        ));
+    }
+    Ok(())
+}
+
+/// A depth image, row-major `(height, width)`; the value 0 marks pixels without depth.
+#[derive(Debug, Clone, Copy)]
+pub enum Depth<'a> {
+    /// Integer depth (e.g. ScanNet's uint16 millimetres): metres = value / `scale`.
+    Raw {
+        /// Depth values, 0 = invalid.
+        values: &'a [u16],
+        /// Raw units per metre (1000 for ScanNet, 4000 for Matterport), > 0.
+        scale: f64,
+    },
+    /// Depth in metres; 0 and non-finite values are invalid.
+    Metres(&'a [f32]),
+}
+
+impl Depth<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Depth::Raw { values, .. } => values.len(),
+            Depth::Metres(values) => values.len(),
+        }
+    }
+
+    /// Depth in metres at flat pixel `i`, `None` where invalid.
+    #[inline]
+    fn at(&self, i: usize) -> Option<f64> {
+        let d = match self {
+            Depth::Raw { values, scale } => f64::from(values[i]) / scale,
+            Depth::Metres(values) => f64::from(values[i]),
+        };
+        (d.is_finite() && d > 0.0).then_some(d)
+    }
+}
+
+/// The occlusion test: a point at camera depth `z` projecting onto a pixel of depth `D` is visible
+/// iff `|z − D| ≤ relative_tolerance·D + absolute_tolerance`.
+///
+/// OpenScene's code uses `relative_tolerance` 0.25 for ScanNet (the paper's supplement says 0.2)
+/// and 0.02 for Matterport; `absolute_tolerance` is ggsd's addition (default 0).
+#[derive(Debug, Clone, Copy)]
+pub struct DepthTest<'a> {
+    /// The depth image, same size as the camera's image.
+    pub depth: Depth<'a>,
+    /// Tolerance as a fraction of the image depth, ≥ 0.
+    pub relative_tolerance: f64,
+    /// Tolerance in metres, ≥ 0.
+    pub absolute_tolerance: f64,
+}
+
+/// Where each point lands in one image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Projection {
+    /// `(N, 2)` row-major `(row, col)` of each point's pixel; `(-1, -1)` where not visible.
+    pub pixels: Vec<i64>,
+    /// `(N,)` whether the point is visible: in front of the camera (`z > 0`), inside the image
+    /// minus the border, and (with depth) passing the occlusion test.
+    pub visible: Vec<bool>,
+    /// `(N,)` camera `z` of every point in metres (negative behind the camera).
+    pub depth: Vec<f32>,
+}
+
+/// Projects `points` (`(N, 3)` row-major, world metres) into `camera`'s image.
+///
+/// A point is visible when `z > 0`, its rounded pixel lies in `border ≤ row < height − border`,
+/// `border ≤ col < width − border` (OpenScene cuts a 10-pixel border), and, when `depth` is
+/// given, the depth image is valid (non-zero) at that pixel and passes [`DepthTest`].
+///
+/// Errors: `points` not `(N, 3)` or non-finite, a depth image of the wrong size, negative
+/// tolerances or a non-positive depth scale.
+pub fn project_points(
+    points: &[f64],
+    camera: &Camera,
+    depth: Option<&DepthTest<'_>>,
+    border: usize,
+) -> Result<Projection> {
+    let n = rows_of("points", points.len(), 3)?;
+    check_finite("points", points)?;
+    let [height, width] = camera.image_size;
+    if let Some(test) = depth {
+        if test.depth.len() != height * width {
+            return Err(GeomError::shape(
+                "depth",
+                format!("({height}, {width}) (the image_size)"),
+                format!("{} values", test.depth.len()),
+            ));
+        }
+        if let Depth::Raw { scale, .. } = test.depth {
+            crate::error::check_positive("depth_scale", scale)?;
+        }
+        for (name, value) in [
+            ("relative_depth_tolerance", test.relative_tolerance),
+            ("absolute_depth_tolerance", test.absolute_tolerance),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(GeomError::value(
+                    name,
+                    format!("must be finite and >= 0, got {value}"),
+                ));
+            }
+        }
+    }
+    // Bounds as f64 half-open ranges on the rounded pixel.
+    let (rows, cols) = (height as i64, width as i64);
+    let b = border as i64;
+    let mut pixels = vec![-1_i64; 2 * n];
+    let mut visible = vec![false; n];
+    let mut z_out = vec![0.0_f32; n];
+    parallel::install(|| {
+        pixels
+            .par_chunks_mut(2 * CHUNK)
+            .zip(visible.par_chunks_mut(CHUNK))
+            .zip(z_out.par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each(|(chunk, ((pix, vis), zs))| {
+                let first = chunk * CHUNK;
+                for (j, (v, z_slot)) in vis.iter_mut().zip(zs.iter_mut()).enumerate() {
+                    let i = first + j;
+                    let p = [points[3 * i], points[3 * i + 1], points[3 * i + 2]];
+                    let c = camera.to_camera(p);
+                    *z_slot = c[2] as f32;
+                    if !(c[2] > 0.0) {
+                        continue;
+                    }
+                    let [u, w] = camera.to_pixel(c);
+                    let (col, row) = (u.round_ties_even(), w.round_ties_even());
+                    // Compare in f64 first: a far-off point may round to a value outside i64.
+                    if !(col >= b as f64 && col < (cols - b) as f64)
+                        || !(row >= b as f64 && row < (rows - b) as f64)
+                    {
+                        continue;
+                    }
+                    let (row, col) = (row as i64, col as i64);
+                    if let Some(test) = depth {
+                        let at = row as usize * width + col as usize;
+                        let Some(d) = test.depth.at(at) else {
+                            continue;
+                        };
+                        if !((c[2] - d).abs()
+                            <= test.relative_tolerance * d + test.absolute_tolerance)
+                        {
+                            continue;
+                        }
+                    }
+                    *v = true;
+                    pix[2 * j] = row;
+                    pix[2 * j + 1] = col;
+                }
+            });
+    });
+    Ok(Projection {
+        pixels,
+        visible,
+        depth: z_out,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const K: [f64; 9] = [100.0, 0.0, 4.5, 0.0, 100.0, 3.5, 0.0, 0.0, 1.0];
+    const EYE: [f64; 16] = [
+        1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    ];
+
+    #[test]
+    fn rejects_bad_cameras() {
+        let mut k = K;
+        k[0] = 0.0;
+        assert!(Camera::new(&k, &EYE, [8, 10]).is_err());
+        let mut m = EYE;
+        m[10] = 0.0;
+        assert!(Camera::new(&K, &m, [8, 10]).is_err());
+        m = EYE;
+        m[5] = f64::NAN;
+        assert!(Camera::new(&K, &m, [8, 10]).is_err());
+        assert!(Camera::new(&K, &EYE, [0, 10]).is_err());
+    }
+
+    #[test]
+    fn ray_inverts_projection() {
+        let m = [
+            0.0, -1.0, 0.0, 0.3, 1.0, 0.0, 0.0, -0.2, 0.0, 0.0, 1.0, 1.5, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let cam = Camera::new(&K, &m, [8, 10]).unwrap();
+        let (o, d) = cam.ray(2.25, 6.0);
+        let t = 3.0;
+        let c = cam.to_camera([o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]]);
+        assert!((c[2] - t).abs() < 1e-12);
+        let [u, v] = cam.to_pixel(c);
+        assert!((u - 2.25).abs() < 1e-9 && (v - 6.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn depth_test_and_invalid_pixels() {
+        let cam = Camera::new(&K, &EYE, [8, 10]).unwrap();
+        // Both points land on pixel (3, 4) (u = 4.5 - 0.5 ≈ 4, v = 3.5 - 0.5 = 3).
+        let points = [-0.01, -0.01, 2.0, -0.02, -0.02, 4.0];
+        let mut depth = vec![0_u16; 80];
+        depth[3 * 10 + 4] = 2000;
+        let test = |values: &[u16]| {
+            let t = DepthTest {
+                depth: Depth::Raw {
+                    values,
+                    scale: 1000.0,
+                },
+                relative_tolerance: 0.25,
+                absolute_tolerance: 0.0,
+            };
+            project_points(&points, &cam, Some(&t), 0).unwrap()
+        };
+        let p = test(&depth);
+        assert_eq!(p.visible, vec![true, false]);
+        assert_eq!(&p.pixels[..2], &[3, 4]);
+        depth[3 * 10 + 4] = 0;
+        let p = test(&depth);
+        assert_eq!(p.visible, vec![false, false]);
+    }
+}

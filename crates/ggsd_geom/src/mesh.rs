@@ -1,0 +1,140 @@
+//! Depth rendering of triangle meshes by ray casting (parry3d's `TriMesh` and its BVH).
+//!
+//! Entry points: [`MeshRaycaster::new`] (builds the BVH once) and
+//! [`MeshRaycaster::render_depth`] (one view; rows in parallel). Used to make depth images for
+//! scenes that have a mesh but no depth frames, and by the synthetic data generator, which also
+//! needs the hit triangle of each pixel to look colours and labels up.
+//!
+//! The ray of pixel `(row, col)` goes through its centre, the continuous pixel `(u, v) = (col,
+//! row)` of [`crate::Camera`]'s convention, so a rendered surface point projects back exactly onto
+//! the pixel that saw it. Triangles are two-sided.
+
+use parry3d::query::{Ray, RayCast};
+use parry3d::shape::{FeatureId, TriMesh};
+use rayon::prelude::*;
+
+use crate::camera::Camera;
+use crate::error::{check_finite, rows_of, GeomError, Result};
+use crate::parallel;
+use crate::types::{Point, Real, Vector};
+
+/// A triangle mesh ready for ray casting.
+#[derive(Clone)]
+pub struct MeshRaycaster {
+    mesh: TriMesh,
+}
+
+impl std::fmt::Debug for MeshRaycaster {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MeshRaycaster")
+            .field("vertices", &self.mesh.vertices().len())
+            .field("triangles", &self.mesh.indices().len())
+            .finish()
+    }
+}
+
+/// A rendered depth image and the triangle seen at each pixel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthRender {
+    /// `(H, W)` row-major camera depth `z` in metres; 0 where the ray hits nothing.
+    pub depth: Vec<f32>,
+    /// `(H, W)` row-major index of the hit triangle in `faces`; -1 where the ray hits nothing.
+    pub triangle_ids: Vec<i64>,
+}
+
+impl MeshRaycaster {
+    /// Builds the ray-casting structure of a mesh: `vertices` `(V, 3)` row-major metres,
+    /// `faces` `(F, 3)` row-major vertex indices (F ≥ 1).
+    ///
+    /// ```
+    /// // A 2 × 2 m square at z = 3 in front of an identity camera.
+    /// let v = [-1.0, -1.0, 3.0, 1.0, -1.0, 3.0, 1.0, 1.0, 3.0, -1.0, 1.0, 3.0];
+    /// let mesh = ggsd_geom::MeshRaycaster::new(&v, &[0, 1, 2, 0, 2, 3]).unwrap();
+    /// let k = [10.0, 0.0, 2.0, 0.0, 10.0, 2.0, 0.0, 0.0, 1.0];
+    /// let eye = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+    /// let cam = ggsd_geom::Camera::new(&k, &eye, [5, 5]).unwrap();
+    /// let r = mesh.render_depth(&cam);
+    /// assert!(r.depth.iter().all(|&d| (d - 3.0).abs() < 1e-5));
+    /// assert!(r.triangle_ids.iter().all(|&t| t == 0 || t == 1));
+    /// ```
+    pub fn new(vertices: &[f32], faces: &[i64]) -> Result<Self> {
+        let nv = rows_of("vertices", vertices.len(), 3)?;
+        let nf = rows_of("faces", faces.len(), 3)?;
+        check_finite("vertices", vertices)?;
+        if nf == 0 {
+            return Err(GeomError::value("faces", "must contain at least one triangle"));
+        }
+        if nv > u32::MAX as usize || nf > u32::MAX as usize {
+            return Err(GeomError::value("vertices", "more than 2^32 vertices or faces"));
+        }
+        if let Some(i) = faces.iter().position(|&f| f < 0 || f as usize >= nv) {
+            return Err(GeomError::value(
+                "faces",
+                format!(
+                    "vertex indices must be in 0..{nv}, got {} at row {}",
+                    faces[i],
+                    i / 3
+                ),
+            ));
+        }
+        let points: Vec<Point> = vertices
+            .chunks_exact(3)
+            .map(|p| Point::new(p[0], p[1], p[2]))
+            .collect();
+        let indices: Vec<[u32; 3]> = faces
+            .chunks_exact(3)
+            .map(|f| [f[0] as u32, f[1] as u32, f[2] as u32])
+            .collect();
+        let mesh = TriMesh::new(points, indices)
+            .map_err(|e| GeomError::value("faces", format!("cannot build a mesh: {e}")))?;
+        Ok(Self { mesh })
+    }
+
+    /// Number of triangles.
+    #[must_use]
+    pub fn num_triangles(&self) -> usize {
+        self.mesh.indices().len()
+    }
+
+    /// Renders the depth image `camera.image_size` seen by `camera`: per pixel the camera `z` of
+    /// the nearest surface along the pixel-centre ray (0 = no hit) and that triangle's index.
+    #[must_use]
+    pub fn render_depth(&self, camera: &Camera) -> DepthRender {
+        let [height, width] = camera.image_size;
+        let num_triangles = self.mesh.indices().len() as u32;
+        let mut depth = vec![0.0_f32; height * width];
+        let mut triangle_ids = vec![-1_i64; height * width];
+        let center = camera.center();
+        let origin = Point::new(center[0] as Real, center[1] as Real, center[2] as Real);
+        parallel::install(|| {
+            depth
+                .par_chunks_mut(width)
+                .zip(triangle_ids.par_chunks_mut(width))
+                .enumerate()
+                .for_each(|(row, (depth_row, id_row))| {
+                    for col in 0..width {
+                        let (_, d) = camera.ray(col as f64, row as f64);
+                        let dir = Vector::new(d[0] as Real, d[1] as Real, d[2] as Real);
+                        // Direction scaled to camera z = 1: the time of impact is the depth.
+                        let ray = Ray::new(origin, dir);
+                        if let Some(hit) = self.mesh.cast_local_ray_and_get_normal(
+                            &ray,
+                            Real::MAX,
+                            true,
+                        ) {
+                            if let FeatureId::Face(f) = hit.feature {
+                                // parry reports back-face hits as `F + face`.
+                                let face = if f >= num_triangles { f - num_triangles } else { f };
+                                depth_row[col] = hit.time_of_impact;
+                                id_row[col] = i64::from(face);
+                            }
+                        }
+                    }
+                });
+        });
+        DepthRender {
+            depth,
+            triangle_ids,
+        }
+    }
+}
