@@ -2,7 +2,7 @@
 # Private: users call the validated wrappers in `ggsd.geom`. Native signatures are strict:
 # C-contiguous arrays of exactly the dtypes below.
 
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -37,3 +37,50 @@ def kernel_map(
 ) -> tuple[
     npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
 ]: ...
+
+# --- cameras: projection, fusion, mesh depth rendering --------------------------------------
+def project_points(
+    points: npt.NDArray[np.float64],
+    intrinsics: npt.NDArray[np.float64],
+    world_to_camera: npt.NDArray[np.float64],
+    image_size: tuple[int, int],
+    *,
+    depth: Optional[Union[npt.NDArray[np.uint16], npt.NDArray[np.float32]]] = None,
+    depth_scale: float = 1000.0,
+    relative_depth_tolerance: float = 0.25,
+    absolute_depth_tolerance: float = 0.0,
+    border: int = 0,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float32]]: ...
+
+class FusionAccumulator:
+    def __new__(cls, num_points: int, channels: int) -> FusionAccumulator: ...
+    @property
+    def num_points(self) -> int: ...
+    @property
+    def channels(self) -> int: ...
+    @property
+    def num_views(self) -> int: ...
+    def add_view(
+        self,
+        pixels: npt.NDArray[np.int64],
+        image_size: tuple[int, int],
+        features: npt.NDArray[np.float32],
+        *,
+        bilinear: bool = False,
+        weights: Optional[npt.NDArray[np.float32]] = None,
+    ) -> None: ...
+    def finish(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
+    def counts(self) -> npt.NDArray[np.int64]: ...
+
+class MeshRaycaster:
+    def __new__(
+        cls, vertices: npt.NDArray[np.float32], faces: npt.NDArray[np.int64]
+    ) -> MeshRaycaster: ...
+    @property
+    def num_triangles(self) -> int: ...
+    def render_depth(
+        self,
+        intrinsics: npt.NDArray[np.float64],
+        world_to_camera: npt.NDArray[np.float64],
+        image_size: tuple[int, int],
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]: ...

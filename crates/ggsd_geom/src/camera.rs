@@ -54,7 +54,14 @@ impl Camera {
     /// assert_eq!(p.pixels, vec![240, 320, -1, -1]);
     /// assert_eq!(p.visible, vec![true, false]);
     /// ```
-    pub fn new(intrinsics: &[f64], world_to_camera: &[f64], image_size: [usize; 2]) -> Result<Self> {
+    // Exact comparisons: the fixed entries of K and of the pose's last row are structural zeros
+    // and ones, not computed values.
+    #[allow(clippy::float_cmp)]
+    pub fn new(
+        intrinsics: &[f64],
+        world_to_camera: &[f64],
+        image_size: [usize; 2],
+    ) -> Result<Self> {
         if intrinsics.len() != 9 {
             return Err(GeomError::shape(
                 "intrinsics",
@@ -72,7 +79,10 @@ impl Camera {
         check_finite("intrinsics", intrinsics)?;
         check_finite("world_to_camera", world_to_camera)?;
         let k = intrinsics;
-        for (name, value) in [("fx = intrinsics[0, 0]", k[0]), ("fy = intrinsics[1, 1]", k[4])] {
+        for (name, value) in [
+            ("fx = intrinsics[0, 0]", k[0]),
+            ("fy = intrinsics[1, 1]", k[4]),
+        ] {
             if value <= 0.0 {
                 return Err(GeomError::value(
                     "intrinsics",
@@ -215,7 +225,9 @@ fn check_invertible(name: &'static str, m: &[f64]) -> Result<()> {
         .map(|r| (a[3 * r].powi(2) + a[3 * r + 1].powi(2) + a[3 * r + 2].powi(2)).sqrt())
         .product();
     let det = det3(&a);
-    if norms == 0.0 || !(det.abs() / norms >= 1e-9) {
+    // A zero row gives 0 / 0 = NaN: singular too.
+    let ratio = det.abs() / norms;
+    if ratio.is_nan() || ratio < 1e-9 {
         return Err(GeomError::value(
             name,
             format!("must be invertible, its 3×3 part has determinant {det}"),
@@ -327,6 +339,7 @@ pub fn project_points(
     // Bounds as f64 half-open ranges on the rounded pixel.
     let (rows, cols) = (height as i64, width as i64);
     let b = border as i64;
+    let inside = |x: f64, len: i64| x >= b as f64 && x < (len - b) as f64;
     let mut pixels = vec![-1_i64; 2 * n];
     let mut visible = vec![false; n];
     let mut z_out = vec![0.0_f32; n];
@@ -343,15 +356,14 @@ pub fn project_points(
                     let p = [points[3 * i], points[3 * i + 1], points[3 * i + 2]];
                     let c = camera.to_camera(p);
                     *z_slot = c[2] as f32;
-                    if !(c[2] > 0.0) {
+                    // NaN (an overflowing point) counts as not in front.
+                    if c[2].is_nan() || c[2] <= 0.0 {
                         continue;
                     }
                     let [u, w] = camera.to_pixel(c);
                     let (col, row) = (u.round_ties_even(), w.round_ties_even());
                     // Compare in f64 first: a far-off point may round to a value outside i64.
-                    if !(col >= b as f64 && col < (cols - b) as f64)
-                        || !(row >= b as f64 && row < (rows - b) as f64)
-                    {
+                    if !inside(col, cols) || !inside(row, rows) {
                         continue;
                     }
                     let (row, col) = (row as i64, col as i64);
@@ -360,9 +372,9 @@ pub fn project_points(
                         let Some(d) = test.depth.at(at) else {
                             continue;
                         };
-                        if !((c[2] - d).abs()
-                            <= test.relative_tolerance * d + test.absolute_tolerance)
-                        {
+                        let difference = (c[2] - d).abs();
+                        let tolerance = test.relative_tolerance * d + test.absolute_tolerance;
+                        if difference.is_nan() || difference > tolerance {
                             continue;
                         }
                     }

@@ -240,6 +240,9 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added.
     pub fn finish(&self) -> Result<Fused> {
+        // Blocks of 64 seen points: the block's sums are read as short contiguous runs of each
+        // channel row and written as whole output rows (a cache-friendly transpose).
+        const BLOCK: usize = 64;
         if self.views == 0 {
             return Err(GeomError::value(
                 "views",
@@ -250,9 +253,6 @@ impl FusionAccumulator {
         let c = self.channels;
         let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
         let seen: Vec<usize> = (0..n).filter(|&i| mask[i]).collect();
-        // Blocks of 64 seen points: the block's sums are read as short contiguous runs of each
-        // channel row and written as whole output rows (a cache-friendly transpose).
-        const BLOCK: usize = 64;
         let mut features = vec![0.0_f32; seen.len() * c];
         parallel::install(|| {
             features
@@ -282,7 +282,8 @@ fn samples(
     let n = pixels.len() / 2;
     let [h, w] = size;
     // Continuous feature coordinate of a pixel centre, clamped to the map's centres.
-    let coord = |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
+    let coord =
+        |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
     parallel::install(|| {
         (0..n)
             .into_par_iter()
@@ -334,20 +335,21 @@ fn samples(
 mod tests {
     use super::*;
 
+    fn map(data: &[f32]) -> FeatureMap<'_> {
+        FeatureMap {
+            data,
+            channels: 2,
+            height: 2,
+            width: 2,
+        }
+    }
+
     #[test]
     fn mean_of_two_views_with_downscaled_features() {
         // 3 points on a 4×4 image; features are 2×2 (scale 0.5), 2 channels.
         let mut acc = FusionAccumulator::new(3, 2).unwrap();
         let plane_a = [1.0, 2.0, 3.0, 4.0, 10.0, 20.0, 30.0, 40.0];
         let plane_b = [5.0, 6.0, 7.0, 8.0, 50.0, 60.0, 70.0, 80.0];
-        fn map(data: &[f32]) -> FeatureMap<'_> {
-            FeatureMap {
-                data,
-                channels: 2,
-                height: 2,
-                width: 2,
-            }
-        }
         // View a sees points 0 (pixel (0,0) → feature (0,0)) and 2 (pixel (3,3) → (1,1)).
         acc.add_view(
             &[0, 0, -1, -1, 3, 3],
@@ -389,10 +391,7 @@ mod tests {
         assert!(acc
             .add_view(&[4, 0], [4, 4], &map, Sampling::Nearest, None)
             .is_err());
-        let three = FeatureMap {
-            channels: 3,
-            ..map
-        };
+        let three = FeatureMap { channels: 3, ..map };
         assert!(acc
             .add_view(&[0, 0], [4, 4], &three, Sampling::Nearest, None)
             .is_err());

@@ -62,10 +62,16 @@ impl MeshRaycaster {
         let nf = rows_of("faces", faces.len(), 3)?;
         check_finite("vertices", vertices)?;
         if nf == 0 {
-            return Err(GeomError::value("faces", "must contain at least one triangle"));
+            return Err(GeomError::value(
+                "faces",
+                "must contain at least one triangle",
+            ));
         }
         if nv > u32::MAX as usize || nf > u32::MAX as usize {
-            return Err(GeomError::value("vertices", "more than 2^32 vertices or faces"));
+            return Err(GeomError::value(
+                "vertices",
+                "more than 2^32 vertices or faces",
+            ));
         }
         if let Some(i) = faces.iter().position(|&f| f < 0 || f as usize >= nv) {
             return Err(GeomError::value(
@@ -117,14 +123,17 @@ impl MeshRaycaster {
                         let dir = Vector::new(d[0] as Real, d[1] as Real, d[2] as Real);
                         // Direction scaled to camera z = 1: the time of impact is the depth.
                         let ray = Ray::new(origin, dir);
-                        if let Some(hit) = self.mesh.cast_local_ray_and_get_normal(
-                            &ray,
-                            Real::MAX,
-                            true,
-                        ) {
+                        if let Some(hit) =
+                            self.mesh
+                                .cast_local_ray_and_get_normal(&ray, Real::MAX, true)
+                        {
                             if let FeatureId::Face(f) = hit.feature {
                                 // parry reports back-face hits as `F + face`.
-                                let face = if f >= num_triangles { f - num_triangles } else { f };
+                                let face = if f >= num_triangles {
+                                    f - num_triangles
+                                } else {
+                                    f
+                                };
                                 depth_row[col] = hit.time_of_impact;
                                 id_row[col] = i64::from(face);
                             }

@@ -20,6 +20,19 @@ from ggsd.geom.voxel import (
     transposed_kernel_map,
     voxelize,
 )
+from ggsd.geom.camera import (
+    SCANNET_INTRINSICS_SIZE,
+    DepthRender,
+    MeshRaycaster,
+    Projection,
+    intrinsics_matrix,
+    invert_pose,
+    is_valid_pose,
+    project_points,
+    render_depth,
+    resize_depth,
+    scale_intrinsics,
+)
 
 __all__ = [
     "KernelMap",
@@ -30,4 +43,16 @@ __all__ = [
     "num_threads",
     "transposed_kernel_map",
     "voxelize",
+    # cameras
+    "SCANNET_INTRINSICS_SIZE",
+    "DepthRender",
+    "MeshRaycaster",
+    "Projection",
+    "intrinsics_matrix",
+    "invert_pose",
+    "is_valid_pose",
+    "project_points",
+    "render_depth",
+    "resize_depth",
+    "scale_intrinsics",
 ]

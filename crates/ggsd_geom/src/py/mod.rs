@@ -9,6 +9,7 @@
 #![allow(clippy::needless_pass_by_value)]
 
 mod arrays;
+mod camera;
 mod errors;
 mod voxel;
 
@@ -27,6 +28,9 @@ fn geom_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(voxel::downsample, m)?)?;
     m.add_function(wrap_pyfunction!(voxel::kernel_map, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(camera::project_points, m)?)?;
+    m.add_class::<camera::FusionAccumulator>()?;
+    m.add_class::<camera::MeshRaycaster>()?;
     Ok(())
 }
 

@@ -1,0 +1,220 @@
+//! Wrappers of [`crate::camera`], [`crate::fusion`] and [`crate::mesh`].
+//!
+//! The two stateful objects are `#[pyclass]`es: `FusionAccumulator` (running sums over a stream
+//! of views) and `MeshRaycaster` (a mesh with its BVH, rendered from many cameras). Neither is
+//! meant to be pickled; the Python facade returns frozen dataclasses of their results.
+
+use numpy::PyUntypedArrayMethods;
+use numpy::{PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
+use pyo3::prelude::*;
+
+use super::arrays::{detached, matrix, slice, vector};
+use crate::{Camera, Depth, DepthTest, FeatureMap, FusionAccumulator as CoreAccumulator, Sampling};
+
+type Array2<'py, T> = Bound<'py, PyArray2<T>>;
+type Array1<'py, T> = Bound<'py, PyArray1<T>>;
+
+/// A depth image of either accepted dtype.
+#[derive(FromPyObject)]
+pub enum DepthArg<'py> {
+    /// uint16 raw depth, divided by `depth_scale`.
+    Raw(PyReadonlyArray2<'py, u16>),
+    /// float32 metres.
+    Metres(PyReadonlyArray2<'py, f32>),
+}
+
+fn camera(
+    intrinsics: &PyReadonlyArray2<'_, f64>,
+    world_to_camera: &PyReadonlyArray2<'_, f64>,
+    image_size: (usize, usize),
+) -> PyResult<Camera> {
+    let k = slice("intrinsics", intrinsics, Some(3))?;
+    let m = slice("world_to_camera", world_to_camera, Some(4))?;
+    Camera::new(k, m, [image_size.0, image_size.1]).map_err(super::errors::to_py)
+}
+
+/// `(pixels (N, 2) int64 (row, col) or -1, visible (N,) bool, depth (N,) float32 camera z)`.
+#[pyfunction]
+#[pyo3(signature = (
+    points, intrinsics, world_to_camera, image_size, *, depth=None, depth_scale=1000.0,
+    relative_depth_tolerance=0.25, absolute_depth_tolerance=0.0, border=0
+))]
+#[allow(clippy::too_many_arguments)]
+pub fn project_points<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    intrinsics: PyReadonlyArray2<'py, f64>,
+    world_to_camera: PyReadonlyArray2<'py, f64>,
+    image_size: (usize, usize),
+    depth: Option<DepthArg<'py>>,
+    depth_scale: f64,
+    relative_depth_tolerance: f64,
+    absolute_depth_tolerance: f64,
+    border: usize,
+) -> PyResult<(Array2<'py, i64>, Array1<'py, bool>, Array1<'py, f32>)> {
+    let p = slice("points", &points, Some(3))?;
+    let cam = camera(&intrinsics, &world_to_camera, image_size)?;
+    let depth_image = match &depth {
+        None => None,
+        Some(arg) => {
+            let shape = match arg {
+                DepthArg::Raw(a) => a.shape().to_vec(),
+                DepthArg::Metres(a) => a.shape().to_vec(),
+            };
+            if shape != [image_size.0, image_size.1] {
+                return Err(super::errors::ShapeError::new_err(format!(
+                    "depth must have shape image_size = {image_size:?}, got {shape:?}"
+                )));
+            }
+            Some(match arg {
+                DepthArg::Raw(a) => Depth::Raw {
+                    values: slice("depth", a, None)?,
+                    scale: depth_scale,
+                },
+                DepthArg::Metres(a) => Depth::Metres(slice("depth", a, None)?),
+            })
+        }
+    };
+    let test = depth_image.map(|d| DepthTest {
+        depth: d,
+        relative_tolerance: relative_depth_tolerance,
+        absolute_tolerance: absolute_depth_tolerance,
+    });
+    let out = detached(py, || crate::project_points(p, &cam, test.as_ref(), border))?;
+    Ok((
+        matrix(py, out.pixels, 2)?,
+        vector(py, out.visible),
+        vector(py, out.depth),
+    ))
+}
+
+/// Running per-point sums of teacher features over a stream of views (see
+/// `ggsd.fusion.fuse`).
+#[pyclass(module = "ggsd._geom")]
+pub struct FusionAccumulator {
+    inner: CoreAccumulator,
+}
+
+#[pymethods]
+impl FusionAccumulator {
+    #[new]
+    fn new(num_points: usize, channels: usize) -> PyResult<Self> {
+        let inner = CoreAccumulator::new(num_points, channels).map_err(super::errors::to_py)?;
+        Ok(Self { inner })
+    }
+
+    /// Number of points N.
+    #[getter]
+    fn num_points(&self) -> usize {
+        self.inner.num_points()
+    }
+
+    /// Number of channels C.
+    #[getter]
+    fn channels(&self) -> usize {
+        self.inner.channels()
+    }
+
+    /// Views added so far.
+    #[getter]
+    fn num_views(&self) -> usize {
+        self.inner.num_views()
+    }
+
+    /// Adds one view: `pixels` (N, 2) int64 at `image_size`, `features` (C, h, w) float32.
+    #[pyo3(signature = (pixels, image_size, features, *, bilinear=false, weights=None))]
+    fn add_view(
+        &mut self,
+        py: Python<'_>,
+        pixels: PyReadonlyArray2<'_, i64>,
+        image_size: (usize, usize),
+        features: PyReadonlyArray3<'_, f32>,
+        bilinear: bool,
+        weights: Option<PyReadonlyArray1<'_, f32>>,
+    ) -> PyResult<()> {
+        let pix = slice("pixels", &pixels, Some(2))?;
+        let shape = features.shape().to_vec();
+        let data = slice("features", &features, None)?;
+        let w = weights
+            .as_ref()
+            .map(|w| slice("weights", w, None))
+            .transpose()?;
+        let map = FeatureMap {
+            data,
+            channels: shape[0],
+            height: shape[1],
+            width: shape[2],
+        };
+        let sampling = if bilinear {
+            Sampling::Bilinear
+        } else {
+            Sampling::Nearest
+        };
+        let inner = &mut self.inner;
+        detached(py, || {
+            inner.add_view(pix, [image_size.0, image_size.1], &map, sampling, w)
+        })
+    }
+
+    /// `(features (M, C) float32 mean of the seen points, mask (N,) bool)`.
+    fn finish<'py>(&self, py: Python<'py>) -> PyResult<(Array2<'py, f32>, Array1<'py, bool>)> {
+        let inner = &self.inner;
+        let fused = detached(py, || inner.finish())?;
+        Ok((
+            matrix(py, fused.features, inner.channels())?,
+            vector(py, fused.mask),
+        ))
+    }
+
+    /// (N,) int64 number of views that saw each point.
+    fn counts<'py>(&self, py: Python<'py>) -> Array1<'py, i64> {
+        vector(
+            py,
+            self.inner.counts().iter().map(|&c| i64::from(c)).collect(),
+        )
+    }
+}
+
+/// A triangle mesh with its ray-casting BVH (see `ggsd.geom.MeshRaycaster`).
+#[pyclass(module = "ggsd._geom", frozen)]
+pub struct MeshRaycaster {
+    inner: crate::MeshRaycaster,
+}
+
+#[pymethods]
+impl MeshRaycaster {
+    #[new]
+    fn new(
+        py: Python<'_>,
+        vertices: PyReadonlyArray2<'_, f32>,
+        faces: PyReadonlyArray2<'_, i64>,
+    ) -> PyResult<Self> {
+        let v = slice("vertices", &vertices, Some(3))?;
+        let f = slice("faces", &faces, Some(3))?;
+        let inner = detached(py, || crate::MeshRaycaster::new(v, f))?;
+        Ok(Self { inner })
+    }
+
+    /// Number of triangles F.
+    #[getter]
+    fn num_triangles(&self) -> usize {
+        self.inner.num_triangles()
+    }
+
+    /// `(depth (H, W) float32 metres or 0, triangle_ids (H, W) int64 or -1)`.
+    fn render_depth<'py>(
+        &self,
+        py: Python<'py>,
+        intrinsics: PyReadonlyArray2<'py, f64>,
+        world_to_camera: PyReadonlyArray2<'py, f64>,
+        image_size: (usize, usize),
+    ) -> PyResult<(Array2<'py, f32>, Array2<'py, i64>)> {
+        let cam = camera(&intrinsics, &world_to_camera, image_size)?;
+        let inner = &self.inner;
+        let out = detached(py, || Ok(inner.render_depth(&cam)))?;
+        Ok((
+            matrix(py, out.depth, image_size.1)?,
+            matrix(py, out.triangle_ids, image_size.1)?,
+        ))
+    }
+}
