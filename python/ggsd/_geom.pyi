@@ -2,7 +2,7 @@
 # Private: users call the validated wrappers in `ggsd.geom`. Native signatures are strict:
 # C-contiguous arrays of exactly the dtypes below.
 
-from typing import Optional, Union
+from typing import Optional, Union, final
 
 import numpy as np
 import numpy.typing as npt
@@ -52,6 +52,7 @@ def project_points(
     border: int = 0,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float32]]: ...
 
+@final
 class FusionAccumulator:
     def __new__(cls, num_points: int, channels: int) -> FusionAccumulator: ...
     @property
@@ -72,6 +73,7 @@ class FusionAccumulator:
     def finish(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
     def counts(self) -> npt.NDArray[np.int64]: ...
 
+@final
 class MeshRaycaster:
     def __new__(
         cls, vertices: npt.NDArray[np.float32], faces: npt.NDArray[np.int64]

@@ -10,16 +10,6 @@ Conventions: ``points`` are (N, 3) metres; voxel coordinates are int32 ``[batch,
 ``TypeError``. ``GGSD_NUM_THREADS`` sets the core's thread count (1 = single-threaded).
 """
 
-from ggsd.geom.voxel import (
-    KernelMap,
-    Voxelization,
-    downsample,
-    kernel_map,
-    kernel_offsets,
-    num_threads,
-    transposed_kernel_map,
-    voxelize,
-)
 from ggsd.geom.camera import (
     SCANNET_INTRINSICS_SIZE,
     DepthRender,
@@ -33,26 +23,35 @@ from ggsd.geom.camera import (
     resize_depth,
     scale_intrinsics,
 )
+from ggsd.geom.voxel import (
+    KernelMap,
+    Voxelization,
+    downsample,
+    kernel_map,
+    kernel_offsets,
+    num_threads,
+    transposed_kernel_map,
+    voxelize,
+)
 
 __all__ = [
-    "KernelMap",
-    "Voxelization",
-    "downsample",
-    "kernel_map",
-    "kernel_offsets",
-    "num_threads",
-    "transposed_kernel_map",
-    "voxelize",
-    # cameras
     "SCANNET_INTRINSICS_SIZE",
     "DepthRender",
+    "KernelMap",
     "MeshRaycaster",
     "Projection",
+    "Voxelization",
+    "downsample",
     "intrinsics_matrix",
     "invert_pose",
     "is_valid_pose",
+    "kernel_map",
+    "kernel_offsets",
+    "num_threads",
     "project_points",
     "render_depth",
     "resize_depth",
     "scale_intrinsics",
+    "transposed_kernel_map",
+    "voxelize",
 ]

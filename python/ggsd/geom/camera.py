@@ -88,7 +88,7 @@ def scale_intrinsics(intrinsics: Any, from_size: Any, to_size: Any) -> np.ndarra
 
 
 def invert_pose(pose: Any) -> np.ndarray:
-    """The inverse of a 4×4 affine pose, e.g. ``world_to_camera = invert_pose(camera_to_world)``.
+    """The inverse of a 4×4 affine pose, e.g. a camera-to-world pose into world-to-camera.
 
     Args:
         pose: (4, 4) float affine matrix (last row ``[0, 0, 0, 1]``), e.g. a ScanNet
@@ -126,8 +126,10 @@ def is_valid_pose(pose: Any) -> bool:
 
 
 def resize_depth(depth: Any, image_size: Any) -> np.ndarray:
-    """Nearest-neighbour resize of a depth image (never bilinear: blending depths across an
-    occlusion edge invents surfaces that are not there, a known flaw of the baseline).
+    """Nearest-neighbour resize of a depth image.
+
+    Never bilinear: blending depths across an occlusion edge invents surfaces that are not there
+    (a known flaw of the baseline).
 
     Args:
         depth: (H, W) depth image of any dtype (0 = invalid is preserved).
@@ -142,10 +144,12 @@ def resize_depth(depth: Any, image_size: Any) -> np.ndarray:
     if array.shape[0] == 0 or array.shape[1] == 0:
         raise ShapeError(f"depth must be a non-empty (H, W) image, got {array.shape}")
     height, width = _image_size(image_size)
-    rows = np.minimum(((np.arange(height) + 0.5) * array.shape[0] / height).astype(np.int64),
-                      array.shape[0] - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * array.shape[1] / width).astype(np.int64),
-                      array.shape[1] - 1)
+    rows = np.minimum(
+        ((np.arange(height) + 0.5) * array.shape[0] / height).astype(np.int64), array.shape[0] - 1
+    )
+    cols = np.minimum(
+        ((np.arange(width) + 0.5) * array.shape[1] / width).astype(np.int64), array.shape[1] - 1
+    )
     return np.ascontiguousarray(array[rows[:, None], cols[None, :]])
 
 
@@ -204,7 +208,8 @@ def project_points(
 
     A point is visible when its camera z > 0, its rounded pixel lies inside the image minus
     ``border`` pixels on each side, and, with ``depth``, the depth image ``D`` at that pixel is
-    valid (non-zero, finite) and ``|z − D| ≤ relative_depth_tolerance·D + absolute_depth_tolerance``.
+    valid (non-zero, finite) and
+    ``|z − D| ≤ relative_depth_tolerance·D + absolute_depth_tolerance``.
 
     Args:
         points: (N, 3) float world coordinates, metres.
@@ -302,7 +307,8 @@ class MeshRaycaster:
             The depth image (float32 metres, 0 = miss) and the hit triangle ids (-1 = miss).
         """
         depth, ids = self._mesh.render_depth(
-            _intrinsics(intrinsics), _pose("world_to_camera", world_to_camera),
+            _intrinsics(intrinsics),
+            _pose("world_to_camera", world_to_camera),
             _image_size(image_size),
         )
         return DepthRender(depth, ids)

@@ -1,0 +1,475 @@
+"""Multi-view fusion of 2D teacher features onto 3D points (GGSD paper §3.1, OpenScene).
+
+Each point is projected into every RGB-D frame (:func:`ggsd.geom.project_points`), kept where it
+passes the occlusion test, and the teacher's per-pixel features are averaged over the views that
+see it. The accumulation is streaming (a Rust ``FusionAccumulator``): memory is O(points ×
+channels) whatever the number of views, and the GIL is released while a view is added.
+
+Entry points:
+
+* :func:`fuse` — over any iterable of :class:`View` (features + camera + optional depth); e.g.
+  the six cameras of a nuScenes sample (no depth, no occlusion test).
+* :func:`fuse_scene` — walks a scene's frames (every 20th for ScanNet), calls a
+  :class:`FeatureExtractor` on each, and optionally writes the OpenScene fused-feature file
+  (:func:`save_fused_features`).
+
+Feature extractors receive the whole frame, so a teacher can use more than the colour image (the
+synthetic teacher looks up rendered triangle ids). A real 2D model that maps an image to features
+plugs in through :class:`ImageFeatureExtractor`::
+
+    import torch
+    from ggsd.fusion import ImageFeatureExtractor, fuse_scene
+
+    lseg = load_my_lseg_model().eval()        # user-supplied; ggsd downloads no weights
+
+    @torch.no_grad()
+    def lseg_features(color):                 # (H, W, 3) uint8 → (512, h, w)
+        image = torch.from_numpy(color).permute(2, 0, 1)[None].float() / 255
+        return lseg(image)[0]
+
+    extractor = ImageFeatureExtractor(lseg_features, channels=512)
+    fused = fuse_scene(points, frames, extractor, "scene0000_00_0.pt")
+
+Or precompute the maps once and read them with :class:`PrecomputedFeatures`.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Optional, Protocol, Sequence, Union
+
+import numpy as np
+
+from ggsd import _geom
+from ggsd._validate import check_shape, float_array, positive_int, to_numpy
+from ggsd.errors import DataError, GeomError, ShapeError
+from ggsd.geom.camera import Projection, invert_pose, is_valid_pose, project_points
+
+#: Frame step of OpenScene's ScanNet fusion (every 20th frame).
+SCANNET_FRAME_STEP = 20
+#: OpenScene's ScanNet border cut, pixels.
+SCANNET_BORDER = 10
+
+
+@dataclass(frozen=True)
+class View:
+    """One image's teacher features and the camera that took it.
+
+    Attributes:
+        features: (C, h, w) float per-pixel teacher features (NumPy or torch), covering the same
+            field of view as ``image_size`` (``h, w`` may differ from it, e.g. LSeg's 240×320 on
+            480×640 depth; pixels are mapped by their centres).
+        intrinsics: (3, 3) K in pixels of ``image_size``, or ``(fx, fy, cx, cy)``.
+        world_to_camera: (4, 4) affine world → camera matrix, metres.
+        depth: optional (H, W) depth image (uint16 raw with ``depth_scale``, or float metres) for
+            the occlusion test; ``None`` disables it (LiDAR datasets).
+        image_size: ``(H, W)`` the projection uses; default ``depth.shape`` (required without
+            depth).
+    """
+
+    features: Any
+    intrinsics: Any
+    world_to_camera: Any
+    depth: Optional[Any] = None
+    image_size: Optional[tuple[int, int]] = None
+
+
+@dataclass(frozen=True)
+class FusedFeatures:
+    """Mean teacher features of the points seen by at least one view.
+
+    Attributes:
+        features: (M, C) float16 or float32 mean features of the seen points, ascending point
+            order (OpenScene's ``feat``).
+        mask: (N,) bool, the points seen at least once (OpenScene's ``mask_full``); M of them.
+        counts: (N,) int64, views that saw each point.
+        num_views: views fused.
+        skipped: names of frames skipped because their pose was invalid (:func:`fuse_scene`).
+    """
+
+    features: np.ndarray
+    mask: np.ndarray
+    counts: np.ndarray
+    num_views: int
+    skipped: tuple[str, ...] = field(default=())
+
+    @property
+    def num_points(self) -> int:
+        """Number of points N of the cloud."""
+        return int(self.mask.shape[0])
+
+    @property
+    def channels(self) -> int:
+        """Feature channels C."""
+        return int(self.features.shape[1])
+
+    def dense(self, fill: float = 0.0) -> np.ndarray:
+        """(N, C) features of every point, ``fill`` for the unseen ones."""
+        out = np.full((self.num_points, self.channels), fill, dtype=self.features.dtype)
+        out[self.mask] = self.features
+        return out
+
+
+#: Optional per-view point weighting: (projection, view) → (N,) non-negative weights.
+Weighting = Callable[[Projection, View], Any]
+
+
+def _feature_map(value: Any, channels: Optional[int]) -> np.ndarray:
+    array = to_numpy(value)
+    check_shape("features", array, (channels, None, None))
+    if array.shape[1] == 0 or array.shape[2] == 0:
+        raise ShapeError(f"features must be a non-empty (C, h, w) map, got {array.shape}")
+    return float_array("features", array, array.shape, np.float32)
+
+
+def _out_dtype(dtype: Any) -> np.dtype:
+    out = np.dtype(dtype)
+    if out not in (np.dtype(np.float16), np.dtype(np.float32)):
+        raise TypeError(f"dtype must be float16 or float32, got {out}")
+    return out
+
+
+def fuse(
+    points: Any,
+    views: Iterable[View],
+    *,
+    channels: Optional[int] = None,
+    depth_scale: float = 1000.0,
+    relative_depth_tolerance: float = 0.25,
+    absolute_depth_tolerance: float = 0.0,
+    border: int = 0,
+    sampling: str = "nearest",
+    dtype: Any = np.float16,
+    weighting: Optional[Weighting] = None,
+) -> FusedFeatures:
+    """Averages per-pixel features over the views that see each point (streaming).
+
+    Each view is projected with :func:`ggsd.geom.project_points` (its depth, if any, gives the
+    occlusion test) and its feature map is sampled at the visible points' pixels; the result is
+    the plain mean over views, as the paper. Views are consumed one at a time, so ``views`` may be
+    a generator that loads or computes each feature map on demand.
+
+    Args:
+        points: (N, 3) float world coordinates, metres.
+        views: the views, any iterable (at least one).
+        channels: feature channels C; default: those of the first view.
+        depth_scale: raw depth units per metre (uint16 depth images).
+        relative_depth_tolerance: occlusion tolerance as a fraction of the image depth.
+        absolute_depth_tolerance: occlusion tolerance in metres, added to the relative one.
+        border: pixels cut at each image edge (see :func:`ggsd.geom.project_points`).
+        sampling: ``"nearest"`` (OpenScene; the feature pixel whose centre is nearest) or
+            ``"bilinear"`` (between the four nearest centres, edges clamped).
+        dtype: float16 (OpenScene's files) or float32 output.
+        weighting: optional extra, off by default: a function ``(projection, view) → (N,)``
+            non-negative weights giving a weighted mean, e.g. ``lambda p, v: 1 / np.maximum(
+            p.depth, 0.1)`` to favour near views.
+
+    Returns:
+        The fused features of the seen points, the mask, and per-point view counts.
+
+    Raises:
+        GeomError: no views, bad cameras or depth (see ``project_points``), negative weights.
+        ShapeError: a feature map with the wrong number of channels or another aspect ratio
+            than its image, a depth image of another size than ``image_size``.
+    """
+    array = float_array("points", points, (None, 3), np.float64)
+    out_dtype = _out_dtype(dtype)
+    if sampling not in ("nearest", "bilinear"):
+        raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
+    if channels is not None:
+        channels = positive_int("channels", channels)
+    accumulator: Optional[_geom.FusionAccumulator] = None
+    for index, view in enumerate(views):
+        features = _feature_map(view.features, channels)
+        if accumulator is None:
+            channels = int(features.shape[0])
+            accumulator = _geom.FusionAccumulator(array.shape[0], channels)
+        size = view.image_size
+        if size is None:
+            if view.depth is None:
+                raise GeomError(f"view {index} has neither depth nor image_size")
+            size = tuple(to_numpy(view.depth).shape)
+        projection = project_points(
+            array,
+            view.intrinsics,
+            view.world_to_camera,
+            size,
+            depth=view.depth,
+            depth_scale=depth_scale,
+            relative_depth_tolerance=relative_depth_tolerance,
+            absolute_depth_tolerance=absolute_depth_tolerance,
+            border=border,
+        )
+        weights = None
+        if weighting is not None:
+            weights = float_array("weights", weighting(projection, view), (array.shape[0],))
+        accumulator.add_view(
+            projection.pixels,
+            projection.image_size,
+            features,
+            bilinear=sampling == "bilinear",
+            weights=weights,
+        )
+    if accumulator is None:
+        raise GeomError("views must contain at least one view, got none")
+    mean, mask = accumulator.finish()
+    return FusedFeatures(
+        mean.astype(out_dtype, copy=False), mask, accumulator.counts(), accumulator.num_views
+    )
+
+
+class FrameLike(Protocol):
+    """What :func:`fuse_scene` needs of a frame.
+
+    ScanNet readers and the synthetic generator provide it; :class:`Frame` is a ready-made one.
+
+    Attributes:
+        name: the frame's name, e.g. ``"120"`` (``PrecomputedFeatures`` reads ``<name>.npy``).
+        color: (H, W, 3) uint8 RGB image.
+        depth: (H', W') depth image (uint16 raw or float metres) or ``None`` (no occlusion test).
+        camera_to_world: (4, 4) pose, metres (ScanNet's ``pose/<frame>.txt``).
+        intrinsics: (3, 3) K in pixels of the depth image (of ``color`` without depth).
+    """
+
+    @property
+    def name(self) -> str:
+        """The frame's name."""
+        ...
+
+    @property
+    def color(self) -> Any:
+        """(H, W, 3) uint8 RGB image."""
+        ...
+
+    @property
+    def depth(self) -> Optional[Any]:
+        """(H', W') depth image or ``None``."""
+        ...
+
+    @property
+    def camera_to_world(self) -> Any:
+        """(4, 4) camera → world pose, metres."""
+        ...
+
+    @property
+    def intrinsics(self) -> Any:
+        """(3, 3) K of the depth image (of ``color`` without depth)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One RGB-D frame (see :class:`FrameLike` for the fields)."""
+
+    name: str
+    color: np.ndarray
+    depth: Optional[np.ndarray]
+    camera_to_world: np.ndarray
+    intrinsics: np.ndarray
+
+
+class FeatureExtractor(Protocol):
+    """A 2D teacher: a frame → its (C, h, w) per-pixel features.
+
+    Attributes:
+        channels: C, the feature width (512 for LSeg, 768 for OpenSeg).
+
+    ``__call__(frame)`` returns a (C, h, w) float ``np.ndarray`` or ``torch.Tensor`` covering the
+    frame's field of view (any resolution with the image's aspect ratio). It receives the whole
+    :class:`FrameLike`, not only ``frame.color``, so teachers may use depth or rendered ids; wrap
+    an image-only model with :class:`ImageFeatureExtractor`.
+    """
+
+    channels: int
+
+    def __call__(self, frame: FrameLike) -> Any:
+        """(C, h, w) float features of ``frame``."""
+        ...
+
+
+class ImageFeatureExtractor:
+    """Adapts an image model ``(H, W, 3) uint8 → (C, h, w)`` to :class:`FeatureExtractor`.
+
+    Args:
+        model: a callable on the frame's colour image returning (C, h, w) features.
+        channels: C.
+    """
+
+    def __init__(self, model: Callable[[np.ndarray], Any], channels: int) -> None:
+        self.model = model
+        self.channels = positive_int("channels", channels)
+
+    def __call__(self, frame: FrameLike) -> Any:
+        """The model's (C, h, w) features of ``frame.color``."""
+        return self.model(np.asarray(frame.color))
+
+
+class PrecomputedFeatures:
+    """Feature maps computed beforehand, one file per frame.
+
+    Files are ``<folder>/<frame.name>.npy`` or ``.pt`` (a (C, h, w) tensor, read with
+    ``torch.load(weights_only=True)``).
+
+    Args:
+        folder: the directory of the maps.
+        channels: C; default: read from the first map in the folder.
+
+    Raises:
+        DataError: the folder has no ``.npy``/``.pt`` map (when ``channels`` is not given), or a
+            frame's map is missing or not a (C, h, w) array.
+    """
+
+    def __init__(self, folder: Union[str, os.PathLike], channels: Optional[int] = None) -> None:
+        self.folder = Path(folder)
+        if channels is None:
+            maps = sorted(self.folder.glob("*.npy")) + sorted(self.folder.glob("*.pt"))
+            if not maps:
+                raise DataError(f"no .npy or .pt feature maps in {self.folder}")
+            channels = int(self._load(maps[0]).shape[0])
+        self.channels = positive_int("channels", channels)
+
+    @staticmethod
+    def _load(path: Path) -> np.ndarray:
+        try:
+            if path.suffix == ".npy":
+                array = np.load(path, allow_pickle=False)
+            else:
+                import torch
+
+                array = to_numpy(torch.load(path, map_location="cpu", weights_only=True))
+        except (OSError, ValueError, RuntimeError) as err:
+            raise DataError(f"cannot read feature map {path}: {err}") from err
+        if array.ndim != 3:
+            raise DataError(f"feature map {path} must be (C, h, w), got shape {array.shape}")
+        return array
+
+    def __call__(self, frame: FrameLike) -> np.ndarray:
+        """The stored (C, h, w) map of ``frame``."""
+        for suffix in (".npy", ".pt"):
+            path = self.folder / f"{frame.name}{suffix}"
+            if path.exists():
+                return self._load(path)
+        raise DataError(f"no feature map for frame {frame.name!r} in {self.folder} (.npy or .pt)")
+
+
+def save_fused_features(path: Union[str, os.PathLike], fused: FusedFeatures) -> None:
+    """Writes OpenScene's fused-feature file, atomically (temp file + ``os.replace``).
+
+    The file is ``torch.save`` of ``{"feat": float16 tensor (M, C), "mask_full": bool tensor
+    (N,)}``; it loads with ``torch.load(path, weights_only=True)``.
+    """
+    import torch
+
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "feat": torch.from_numpy(np.ascontiguousarray(fused.features, dtype=np.float16)),
+        "mask_full": torch.from_numpy(np.ascontiguousarray(fused.mask, dtype=np.bool_)),
+    }
+    handle, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(handle, "wb") as file:
+            torch.save(payload, file)
+        os.replace(temp, target)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+def fuse_scene(
+    points: Any,
+    frames: Sequence[FrameLike],
+    extractor: FeatureExtractor,
+    output: Optional[Union[str, os.PathLike]] = None,
+    *,
+    frame_step: int = SCANNET_FRAME_STEP,
+    depth_scale: float = 1000.0,
+    relative_depth_tolerance: float = 0.25,
+    absolute_depth_tolerance: float = 0.0,
+    border: int = SCANNET_BORDER,
+    sampling: str = "nearest",
+    dtype: Any = np.float16,
+    weighting: Optional[Weighting] = None,
+) -> FusedFeatures:
+    """Fuses a scene's teacher features over its frames (OpenScene's ScanNet recipe by default).
+
+    Walks ``frames[::frame_step]``; frames whose pose is not finite/invertible (ScanNet marks lost
+    tracking with ``-inf`` poses) are skipped and listed in ``skipped``. Each kept frame's
+    features come from ``extractor(frame)``; they are projected at the depth image's resolution
+    (the colour image's without depth) with ``frame.intrinsics``.
+
+    Args:
+        points: (N, 3) float world coordinates of the scene, metres.
+        frames: the scene's frames in order (any sequence of :class:`FrameLike`).
+        extractor: the 2D teacher (see :class:`FeatureExtractor`).
+        output: optional path of the ``.pt`` file to write (:func:`save_fused_features`).
+        frame_step: use every ``frame_step``-th frame (20 for ScanNet, as OpenScene).
+        depth_scale: raw depth units per metre (ScanNet 1000, Matterport 4000).
+        relative_depth_tolerance: occlusion tolerance as a fraction of the image depth (ScanNet
+            0.25 as OpenScene's code, Matterport 0.02).
+        absolute_depth_tolerance: occlusion tolerance in metres, added to the relative one.
+        border: pixels cut at each image edge (OpenScene's 10).
+        sampling: ``"nearest"`` or ``"bilinear"`` feature sampling (see :func:`fuse`).
+        dtype: float16 (the file format's) or float32 features in the result.
+        weighting: optional per-view point weights (see :func:`fuse`); off by default.
+
+    Returns:
+        The fused features (also written to ``output`` when given).
+
+    Raises:
+        GeomError: no frame with a valid pose, or bad inputs (see :func:`fuse`).
+        DataError: a frame's feature map cannot be read.
+    """
+    step = positive_int("frame_step", frame_step)
+    skipped: list[str] = []
+
+    def views() -> Iterator[View]:
+        for frame in frames[::step]:
+            if not is_valid_pose(frame.camera_to_world):
+                skipped.append(str(frame.name))
+                continue
+            depth = frame.depth
+            size = tuple(to_numpy(depth if depth is not None else frame.color).shape[:2])
+            yield View(
+                features=extractor(frame),
+                intrinsics=frame.intrinsics,
+                world_to_camera=invert_pose(frame.camera_to_world),
+                depth=depth,
+                image_size=size,
+            )
+
+    fused = fuse(
+        points,
+        views(),
+        channels=extractor.channels,
+        depth_scale=depth_scale,
+        relative_depth_tolerance=relative_depth_tolerance,
+        absolute_depth_tolerance=absolute_depth_tolerance,
+        border=border,
+        sampling=sampling,
+        dtype=dtype,
+        weighting=weighting,
+    )
+    fused = FusedFeatures(fused.features, fused.mask, fused.counts, fused.num_views, tuple(skipped))
+    if output is not None:
+        save_fused_features(output, fused)
+    return fused
+
+
+__all__ = [
+    "SCANNET_BORDER",
+    "SCANNET_FRAME_STEP",
+    "FeatureExtractor",
+    "Frame",
+    "FrameLike",
+    "FusedFeatures",
+    "ImageFeatureExtractor",
+    "PrecomputedFeatures",
+    "View",
+    "fuse",
+    "fuse_scene",
+    "save_fused_features",
+]
