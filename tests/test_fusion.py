@@ -1,0 +1,325 @@
+"""ggsd.fusion against a naive per-view, per-point mean."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ggsd import fusion, geom
+from ggsd.errors import DataError, GeomError, ShapeError
+
+
+def random_pose(rng, distance=3.0):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q @ np.diag(np.sign(np.diag(r)))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    pose = np.eye(4)
+    pose[:3, :3] = q
+    pose[:3, 3] = rng.uniform(-0.5, 0.5, 3) + np.array([0, 0, distance])
+    return pose
+
+
+K = geom.intrinsics_matrix(60.0, 60.0, 31.5, 23.5)
+SIZE = (48, 64)
+
+
+def random_views(rng, count, channels=5, feature_size=(24, 32), depth=True):
+    views = []
+    for _ in range(count):
+        raw = rng.integers(1500, 4500, size=SIZE).astype(np.uint16) if depth else None
+        views.append(
+            fusion.View(
+                features=rng.normal(size=(channels, *feature_size)).astype(np.float32),
+                intrinsics=K,
+                world_to_camera=random_pose(rng),
+                depth=raw,
+                image_size=SIZE,
+            )
+        )
+    return views
+
+
+def naive_fuse(points, views, border=0, bilinear=False, weighting=None):
+    """Per view: the projection, then per point the feature sample, summed in float64."""
+    n = len(points)
+    channels = views[0].features.shape[0]
+    sums = np.zeros((n, channels))
+    weight_sums = np.zeros(n)
+    counts = np.zeros(n, np.int64)
+    for view in views:
+        p = geom.project_points(
+            points,
+            view.intrinsics,
+            view.world_to_camera,
+            view.image_size,
+            depth=view.depth,
+            border=border,
+        )
+        weights = np.ones(n) if weighting is None else weighting(p, view)
+        features = torch.from_numpy(np.asarray(view.features, np.float32))
+        h_big, w_big = view.image_size
+        _, h, w = features.shape
+        for i in np.flatnonzero(p.visible):
+            r, c = p.pixels[i]
+            if bilinear:
+                # grid_sample (align_corners=False, border padding): an independent sampler.
+                gx = (c + 0.5) / w_big * 2 - 1
+                gy = (r + 0.5) / h_big * 2 - 1
+                grid = torch.tensor([[[[gx, gy]]]], dtype=torch.float32)
+                value = torch.nn.functional.grid_sample(
+                    features[None],
+                    grid,
+                    mode="bilinear",
+                    padding_mode="border",
+                    align_corners=False,
+                )[0, :, 0, 0].numpy()
+            else:
+                fr = min(int(np.floor((r + 0.5) * h / h_big)), h - 1)
+                fc = min(int(np.floor((c + 0.5) * w / w_big)), w - 1)
+                value = features[:, fr, fc].numpy()
+            if weights[i] > 0:
+                sums[i] += weights[i] * value.astype(np.float64)
+                weight_sums[i] += weights[i]
+                counts[i] += 1
+    mask = weight_sums > 0
+    return sums[mask] / weight_sums[mask, None], mask, counts
+
+
+@pytest.fixture
+def scene(rng):
+    points = rng.uniform(-1.5, 1.5, size=(3000, 3))
+    # 18×24 features on 48×64 images: a non-integer ratio, so the pixel-centre mapping matters.
+    return points, random_views(rng, 6, feature_size=(18, 24))
+
+
+class TestFuse:
+    def test_matches_naive_mean_float32(self, scene):
+        points, views = scene
+        got = fusion.fuse(points, views, dtype=np.float32, border=2)
+        mean, mask, counts = naive_fuse(points, views, border=2)
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.counts, counts)
+        assert got.features.dtype == np.float32 and got.features.shape == (mask.sum(), 5)
+        np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
+        assert 0.1 < mask.mean() < 1.0 and counts.max() >= 2 and got.num_views == 6
+
+    def test_float16_within_rounding(self, scene):
+        points, views = scene
+        half = fusion.fuse(points, views)
+        full = fusion.fuse(points, views, dtype=np.float32)
+        assert half.features.dtype == np.float16
+        np.testing.assert_array_equal(half.features, full.features.astype(np.float16))
+        mean, _, _ = naive_fuse(points, views)
+        np.testing.assert_allclose(half.features, mean, rtol=2**-10, atol=2**-14)
+
+    def test_bilinear_matches_grid_sample(self, rng):
+        points = rng.uniform(-1.5, 1.5, size=(400, 3))
+        views = random_views(rng, 3, channels=3, feature_size=(17, 23), depth=False)
+        # Aspect 17/48 vs 23/64 differs by 1.4%: still accepted (≤ 2%).
+        got = fusion.fuse(points, views, sampling="bilinear", dtype=np.float32)
+        mean, mask, _ = naive_fuse(points, views, bilinear=True)
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-5)
+
+    def test_same_resolution_features_and_generator_input(self, rng):
+        points = rng.uniform(-1.5, 1.5, size=(1000, 3))
+        views = random_views(rng, 4, feature_size=SIZE)
+        got = fusion.fuse(points, (v for v in views), dtype=np.float32)
+        mean, mask, _ = naive_fuse(points, views)
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
+        dense = got.dense(fill=np.nan)
+        assert dense.shape == (1000, 5) and np.isnan(dense[~mask]).all()
+
+    def test_weighting_is_a_weighted_mean(self, scene):
+        points, views = scene
+
+        def weighting(p, view):
+            return 1.0 / np.maximum(p.depth, 0.1) ** 2
+
+        got = fusion.fuse(points, views, dtype=np.float32, weighting=weighting)
+        mean, mask, _ = naive_fuse(points, views, weighting=weighting)
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
+        plain = fusion.fuse(points, views, dtype=np.float32)
+        assert not np.allclose(plain.features, got.features)
+
+    def test_torch_float16_features(self, scene):
+        points, views = scene
+        halves = [
+            fusion.View(
+                torch.from_numpy(v.features).half(), v.intrinsics, v.world_to_camera, v.depth
+            )
+            for v in views
+        ]
+        got = fusion.fuse(points, halves, dtype=np.float32)
+        mean, mask, _ = naive_fuse(
+            points,
+            [
+                fusion.View(
+                    v.features.numpy().astype(np.float32),
+                    v.intrinsics,
+                    v.world_to_camera,
+                    v.depth,
+                    SIZE,
+                )
+                for v in halves
+            ],
+        )
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
+
+    def test_bad_inputs(self, scene):
+        points, views = scene
+        with pytest.raises(GeomError, match="at least one view"):
+            fusion.fuse(points, [])
+        mixed = [
+            views[0],
+            fusion.View(np.zeros((4, 24, 32), np.float32), K, np.eye(4), views[0].depth),
+        ]
+        with pytest.raises(ShapeError, match="features"):
+            fusion.fuse(points, mixed)
+        with pytest.raises(ShapeError, match="aspect ratio"):
+            fusion.fuse(
+                points,
+                [fusion.View(np.zeros((5, 24, 24), np.float32), K, np.eye(4), views[0].depth)],
+            )
+        with pytest.raises(ShapeError, match="depth must have shape"):
+            fusion.fuse(
+                points,
+                [fusion.View(views[0].features, K, np.eye(4), np.ones((24, 32), np.uint16), SIZE)],
+            )
+        singular = np.eye(4)
+        singular[1, 1] = 0
+        with pytest.raises(GeomError, match="invertible"):
+            fusion.fuse(points, [fusion.View(views[0].features, K, singular, views[0].depth)])
+        nan = views[0].features.copy()
+        nan[0, 0, 0] = np.nan
+        with pytest.raises(GeomError, match="features must be finite"):
+            fusion.fuse(points, [fusion.View(nan, K, np.eye(4), views[0].depth)])
+        with pytest.raises(GeomError, match="neither depth nor image_size"):
+            fusion.fuse(points, [fusion.View(views[0].features, K, np.eye(4))])
+        with pytest.raises(GeomError, match="weights must be >= 0"):
+            fusion.fuse(points, views, weighting=lambda p, v: -np.ones(len(points)))
+        with pytest.raises(TypeError, match="dtype"):
+            fusion.fuse(points, views, dtype=np.float64)
+        with pytest.raises(ValueError, match="sampling"):
+            fusion.fuse(points, views, sampling="cubic")
+        with pytest.raises(ShapeError):
+            fusion.fuse(points, [fusion.View(np.zeros((5, 24)), K, np.eye(4), views[0].depth)])
+
+
+def box_room():
+    """A 4 × 4 × 3 m box (12 triangles, normals irrelevant: two-sided) and points on its walls."""
+    corners = np.array([[x, y, z] for x in (-2, 2) for y in (-2, 2) for z in (0, 3)], np.float64)
+    faces = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
+    return corners, faces
+
+
+class TestFuseScene:
+    def make_frames(self, rng, tmp_path, count=6):
+        vertices, faces = box_room()
+        mesh = geom.MeshRaycaster(vertices, faces)
+        folder = tmp_path / "features"
+        folder.mkdir()
+        frames = []
+        for i in range(count):
+            angle = 2 * np.pi * i / count
+            # Camera at the room centre looking horizontally (camera +Z = world direction).
+            forward = np.array([np.cos(angle), np.sin(angle), 0.0])
+            down = np.array([0.0, 0.0, -1.0])
+            right = np.cross(down, forward)
+            camera_to_world = np.eye(4)
+            camera_to_world[:3, :3] = np.stack([right, down, forward], axis=1)
+            camera_to_world[:3, 3] = [0.1, -0.2, 1.5]
+            render = mesh.render_depth(K, geom.invert_pose(camera_to_world), SIZE)
+            depth = np.round(render.depth * 1000).astype(np.uint16)
+            features = rng.normal(size=(8, 24, 32)).astype(np.float32)
+            if i % 2:
+                np.save(folder / f"{i:04d}.npy", features)
+            else:
+                torch.save(torch.from_numpy(features).half(), folder / f"{i:04d}.pt")
+            frames.append(
+                fusion.Frame(f"{i:04d}", np.zeros((*SIZE, 3), np.uint8), depth, camera_to_world, K)
+            )
+        return frames, folder
+
+    def test_writes_openscene_file_and_matches_fuse(self, rng, tmp_path):
+        frames, folder = self.make_frames(rng, tmp_path)
+        bad = frames[2].camera_to_world.copy()
+        bad[0, 0] = -np.inf
+        frames[2] = fusion.Frame(frames[2].name, frames[2].color, frames[2].depth, bad, K)
+        g = np.linspace(-1.9, 1.9, 30)
+        wall_points = [
+            np.stack([np.full(g.size, s * 2.0), g, np.full(g.size, 1.5)], 1) for s in (-1, 1)
+        ]
+        points = np.concatenate([*wall_points, rng.uniform(-1.9, 1.9, (200, 3)) * [1, 1, 0]])
+        extractor = fusion.PrecomputedFeatures(folder)
+        assert extractor.channels == 8
+        out = tmp_path / "scene0000_00_0.pt"
+        fused = fusion.fuse_scene(points, frames, extractor, out, frame_step=1, border=1)
+        assert fused.skipped == ("0002",) and fused.num_views == 5
+        views = [
+            fusion.View(extractor(f), f.intrinsics, geom.invert_pose(f.camera_to_world), f.depth)
+            for i, f in enumerate(frames)
+            if i != 2
+        ]
+        direct = fusion.fuse(points, views, border=1)
+        np.testing.assert_array_equal(fused.features, direct.features)
+        np.testing.assert_array_equal(fused.mask, direct.mask)
+        # Wall points at the camera height are seen; points inside the room's floor plane z = 0
+        # lie on the floor surface and are seen from above too.
+        assert fused.mask[:60].mean() > 0.5
+        stored = torch.load(out, weights_only=True)
+        assert set(stored) == {"feat", "mask_full"}
+        assert stored["feat"].dtype == torch.float16 and stored["mask_full"].dtype == torch.bool
+        assert stored["feat"].shape == (int(fused.mask.sum()), 8)
+        np.testing.assert_array_equal(stored["feat"].numpy(), fused.features)
+        np.testing.assert_array_equal(stored["mask_full"].numpy(), fused.mask)
+        assert not list(tmp_path.glob(".*.tmp"))
+
+    def test_frame_step_and_image_extractor(self, rng, tmp_path):
+        frames, _ = self.make_frames(rng, tmp_path)
+        seen = []
+
+        def model(color):
+            seen.append(color.shape)
+            return np.ones((3, 12, 16), np.float32) * len(seen)
+
+        extractor = fusion.ImageFeatureExtractor(model, channels=3)
+        # Points on the four walls (x or y = ±2 m), between 0.5 and 2.5 m high.
+        points = rng.uniform(-1.9, 1.9, (500, 3)) * [1, 1, 0] + [0, 0, 1.5]
+        points[:, 2] += rng.uniform(-1, 1, 500)
+        axis = rng.integers(0, 2, 500)
+        points[np.arange(500), axis] = rng.choice([-2.0, 2.0], 500)
+        fused = fusion.fuse_scene(points, frames, extractor, frame_step=2, dtype=np.float32)
+        assert fused.mask.sum() > 30  # 3 views of 56° × 44° each
+        assert fused.num_views == 3 and seen == [(*SIZE, 3)] * 3
+        assert np.all((fused.features >= 1) & (fused.features <= 3))
+
+    def test_missing_feature_map(self, rng, tmp_path):
+        frames, folder = self.make_frames(rng, tmp_path, count=2)
+        (folder / "0001.npy").unlink()
+        with pytest.raises(DataError, match="no feature map for frame '0001'"):
+            fusion.fuse_scene(
+                np.zeros((5, 3)), frames, fusion.PrecomputedFeatures(folder), frame_step=1
+            )
+        with pytest.raises(DataError, match=r"no \.npy or \.pt"):
+            fusion.PrecomputedFeatures(tmp_path / "nothing")
