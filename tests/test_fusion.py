@@ -196,8 +196,8 @@ class TestFuse:
         with pytest.raises(GeomError, match="invertible"):
             fusion.fuse(points, [fusion.View(views[0].features, K, singular, views[0].depth)])
         nan = views[0].features.copy()
-        nan[0, 0, 0] = np.nan
-        with pytest.raises(GeomError, match="features must be finite"):
+        nan[3] = np.nan
+        with pytest.raises(GeomError, match="features must be finite.*channel 3"):
             fusion.fuse(points, [fusion.View(nan, K, np.eye(4), views[0].depth)])
         with pytest.raises(GeomError, match="neither depth nor image_size"):
             fusion.fuse(points, [fusion.View(views[0].features, K, np.eye(4))])

@@ -122,7 +122,9 @@ def _feature_map(value: Any, channels: Optional[int]) -> np.ndarray:
     check_shape("features", array, (channels, None, None))
     if array.shape[1] == 0 or array.shape[2] == 0:
         raise ShapeError(f"features must be a non-empty (C, h, w) map, got {array.shape}")
-    return float_array("features", array, array.shape, np.float32)
+    # Finiteness is checked in Rust at the sampled pixels only (scanning every map here would
+    # cost as much as the fusion itself; unsampled pixels do not affect the result).
+    return float_array("features", array, array.shape, np.float32, finite=False)
 
 
 def _out_dtype(dtype: Any) -> np.dtype:
@@ -171,7 +173,8 @@ def fuse(
         The fused features of the seen points, the mask, and per-point view counts.
 
     Raises:
-        GeomError: no views, bad cameras or depth (see ``project_points``), negative weights.
+        GeomError: no views, bad cameras or depth (see ``project_points``), negative weights, a
+            non-finite feature at a pixel that a visible point samples.
         ShapeError: a feature map with the wrong number of channels or another aspect ratio
             than its image, a depth image of another size than ``image_size``.
     """

@@ -62,6 +62,9 @@ pub struct FusionAccumulator {
     /// `(N,)` number of views that saw each point.
     counts: Vec<u32>,
     views: usize,
+    /// Set when a view sampled a non-finite feature: its sums were partly added, so the
+    /// accumulator refuses further use.
+    poisoned: bool,
 }
 
 /// The fused features of the points seen at least once.
@@ -89,7 +92,19 @@ impl FusionAccumulator {
             weights: vec![0.0; num_points],
             counts: vec![0; num_points],
             views: 0,
+            poisoned: false,
         })
+    }
+
+    fn check_usable(&self) -> Result<()> {
+        if self.poisoned {
+            return Err(GeomError::value(
+                "features",
+                "of an earlier view were not finite; this accumulator holds partial sums and \
+                 cannot be used any more",
+            ));
+        }
+        Ok(())
     }
 
     /// Number of points N.
@@ -126,6 +141,10 @@ impl FusionAccumulator {
     ///   agree within 2%: a different aspect ratio means the map does not cover the image).
     /// * `weights`: optional `(N,)` non-negative per-point weight of this view (e.g. by viewing
     ///   angle or distance); `None` is the paper's plain average.
+    ///
+    /// Errors leave the accumulator unchanged, except a non-finite feature value at a sampled
+    /// pixel (found during accumulation, so that maps are not scanned twice): the view is then
+    /// partly added and the accumulator refuses every later call.
     pub fn add_view(
         &mut self,
         pixels: &[i64],
@@ -134,6 +153,7 @@ impl FusionAccumulator {
         sampling: Sampling,
         weights: Option<&[f32]>,
     ) -> Result<()> {
+        self.check_usable()?;
         let n = self.num_points;
         if pixels.len() != 2 * n {
             return Err(GeomError::shape(
@@ -212,21 +232,38 @@ impl FusionAccumulator {
             Sampling::Bilinear => 4,
         };
         let plane = h * w;
-        parallel::install(|| {
+        let bad_channel = parallel::install(|| {
             self.sums
                 .par_chunks_mut(n.max(1))
                 .enumerate()
-                .for_each(|(c, row)| {
+                .filter_map(|(c, row)| {
                     let feature = &data[c * plane..(c + 1) * plane];
+                    let mut finite = true;
                     for s in &samples {
                         let mut value = 0.0_f32;
                         for t in 0..taps {
                             value += s.weight[t] * feature[s.index[t]];
                         }
+                        finite &= value.is_finite();
                         row[s.point] += value;
                     }
-                });
+                    if finite {
+                        None
+                    } else {
+                        Some(c)
+                    }
+                })
+                .min()
         });
+        if let Some(c) = bad_channel {
+            self.poisoned = true;
+            return Err(GeomError::value(
+                "features",
+                format!(
+                    "must be finite, found a non-finite value at a sampled pixel of channel {c}"
+                ),
+            ));
+        }
         for s in &samples {
             self.counts[s.point] += 1;
             self.weights[s.point] += weights.map_or(1.0, |wts| wts[s.point]);
@@ -240,6 +277,7 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added.
     pub fn finish(&self) -> Result<Fused> {
+        self.check_usable()?;
         // Blocks of 64 seen points: the block's sums are read as short contiguous runs of each
         // channel row and written as whole output rows (a cache-friendly transpose).
         const BLOCK: usize = 64;
@@ -372,6 +410,32 @@ mod tests {
         assert_eq!(fused.mask, vec![true, false, true]);
         assert_eq!(fused.features, vec![1.0, 10.0, 5.5, 55.0]);
         assert_eq!(acc.counts(), &[1, 0, 2]);
+    }
+
+    #[test]
+    fn non_finite_sampled_feature_poisons() {
+        let mut acc = FusionAccumulator::new(2, 2).unwrap();
+        let mut data = [0.0; 8];
+        data[4 + 3] = f32::NAN; // channel 1, pixel (1, 1): never sampled below
+        acc.add_view(
+            &[0, 0, -1, -1],
+            [2, 2],
+            &map(&data),
+            Sampling::Nearest,
+            None,
+        )
+        .unwrap();
+        let err = acc
+            .add_view(
+                &[1, 1, -1, -1],
+                [2, 2],
+                &map(&data),
+                Sampling::Nearest,
+                None,
+            )
+            .unwrap_err();
+        assert!(err.to_string().contains("channel 1"), "{err}");
+        assert!(acc.finish().is_err());
     }
 
     #[test]
