@@ -10,15 +10,19 @@
 //! (`align_corners=False`, as `torch.nn.functional.interpolate`), then the nearest feature pixel
 //! or a bilinear blend of the four around it (clamped at the edges).
 //!
-//! The running sums are stored channel-major (`C × N`): a view is accumulated one channel plane
-//! at a time, so each thread reads one `h × w` plane (it fits in cache) and writes one contiguous
-//! row of sums; channels are independent, so the result does not depend on the thread count and
-//! sums are added in view order.
+//! A view is added in two cache-friendly passes. (1) Gather: in parallel over channels, each
+//! thread reads one `h × w` plane in pixel order (forwards, so the prefetcher streams it and
+//! every line of the map is fetched once) and writes the samples of the `M` visible points into
+//! one row of a `C × M` buffer kept between views. (2) Scatter: in parallel over fixed chunks of
+//! points, each visible point's `C` samples are added to its row of the point-major `N × C`
+//! running sums (a point's channels are contiguous, so it costs `C·4` bytes of sums traffic, not
+//! `C` cache lines). Every sum is updated by one thread, in view order: the result does not
+//! depend on the thread count. Memory: `N × C` sums plus the `M × C` buffer (`M ≤ N`).
 
 use rayon::prelude::*;
 
 use crate::error::{check_finite, GeomError, Result};
-use crate::parallel::{self, CHUNK};
+use crate::parallel;
 
 /// How a feature map is sampled at a projected pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -42,12 +46,19 @@ pub struct FeatureMap<'a> {
     pub width: usize,
 }
 
-/// One visible point's sample: up to four flat feature-pixel indices and their weights.
-#[derive(Debug, Clone, Copy)]
-struct Sample {
-    point: usize,
-    index: [usize; 4],
-    weight: [f32; 4],
+/// The feature-map taps of the visible points of one view, in ascending point order.
+#[derive(Debug, Default)]
+struct Samples {
+    /// `(M,)` the point of each sample.
+    points: Vec<usize>,
+    /// Taps per sample: 1 (nearest) or 4 (bilinear).
+    taps: usize,
+    /// `(M, taps)` flat feature-pixel indices.
+    index: Vec<usize>,
+    /// `(M, taps)` tap weights (bilinear weight × view weight).
+    weight: Vec<f32>,
+    /// The samples sorted by their first tap's pixel (ties by sample).
+    order: Vec<usize>,
 }
 
 /// Per-point running sums of features over views, and of the views that saw each point.
@@ -55,16 +66,16 @@ struct Sample {
 pub struct FusionAccumulator {
     num_points: usize,
     channels: usize,
-    /// `C × N` channel-major sums of weighted features.
+    /// `N × C` point-major sums of weighted features.
     sums: Vec<f32>,
     /// `(N,)` sums of view weights (1 per view without weighting).
     weights: Vec<f32>,
     /// `(N,)` number of views that saw each point.
     counts: Vec<u32>,
     views: usize,
-    /// Set when a view sampled a non-finite feature: its sums were partly added, so the
-    /// accumulator refuses further use.
-    poisoned: bool,
+    /// The per-view `C × M` gather buffer, kept between views (fresh pages cost more than the
+    /// gather itself).
+    scratch: Vec<f32>,
 }
 
 /// The fused features of the points seen at least once.
@@ -92,19 +103,8 @@ impl FusionAccumulator {
             weights: vec![0.0; num_points],
             counts: vec![0; num_points],
             views: 0,
-            poisoned: false,
+            scratch: Vec::new(),
         })
-    }
-
-    fn check_usable(&self) -> Result<()> {
-        if self.poisoned {
-            return Err(GeomError::value(
-                "features",
-                "of an earlier view were not finite; this accumulator holds partial sums and \
-                 cannot be used any more",
-            ));
-        }
-        Ok(())
     }
 
     /// Number of points N.
@@ -142,9 +142,8 @@ impl FusionAccumulator {
     /// * `weights`: optional `(N,)` non-negative per-point weight of this view (e.g. by viewing
     ///   angle or distance); `None` is the paper's plain average.
     ///
-    /// Errors leave the accumulator unchanged, except a non-finite feature value at a sampled
-    /// pixel (found during accumulation, so that maps are not scanned twice): the view is then
-    /// partly added and the accumulator refuses every later call.
+    /// Errors (including a non-finite feature at a sampled pixel; unsampled pixels are not
+    /// read) leave the accumulator unchanged.
     pub fn add_view(
         &mut self,
         pixels: &[i64],
@@ -153,7 +152,6 @@ impl FusionAccumulator {
         sampling: Sampling,
         weights: Option<&[f32]>,
     ) -> Result<()> {
-        self.check_usable()?;
         let n = self.num_points;
         if pixels.len() != 2 * n {
             return Err(GeomError::shape(
@@ -227,46 +225,20 @@ impl FusionAccumulator {
             ));
         }
         let samples = samples(pixels, [sy, sx], [h, w], sampling, weights);
-        let taps = match sampling {
-            Sampling::Nearest => 1,
-            Sampling::Bilinear => 4,
-        };
-        let plane = h * w;
-        let bad_channel = parallel::install(|| {
-            self.sums
-                .par_chunks_mut(n.max(1))
-                .enumerate()
-                .filter_map(|(c, row)| {
-                    let feature = &data[c * plane..(c + 1) * plane];
-                    let mut finite = true;
-                    for s in &samples {
-                        let mut value = 0.0_f32;
-                        for t in 0..taps {
-                            value += s.weight[t] * feature[s.index[t]];
-                        }
-                        finite &= value.is_finite();
-                        row[s.point] += value;
-                    }
-                    if finite {
-                        None
-                    } else {
-                        Some(c)
-                    }
-                })
-                .min()
-        });
-        if let Some(c) = bad_channel {
-            self.poisoned = true;
-            return Err(GeomError::value(
-                "features",
-                format!(
-                    "must be finite, found a non-finite value at a sampled pixel of channel {c}"
-                ),
-            ));
+        let needed = samples.points.len() * self.channels;
+        if self.scratch.len() < needed {
+            self.scratch.resize(needed, 0.0);
         }
-        for s in &samples {
-            self.counts[s.point] += 1;
-            self.weights[s.point] += weights.map_or(1.0, |wts| wts[s.point]);
+        let mut gathered = std::mem::take(&mut self.scratch);
+        let result = gather(&samples, features, &mut gathered[..needed]);
+        if result.is_ok() {
+            self.scatter(&samples, &gathered[..needed]);
+        }
+        self.scratch = gathered;
+        result?;
+        for &p in &samples.points {
+            self.counts[p] += 1;
+            self.weights[p] += weights.map_or(1.0, |wts| wts[p]);
         }
         self.views += 1;
         Ok(())
@@ -277,96 +249,161 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added.
     pub fn finish(&self) -> Result<Fused> {
-        self.check_usable()?;
-        // Blocks of 64 seen points: the block's sums are read as short contiguous runs of each
-        // channel row and written as whole output rows (a cache-friendly transpose).
-        const BLOCK: usize = 64;
         if self.views == 0 {
             return Err(GeomError::value(
                 "views",
                 "must contain at least one view, got none",
             ));
         }
-        let n = self.num_points;
         let c = self.channels;
         let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
-        let seen: Vec<usize> = (0..n).filter(|&i| mask[i]).collect();
+        let seen: Vec<usize> = (0..self.num_points).filter(|&i| mask[i]).collect();
         let mut features = vec![0.0_f32; seen.len() * c];
         parallel::install(|| {
             features
-                .par_chunks_mut(BLOCK * c)
-                .zip(seen.par_chunks(BLOCK))
-                .for_each(|(out, block)| {
-                    for ch in 0..c {
-                        let row = &self.sums[ch * n..(ch + 1) * n];
-                        for (k, &p) in block.iter().enumerate() {
-                            out[k * c + ch] = row[p] / self.weights[p];
-                        }
+                .par_chunks_mut(c)
+                .zip(seen.par_iter())
+                .with_min_len(64)
+                .for_each(|(out, &p)| {
+                    let total = self.weights[p];
+                    for (o, s) in out.iter_mut().zip(&self.sums[p * c..(p + 1) * c]) {
+                        *o = s / total;
                     }
                 });
         });
         Ok(Fused { features, mask })
     }
+
+    /// Adds the `C × M` gathered samples into the point-major sums (pass 2).
+    fn scatter(&mut self, samples: &Samples, gathered: &[f32]) {
+        // Points per parallel task; fixed, so the split never depends on the thread count.
+        const POINTS: usize = 1024;
+        let c = self.channels;
+        let m = samples.points.len();
+        if m == 0 {
+            return;
+        }
+        let points = &samples.points;
+        parallel::install(|| {
+            self.sums
+                .par_chunks_mut(POINTS * c)
+                .enumerate()
+                .for_each(|(chunk, rows)| {
+                    let first = chunk * POINTS;
+                    let lo = points.partition_point(|&p| p < first);
+                    let hi = points.partition_point(|&p| p < first + POINTS);
+                    // Row by row (contiguous adds); the C lines of `gathered` that a block of
+                    // samples reads stay in L1 across the block.
+                    for k in lo..hi {
+                        let row = &mut rows[(points[k] - first) * c..(points[k] - first + 1) * c];
+                        for (ch, sum) in row.iter_mut().enumerate() {
+                            *sum += gathered[ch * m + k];
+                        }
+                    }
+                });
+        });
+    }
 }
 
-/// The feature-map samples of the visible points of one view, in point order.
+/// Pass 1: the `C × M` samples of every channel, or the first channel with a non-finite sample.
+fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) -> Result<()> {
+    let m = samples.points.len();
+    let plane = features.height * features.width;
+    if m == 0 {
+        return Ok(());
+    }
+    let taps = samples.taps;
+    let bad_channel = parallel::install(|| {
+        gathered
+            .par_chunks_mut(m)
+            .enumerate()
+            .filter_map(|(c, out)| {
+                let feature = &features.data[c * plane..(c + 1) * plane];
+                let mut finite = true;
+                // Visit samples in pixel order (`order`): the plane is then read forwards, which
+                // the hardware prefetcher follows; the writes land in a row of M values that
+                // stays in cache.
+                for &k in &samples.order {
+                    let value: f32 = (0..taps)
+                        .map(|t| {
+                            samples.weight[k * taps + t] * feature[samples.index[k * taps + t]]
+                        })
+                        .sum();
+                    finite &= value.is_finite();
+                    out[k] = value;
+                }
+                (!finite).then_some(c)
+            })
+            .min()
+    });
+    match bad_channel {
+        None => Ok(()),
+        Some(c) => Err(GeomError::value(
+            "features",
+            format!("must be finite, found a non-finite value at a sampled pixel of channel {c}"),
+        )),
+    }
+}
+
+/// The feature-map taps of the visible points of one view, in point order.
 fn samples(
     pixels: &[i64],
     scale: [f64; 2],
     size: [usize; 2],
     sampling: Sampling,
     weights: Option<&[f32]>,
-) -> Vec<Sample> {
+) -> Samples {
     let n = pixels.len() / 2;
     let [h, w] = size;
     // Continuous feature coordinate of a pixel centre, clamped to the map's centres.
     let coord =
         |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
-    parallel::install(|| {
-        (0..n)
-            .into_par_iter()
-            .with_min_len(CHUNK)
-            .filter_map(|i| {
-                let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-                if r < 0 || c < 0 {
-                    return None;
-                }
-                let wt = weights.map_or(1.0, |wts| wts[i]);
-                if wt == 0.0 {
-                    return None;
-                }
-                let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
-                Some(match sampling {
-                    Sampling::Nearest => {
-                        // Nearest centre: floor((x + 0.5)·s) before clamping, i.e. round(x_f)
-                        // with halves going up.
-                        let (fy, fx) = ((y + 0.5).floor() as usize, (x + 0.5).floor() as usize);
-                        let (fy, fx) = (fy.min(h - 1), fx.min(w - 1));
-                        Sample {
-                            point: i,
-                            index: [fy * w + fx, 0, 0, 0],
-                            weight: [wt, 0.0, 0.0, 0.0],
-                        }
-                    }
-                    Sampling::Bilinear => {
-                        let (y0, x0) = (y.floor() as usize, x.floor() as usize);
-                        let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
-                        let (ty, tx) = ((y - y0 as f64) as f32, (x - x0 as f64) as f32);
-                        Sample {
-                            point: i,
-                            index: [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1],
-                            weight: [
-                                wt * (1.0 - ty) * (1.0 - tx),
-                                wt * (1.0 - ty) * tx,
-                                wt * ty * (1.0 - tx),
-                                wt * ty * tx,
-                            ],
-                        }
-                    }
-                })
-            })
-            .collect()
-    })
+    let taps = match sampling {
+        Sampling::Nearest => 1,
+        Sampling::Bilinear => 4,
+    };
+    let mut out = Samples {
+        taps,
+        ..Samples::default()
+    };
+    for i in 0..n {
+        let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+        if r < 0 || c < 0 {
+            continue;
+        }
+        let wt = weights.map_or(1.0, |wts| wts[i]);
+        if wt == 0.0 {
+            continue;
+        }
+        let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
+        out.points.push(i);
+        match sampling {
+            Sampling::Nearest => {
+                // The nearest centre, halves going up: floor(x_f + 0.5) = floor((x + 0.5)·s)
+                // inside the map.
+                let (fy, fx) = ((y + 0.5).floor() as usize, (x + 0.5).floor() as usize);
+                out.index.push(fy.min(h - 1) * w + fx.min(w - 1));
+                out.weight.push(wt);
+            }
+            Sampling::Bilinear => {
+                let (y0, x0) = (y.floor() as usize, x.floor() as usize);
+                let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
+                let (ty, tx) = ((y - y0 as f64) as f32, (x - x0 as f64) as f32);
+                out.index
+                    .extend([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1]);
+                out.weight.extend([
+                    wt * (1.0 - ty) * (1.0 - tx),
+                    wt * (1.0 - ty) * tx,
+                    wt * ty * (1.0 - tx),
+                    wt * ty * tx,
+                ]);
+            }
+        }
+    }
+    out.order = (0..out.points.len()).collect();
+    let first_tap = |k: &usize| out.index[k * taps];
+    out.order.sort_by_key(first_tap);
+    out
 }
 
 #[cfg(test)]
@@ -413,7 +450,7 @@ mod tests {
     }
 
     #[test]
-    fn non_finite_sampled_feature_poisons() {
+    fn non_finite_sampled_feature_is_rejected_without_side_effects() {
         let mut acc = FusionAccumulator::new(2, 2).unwrap();
         let mut data = [0.0; 8];
         data[4 + 3] = f32::NAN; // channel 1, pixel (1, 1): never sampled below
@@ -435,7 +472,8 @@ mod tests {
             )
             .unwrap_err();
         assert!(err.to_string().contains("channel 1"), "{err}");
-        assert!(acc.finish().is_err());
+        assert_eq!(acc.num_views(), 1);
+        assert_eq!(acc.finish().unwrap().features, vec![0.0, 0.0]);
     }
 
     #[test]

@@ -1,0 +1,175 @@
+"""Project + fuse benchmark: ggsd (Rust) vs a vectorised NumPy implementation of the same
+algorithm, on the same inputs in the same run; and mesh depth rendering.
+
+    python benchmarks/bench_fusion.py [--views 50] [--points 200000] [--channels 512]
+
+Inputs (seeded, generated here): a 6 × 5 × 3 m furnished room tessellated into ~100k triangles,
+points sampled on it, cameras inside it; depth rendered from the mesh with ggsd (ScanNet-like
+uint16 mm at 240×320, ScanNet intrinsics scaled); 240×320 feature maps (a pool of distinct random
+maps cycled over the views, to keep memory bounded). Both implementations use OpenScene's ScanNet
+settings (0.25·D occlusion test, 10-pixel border, nearest sampling) and must agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import _scenes
+import numpy as np
+
+from ggsd import fusion, geom
+
+SIZE = (240, 320)
+
+
+def numpy_fuse(points, views, border=10, rel=0.25, scale=1000.0):
+    """OpenScene's fusion, vectorised NumPy.
+
+    Point-major (N, C) sums with ``np.take`` gathers: the fastest NumPy layout measured (about 5×
+    faster than channel-major sums with fancy-index scatters).
+    """
+    n = len(points)
+    channels = views[0].features.shape[0]
+    sums = np.zeros((n, channels), np.float32)
+    counts = np.zeros(n, np.int64)
+    homogeneous = np.concatenate([points, np.ones((n, 1))], axis=1)
+    for view in views:
+        m = view.world_to_camera
+        k = view.intrinsics
+        cam = homogeneous @ m[:3].T
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.round((k[0, 0] * cam[:, 0] + k[0, 1] * cam[:, 1]) / z + k[0, 2])
+            v = np.round(k[1, 1] * cam[:, 1] / z + k[1, 2])
+        h, w = view.image_size
+        inside = (z > 0) & (u >= border) & (u < w - border) & (v >= border) & (v < h - border)
+        idx = np.flatnonzero(inside)
+        rows, cols = v[idx].astype(np.int64), u[idx].astype(np.int64)
+        d = view.depth[rows, cols].astype(np.float64) / scale
+        keep = (d > 0) & (np.abs(z[idx] - d) <= rel * d)
+        idx, rows, cols = idx[keep], rows[keep], cols[keep]
+        fh, fw = view.features.shape[1:]
+        fr = np.minimum(((rows + 0.5) * fh / h).astype(np.int64), fh - 1)
+        fc = np.minimum(((cols + 0.5) * fw / w).astype(np.int64), fw - 1)
+        flat = view.features.reshape(channels, -1)
+        sums[idx] += np.take(flat, fr * fw + fc, axis=1).T
+        counts[idx] += 1
+    mask = counts > 0
+    return (sums[mask] / counts[mask, None]).astype(np.float16), mask
+
+
+def memory_bandwidth(nbytes=512 * 2**20, repeats=3):
+    """Bytes/s of a large NumPy copy (read + write counted), best of ``repeats``."""
+    src = np.ones(nbytes // 4, np.float32)
+    dst = np.empty_like(src)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.copyto(dst, src)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * nbytes / best
+
+
+def timed(fn, repeats):
+    times = []
+    result = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return result, min(times)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--views", type=int, default=50)
+    parser.add_argument("--points", type=int, default=200_000)
+    parser.add_argument("--channels", type=int, default=512)
+    parser.add_argument("--triangles", type=int, default=100_000)
+    parser.add_argument("--feature-pool", type=int, default=2, help="distinct feature maps")
+    parser.add_argument("--repeats", type=int, default=2, help="timed runs (best is reported)")
+    args = parser.parse_args()
+
+    t0 = time.perf_counter()
+    vertices, faces = _scenes.room_mesh(args.triangles)
+    points = _scenes.sample_surface(vertices, faces, args.points, seed=1)
+    poses = _scenes.room_cameras(args.views, seed=2)
+    k = geom.scale_intrinsics(
+        geom.intrinsics_matrix(577.870605, 577.870605, 319.5, 239.5), (480, 640), SIZE
+    )
+    mesh = geom.MeshRaycaster(vertices, faces)
+    rng = np.random.default_rng(3)
+    pool = [
+        rng.standard_normal((args.channels, *SIZE), dtype=np.float32)
+        for _ in range(args.feature_pool)
+    ]
+    views = []
+    for i, pose in enumerate(poses):
+        world_to_camera = geom.invert_pose(pose)
+        depth = mesh.render_depth(k, world_to_camera, SIZE).depth
+        views.append(
+            fusion.View(
+                pool[i % len(pool)],
+                k,
+                world_to_camera,
+                np.round(depth * 1000).astype(np.uint16),
+                SIZE,
+            )
+        )
+    print(
+        f"inputs: {len(points):,} points, {mesh.num_triangles:,} triangles, {len(views)} views of "
+        f"{args.channels}×{SIZE[0]}×{SIZE[1]} float32 features  [{time.perf_counter() - t0:.1f} s]"
+    )
+
+    ours, t_ours = timed(lambda: fusion.fuse(points, views, border=10), args.repeats)
+    (ref_features, ref_mask), t_numpy = timed(lambda: numpy_fuse(points, views), 1)
+    assert np.array_equal(ours.mask, ref_mask), "mask differs from the NumPy implementation"
+    assert np.allclose(
+        ours.features.astype(np.float32), ref_features.astype(np.float32), rtol=2e-3, atol=1e-3
+    ), "features differ from the NumPy implementation"
+
+    visible = int(ours.counts.sum())
+    feature_bytes = sum(v.features.nbytes for v in views)
+    # Minimum traffic: each feature map read once, each visible (point, channel) sum read and
+    # written, the output written once.
+    traffic = feature_bytes + 8 * visible * args.channels + ours.features.nbytes
+    bandwidth = memory_bandwidth()
+
+    print(
+        f"seen points: {int(ours.mask.sum()):,} / {len(points):,}; "
+        f"{visible / len(views):,.0f} visible points per view; threads {geom.num_threads()}"
+    )
+    print()
+    print(f"{'project + fuse':<28}{'time (s)':>10}{'ms/view':>10}{'GB/s':>8}{'vs NumPy':>10}")
+    for name, t in (("NumPy (vectorised)", t_numpy), ("ggsd (Rust)", t_ours)):
+        print(
+            f"{name:<28}{t:>10.2f}{1e3 * t / len(views):>10.1f}{traffic / t / 1e9:>8.2f}"
+            f"{t_numpy / t:>9.1f}×"
+        )
+    print(
+        f"memory bandwidth (NumPy copy, read+write): {bandwidth / 1e9:.2f} GB/s; ggsd reaches "
+        f"{100 * traffic / t_ours / bandwidth:.0f}% of it (traffic {traffic / 1e9:.2f} GB)"
+    )
+    print()
+
+    big = geom.scale_intrinsics(k, SIZE, (480, 640))
+    t0 = time.perf_counter()
+    mesh = geom.MeshRaycaster(vertices, faces)
+    t_build = time.perf_counter() - t0
+    renders = 5
+    t0 = time.perf_counter()
+    hits = 0
+    for pose in poses[:renders]:
+        hits += int(mesh.render_depth(big, geom.invert_pose(pose), (480, 640)).hit.sum())
+    t_render = (time.perf_counter() - t0) / renders
+    print(f"render_depth 640×480, {mesh.num_triangles:,} triangles:")
+    print(
+        f"  BVH build {1e3 * t_build:.1f} ms; {1e3 * t_render:.1f} ms per view "
+        f"({hits / renders / (480 * 640):.0%} of rays hit)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
