@@ -15,9 +15,9 @@ from __future__ import annotations
 import argparse
 import time
 
-import _scenes
 import numpy as np
 
+import _scenes
 from ggsd import fusion, geom
 
 SIZE = (240, 320)

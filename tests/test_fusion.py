@@ -197,7 +197,7 @@ class TestFuse:
             fusion.fuse(points, [fusion.View(views[0].features, K, singular, views[0].depth)])
         nan = views[0].features.copy()
         nan[3] = np.nan
-        with pytest.raises(GeomError, match="features must be finite.*channel 3"):
+        with pytest.raises(GeomError, match=r"features must be finite.*channel 3"):
             fusion.fuse(points, [fusion.View(nan, K, np.eye(4), views[0].depth)])
         with pytest.raises(GeomError, match="neither depth nor image_size"):
             fusion.fuse(points, [fusion.View(views[0].features, K, np.eye(4))])
@@ -323,3 +323,39 @@ class TestFuseScene:
             )
         with pytest.raises(DataError, match=r"no \.npy or \.pt"):
             fusion.PrecomputedFeatures(tmp_path / "nothing")
+
+
+class TestFusionAccumulator:
+    def test_streaming_equals_fuse_and_errors_leave_it_unchanged(self, scene):
+        points, views = scene
+        acc = fusion.FusionAccumulator(len(points), 5)
+        with pytest.raises(GeomError, match="at least one view"):
+            acc.result()
+        for view in views:
+            p = geom.project_points(
+                points, view.intrinsics, view.world_to_camera, view.image_size, depth=view.depth
+            )
+            acc.add(p, view.features)
+            bad = view.features.copy()
+            bad[:] = np.inf
+            if p.num_visible:
+                with pytest.raises(GeomError, match="finite"):
+                    acc.add(p, bad)
+            with pytest.raises(ShapeError):
+                acc.add(p, view.features[:4])
+        assert acc.num_views == len(views)
+        got = acc.result(np.float32)
+        want = fusion.fuse(points, views, dtype=np.float32)
+        np.testing.assert_array_equal(got.features, want.features)
+        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.counts, want.counts)
+
+    def test_pickles_its_result_not_itself(self, scene):
+        import pickle
+
+        points, views = scene
+        fused = fusion.fuse(points, views[:2])
+        again = pickle.loads(pickle.dumps(fused))
+        np.testing.assert_array_equal(again.features, fused.features)
+        with pytest.raises(TypeError):
+            pickle.dumps(fusion.FusionAccumulator(3, 2))

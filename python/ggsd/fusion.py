@@ -44,7 +44,7 @@ from typing import Any, Callable, Iterable, Iterator, Optional, Protocol, Sequen
 import numpy as np
 
 from ggsd import _geom
-from ggsd._validate import check_shape, float_array, positive_int, to_numpy
+from ggsd._validate import check_shape, float_array, int_array, positive_int, to_numpy
 from ggsd.errors import DataError, GeomError, ShapeError
 from ggsd.geom.camera import Projection, invert_pose, is_valid_pose, project_points
 
@@ -134,6 +134,76 @@ def _out_dtype(dtype: Any) -> np.dtype:
     return out
 
 
+class FusionAccumulator:
+    """Streaming fusion state: per-point sums of teacher features and view counts (Rust).
+
+    Memory is O(points × channels) whatever the number of views; :func:`fuse` is a loop over
+    this class. Not picklable (it holds native state); its :meth:`result` is.
+
+    Args:
+        num_points: N, the points of the cloud.
+        channels: C, the teacher's feature width.
+    """
+
+    def __init__(self, num_points: int, channels: int) -> None:
+        self._native = _geom.FusionAccumulator(
+            positive_int("num_points", num_points, minimum=0, maximum=2**62),
+            positive_int("channels", channels),
+        )
+
+    @property
+    def num_views(self) -> int:
+        """Views added so far."""
+        return int(self._native.num_views)
+
+    def add(
+        self,
+        projection: Projection,
+        features: Any,
+        *,
+        sampling: str = "nearest",
+        weights: Optional[Any] = None,
+    ) -> None:
+        """Adds one view (the GIL is released while it runs).
+
+        Args:
+            projection: the view's :func:`ggsd.geom.project_points` result for the N points.
+            features: (C, h, w) float features of the view, covering ``projection.image_size``'s
+                field of view (same aspect ratio within 2%).
+            sampling: ``"nearest"`` or ``"bilinear"`` (see :func:`fuse`).
+            weights: optional (N,) non-negative weight of this view per point.
+
+        Raises:
+            ShapeError: wrong channels, aspect ratio or number of points.
+            GeomError: a non-finite feature at a sampled pixel, negative weights. The
+                accumulator is unchanged after an error.
+        """
+        if sampling not in ("nearest", "bilinear"):
+            raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
+        n = int(self._native.num_points)
+        pixels = int_array("pixels", projection.pixels, (n, 2))
+        w = None if weights is None else float_array("weights", weights, (n,))
+        self._native.add_view(
+            pixels,
+            projection.image_size,
+            _feature_map(features, int(self._native.channels)),
+            bilinear=sampling == "bilinear",
+            weights=w,
+        )
+
+    def result(self, dtype: Any = np.float16) -> FusedFeatures:
+        """The mean features of the points seen so far (float16 or float32) and their mask.
+
+        Raises:
+            GeomError: no view was added.
+        """
+        out_dtype = _out_dtype(dtype)
+        mean, mask = self._native.finish()
+        return FusedFeatures(
+            mean.astype(out_dtype, copy=False), mask, self._native.counts(), self.num_views
+        )
+
+
 def fuse(
     points: Any,
     views: Iterable[View],
@@ -184,12 +254,12 @@ def fuse(
         raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
     if channels is not None:
         channels = positive_int("channels", channels)
-    accumulator: Optional[_geom.FusionAccumulator] = None
+    accumulator: Optional[FusionAccumulator] = None
     for index, view in enumerate(views):
         features = _feature_map(view.features, channels)
         if accumulator is None:
             channels = int(features.shape[0])
-            accumulator = _geom.FusionAccumulator(array.shape[0], channels)
+            accumulator = FusionAccumulator(array.shape[0], channels)
         size = view.image_size
         if size is None:
             if view.depth is None:
@@ -206,22 +276,11 @@ def fuse(
             absolute_depth_tolerance=absolute_depth_tolerance,
             border=border,
         )
-        weights = None
-        if weighting is not None:
-            weights = float_array("weights", weighting(projection, view), (array.shape[0],))
-        accumulator.add_view(
-            projection.pixels,
-            projection.image_size,
-            features,
-            bilinear=sampling == "bilinear",
-            weights=weights,
-        )
+        weights = None if weighting is None else weighting(projection, view)
+        accumulator.add(projection, features, sampling=sampling, weights=weights)
     if accumulator is None:
         raise GeomError("views must contain at least one view, got none")
-    mean, mask = accumulator.finish()
-    return FusedFeatures(
-        mean.astype(out_dtype, copy=False), mask, accumulator.counts(), accumulator.num_views
-    )
+    return accumulator.result(out_dtype)
 
 
 class FrameLike(Protocol):
@@ -469,6 +528,7 @@ __all__ = [
     "Frame",
     "FrameLike",
     "FusedFeatures",
+    "FusionAccumulator",
     "ImageFeatureExtractor",
     "PrecomputedFeatures",
     "View",

@@ -173,7 +173,7 @@ impl Camera {
     }
 
     /// Inverse of the (validated, invertible) 3×3 part of the pose, row-major.
-    fn rotation_inverse(&self) -> [f64; 9] {
+    pub(crate) fn rotation_inverse(&self) -> [f64; 9] {
         let m = &self.world_to_camera;
         let a = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
         let det = det3(&a);

@@ -9,8 +9,8 @@
 //! row)` of [`crate::Camera`]'s convention, so a rendered surface point projects back exactly onto
 //! the pixel that saw it. Triangles are two-sided.
 
-use parry3d::query::{Ray, RayCast};
-use parry3d::shape::{FeatureId, TriMesh};
+use parry3d::query::Ray;
+use parry3d::shape::{CompositeShapeRef, TriMesh};
 use rayon::prelude::*;
 
 use crate::camera::Camera;
@@ -107,7 +107,7 @@ impl MeshRaycaster {
     #[must_use]
     pub fn render_depth(&self, camera: &Camera) -> DepthRender {
         let [height, width] = camera.image_size;
-        let num_triangles = self.mesh.indices().len() as u32;
+        let inv = camera.rotation_inverse();
         let mut depth = vec![0.0_f32; height * width];
         let mut triangle_ids = vec![-1_i64; height * width];
         let center = camera.center();
@@ -118,25 +118,23 @@ impl MeshRaycaster {
                 .zip(triangle_ids.par_chunks_mut(width))
                 .enumerate()
                 .for_each(|(row, (depth_row, id_row))| {
+                    let y = (row as f64 - camera.cy) / camera.fy;
                     for col in 0..width {
-                        let (_, d) = camera.ray(col as f64, row as f64);
+                        let x = (col as f64 - camera.cx - camera.skew * y) / camera.fx;
+                        // Camera ray (x, y, 1) in world axes: its time of impact is the depth z.
+                        let d = [
+                            inv[0] * x + inv[1] * y + inv[2],
+                            inv[3] * x + inv[4] * y + inv[5],
+                            inv[6] * x + inv[7] * y + inv[8],
+                        ];
                         let dir = Vector::new(d[0] as Real, d[1] as Real, d[2] as Real);
-                        // Direction scaled to camera z = 1: the time of impact is the depth.
                         let ray = Ray::new(origin, dir);
-                        if let Some(hit) =
-                            self.mesh
-                                .cast_local_ray_and_get_normal(&ray, Real::MAX, true)
+                        // The BVH traversal without normals: time of impact and triangle index.
+                        if let Some((face, toi)) =
+                            CompositeShapeRef(&self.mesh).cast_local_ray(&ray, Real::MAX, true)
                         {
-                            if let FeatureId::Face(f) = hit.feature {
-                                // parry reports back-face hits as `F + face`.
-                                let face = if f >= num_triangles {
-                                    f - num_triangles
-                                } else {
-                                    f
-                                };
-                                depth_row[col] = hit.time_of_impact;
-                                id_row[col] = i64::from(face);
-                            }
+                            depth_row[col] = toi;
+                            id_row[col] = i64::from(face);
                         }
                     }
                 });

@@ -1,0 +1,303 @@
+//! Integration tests of projection, fusion and mesh rendering against brute-force oracles.
+
+use ggsd_geom::{
+    project_points, Camera, Depth, DepthTest, FeatureMap, FusionAccumulator, MeshRaycaster,
+    Sampling,
+};
+use proptest::prelude::*;
+
+const EYE: [f64; 16] = [
+    1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+];
+
+/// A rigid pose from Euler angles and a translation.
+fn pose(a: f64, b: f64, c: f64, t: [f64; 3]) -> [f64; 16] {
+    let (sa, ca) = a.sin_cos();
+    let (sb, cb) = b.sin_cos();
+    let (sc, cc) = c.sin_cos();
+    let r = [
+        [cb * cc, -cb * sc, sb],
+        [sa * sb * cc + ca * sc, -sa * sb * sc + ca * cc, -sa * cb],
+        [-ca * sb * cc + sa * sc, ca * sb * sc + sa * cc, ca * cb],
+    ];
+    [
+        r[0][0], r[0][1], r[0][2], t[0], r[1][0], r[1][1], r[1][2], t[1], r[2][0], r[2][1],
+        r[2][2], t[2], 0.0, 0.0, 0.0, 1.0,
+    ]
+}
+
+/// Oracle: the documented formulas, one point at a time.
+fn oracle_pixel(
+    p: &[f64],
+    k: &[f64; 9],
+    m: &[f64; 16],
+    size: [usize; 2],
+    border: i64,
+    depth: Option<(&[u16], f64)>,
+) -> Option<(i64, i64)> {
+    let x = m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3];
+    let y = m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7];
+    let z = m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11];
+    if z <= 0.0 {
+        return None;
+    }
+    let u = ((k[0] * x + k[1] * y) / z + k[2]).round_ties_even();
+    let v = ((k[4] * y) / z + k[5]).round_ties_even();
+    let (h, w) = (size[0] as f64, size[1] as f64);
+    let b = border as f64;
+    if u < b || u >= w - b || v < b || v >= h - b {
+        return None;
+    }
+    let (row, col) = (v as i64, u as i64);
+    if let Some((image, scale)) = depth {
+        let d = f64::from(image[row as usize * size[1] + col as usize]) / scale;
+        if d <= 0.0 || (z - d).abs() > 0.25 * d {
+            return None;
+        }
+    }
+    Some((row, col))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+
+    #[test]
+    fn projection_matches_oracle(
+        angles in prop::array::uniform3(-3.2f64..3.2),
+        t in prop::array::uniform3(-1.0f64..1.0),
+        coords in prop::collection::vec(-3.0f64..3.0, 300..900),
+        border in 0usize..5,
+        seed in 0u64..1000,
+    ) {
+        let n = coords.len() / 3;
+        let points = &coords[..3 * n];
+        let k = [40.0, 0.3, 15.5, 0.0, 41.0, 11.5, 0.0, 0.0, 1.0];
+        let m = pose(angles[0], angles[1], angles[2], [t[0], t[1], t[2] + 2.0]);
+        let size = [24, 32];
+        let cam = Camera::new(&k, &m, size).unwrap();
+        let depth: Vec<u16> = (0..size[0] * size[1])
+            .map(|i| ((i as u64 * 2_654_435_761 + seed) % 4000) as u16)
+            .collect();
+        let test = DepthTest {
+            depth: Depth::Raw { values: &depth, scale: 1000.0 },
+            relative_tolerance: 0.25,
+            absolute_tolerance: 0.0,
+        };
+        for with_depth in [false, true] {
+            let got = project_points(points, &cam, with_depth.then_some(&test), border).unwrap();
+            for i in 0..n {
+                let expected = oracle_pixel(
+                    &points[3 * i..3 * i + 3], &k, &m, size, border as i64,
+                    with_depth.then_some((&depth[..], 1000.0)),
+                );
+                let pixel = (got.pixels[2 * i], got.pixels[2 * i + 1]);
+                prop_assert_eq!(got.visible[i], expected.is_some());
+                prop_assert_eq!(pixel, expected.unwrap_or((-1, -1)));
+            }
+        }
+    }
+
+    #[test]
+    fn fusion_matches_naive_mean(
+        views in prop::collection::vec(
+            (prop::collection::vec(-1i64..12, 40), prop::collection::vec(-5.0f32..5.0, 3 * 6 * 8)),
+            1..5,
+        ),
+        bilinear in any::<bool>(),
+    ) {
+        // 20 points, 12×16 image, 3-channel 6×8 feature maps (scale 0.5).
+        let (n, c, size) = (20usize, 3usize, [12usize, 16usize]);
+        let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
+        let mut acc = FusionAccumulator::new(n, c).unwrap();
+        let mut sums = vec![0.0f64; n * c];
+        let mut counts = vec![0u32; n];
+        for (raw, data) in &views {
+            // Pixels: negative = unseen; rows in 0..12, cols in 0..16.
+            let pixels: Vec<i64> = raw
+                .chunks(2)
+                .flat_map(|rc| if rc[0] < 0 { [-1, -1] } else { [rc[0], (rc[1] + 4).min(15)] })
+                .collect();
+            let map = FeatureMap { data, channels: c, height: 6, width: 8 };
+            acc.add_view(&pixels, size, &map, sampling, None).unwrap();
+            for i in 0..n {
+                let (r, col) = (pixels[2 * i], pixels[2 * i + 1]);
+                if r < 0 {
+                    continue;
+                }
+                counts[i] += 1;
+                // Pixel centre in feature coordinates, clamped to the centres.
+                let y = ((r as f64 + 0.5) * 0.5 - 0.5).clamp(0.0, 5.0);
+                let x = ((col as f64 + 0.5) * 0.5 - 0.5).clamp(0.0, 7.0);
+                for ch in 0..c {
+                    let at = |yy: usize, xx: usize| f64::from(data[ch * 48 + yy * 8 + xx]);
+                    let value = if bilinear {
+                        let (y0, x0) = (y.floor(), x.floor());
+                        let (ty, tx) = (y - y0, x - x0);
+                        let (y0, x0) = (y0 as usize, x0 as usize);
+                        let (y1, x1) = ((y0 + 1).min(5), (x0 + 1).min(7));
+                        (1.0 - ty) * (1.0 - tx) * at(y0, x0) + (1.0 - ty) * tx * at(y0, x1)
+                            + ty * (1.0 - tx) * at(y1, x0) + ty * tx * at(y1, x1)
+                    } else {
+                        at((y + 0.5).floor() as usize, (x + 0.5).floor() as usize)
+                    };
+                    sums[i * c + ch] += value;
+                }
+            }
+        }
+        let fused = acc.finish().unwrap();
+        prop_assert_eq!(acc.counts(), &counts[..]);
+        let mut row = 0;
+        for i in 0..n {
+            prop_assert_eq!(fused.mask[i], counts[i] > 0);
+            if counts[i] > 0 {
+                for ch in 0..c {
+                    let expected = sums[i * c + ch] / f64::from(counts[i]);
+                    let got = f64::from(fused.features[row * c + ch]);
+                    prop_assert!((got - expected).abs() < 1e-4, "{} vs {}", got, expected);
+                }
+                row += 1;
+            }
+        }
+    }
+}
+
+/// Oracle: Möller–Trumbore against every triangle, `f64`.
+fn oracle_ray(vertices: &[f32], faces: &[i64], o: [f64; 3], d: [f64; 3]) -> Option<(f64, i64)> {
+    let v = |i: i64| {
+        let i = i as usize;
+        [
+            f64::from(vertices[3 * i]),
+            f64::from(vertices[3 * i + 1]),
+            f64::from(vertices[3 * i + 2]),
+        ]
+    };
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let mut best: Option<(f64, i64)> = None;
+    for (f, tri) in faces.chunks(3).enumerate() {
+        let (a, b, c) = (v(tri[0]), v(tri[1]), v(tri[2]));
+        let (e1, e2) = (sub(b, a), sub(c, a));
+        let p = cross(d, e2);
+        let det = dot(p, e1);
+        if det.abs() < 1e-12 {
+            continue;
+        }
+        let s = sub(o, a);
+        let (bu, q) = (dot(p, s) / det, cross(s, e1));
+        let bv = dot(d, q) / det;
+        let t = dot(q, e2) / det;
+        if bu >= 0.0 && bv >= 0.0 && bu + bv <= 1.0 && t > 0.0 && best.is_none_or(|(bt, _)| t < bt)
+        {
+            best = Some((t, i64::try_from(f).unwrap()));
+        }
+    }
+    best
+}
+
+#[test]
+fn render_matches_brute_force() {
+    // A deterministic pseudo-random soup of 30 triangles.
+    let mut state = 12_345_u64;
+    let mut next = || {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 33) as f64 / f64::from(1u32 << 31)) * 2.0 - 1.0
+    };
+    let vertices: Vec<f32> = (0..270).map(|_| (next() * 1.5) as f32).collect();
+    let faces: Vec<i64> = (0..90_i64).collect();
+    let mesh = MeshRaycaster::new(&vertices, &faces).unwrap();
+    let k = [20.0, 0.0, 9.5, 0.0, 20.0, 7.5, 0.0, 0.0, 1.0];
+    let m = pose(0.3, -0.2, 0.1, [0.1, 0.2, 4.0]);
+    let cam = Camera::new(&k, &m, [16, 20]).unwrap();
+    let render = mesh.render_depth(&cam);
+    let (mut hits, mut disagree) = (0, 0);
+    for row in 0..16 {
+        for col in 0..20 {
+            let (o, d) = cam.ray(col as f64, row as f64);
+            let i = row * 20 + col;
+            match oracle_ray(&vertices, &faces, o, d) {
+                Some((t, f)) => {
+                    hits += 1;
+                    if render.triangle_ids[i] < 0 {
+                        disagree += 1;
+                        continue;
+                    }
+                    assert!((f64::from(render.depth[i]) - t).abs() < 1e-3 * t);
+                    if render.triangle_ids[i] != f {
+                        disagree += 1;
+                    }
+                }
+                None => {
+                    if render.triangle_ids[i] >= 0 {
+                        disagree += 1;
+                    } else {
+                        assert!(render.depth[i] == 0.0, "a miss has depth 0");
+                    }
+                }
+            }
+        }
+    }
+    assert!(hits > 40, "only {hits} hits");
+    // Edges and near-coincident surfaces may differ between f32 and f64.
+    assert!(disagree <= 4, "{disagree} of {hits} disagree");
+}
+
+#[test]
+fn render_then_project_hides_the_back_surface() {
+    // Front 1×1 m square at z = 2, back 10×10 m square at z = 4.
+    let vertices = [
+        -0.5, -0.5, 2.0, 0.5, -0.5, 2.0, 0.5, 0.5, 2.0, -0.5, 0.5, 2.0, -5.0, -5.0, 4.0, 5.0, -5.0,
+        4.0, 5.0, 5.0, 4.0, -5.0, 5.0, 4.0,
+    ];
+    let faces = [0, 1, 2, 0, 2, 3, 4, 5, 6, 4, 6, 7];
+    let mesh = MeshRaycaster::new(&vertices, &faces).unwrap();
+    let k = [40.0, 0.0, 39.5, 0.0, 40.0, 29.5, 0.0, 0.0, 1.0];
+    let cam = Camera::new(&k, &EYE, [60, 80]).unwrap();
+    let render = mesh.render_depth(&cam);
+    let test = DepthTest {
+        depth: Depth::Metres(&render.depth),
+        relative_tolerance: 0.05,
+        absolute_tolerance: 0.0,
+    };
+    // Front centre, back centre (hidden), back corner region (visible).
+    let points = [0.0, 0.0, 2.0, 0.0, 0.0, 4.0, 2.5, 2.0, 4.0];
+    let p = project_points(&points, &cam, Some(&test), 0).unwrap();
+    assert_eq!(p.visible, vec![true, false, true]);
+    let no_depth = project_points(&points, &cam, None, 0).unwrap();
+    assert_eq!(no_depth.visible, vec![true, true, true]);
+}
+
+#[test]
+fn bad_inputs_are_errors() {
+    let k = [40.0, 0.0, 39.5, 0.0, 40.0, 29.5, 0.0, 0.0, 1.0];
+    let mut singular = EYE;
+    singular[0] = 0.0;
+    assert!(Camera::new(&k, &singular, [4, 4]).is_err());
+    let mut zero_focal = k;
+    zero_focal[4] = 0.0;
+    assert!(Camera::new(&zero_focal, &EYE, [4, 4]).is_err());
+    let cam = Camera::new(&k, &EYE, [4, 4]).unwrap();
+    assert!(project_points(&[0.0, f64::NAN, 1.0], &cam, None, 0).is_err());
+    assert!(project_points(&[0.0, 1.0], &cam, None, 0).is_err());
+    let depth = [1000_u16; 6];
+    let test = DepthTest {
+        depth: Depth::Raw {
+            values: &depth,
+            scale: 1000.0,
+        },
+        relative_tolerance: 0.25,
+        absolute_tolerance: 0.0,
+    };
+    assert!(project_points(&[0.0, 0.0, 1.0], &cam, Some(&test), 0).is_err());
+    assert!(MeshRaycaster::new(&[0.0; 9], &[0, 1, 3]).is_err());
+    assert!(MeshRaycaster::new(&[0.0; 9], &[]).is_err());
+    assert!(FusionAccumulator::new(4, 0).is_err());
+}
