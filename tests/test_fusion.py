@@ -114,6 +114,34 @@ class TestFuse:
         mean, _, _ = naive_fuse(points, views)
         np.testing.assert_allclose(half.features, mean, rtol=2**-10, atol=2**-14)
 
+    def test_float16_rounding_edge_cases_match_numpy(self):
+        values = np.array(
+            [
+                65519,
+                65520,
+                1e5,
+                -1e5,
+                2**-25,
+                1.5 * 2**-25,
+                2**-24,
+                1 + 2**-11,
+                1 + 3 * 2**-11,
+                -0.0,
+                6e-8,
+                0.1,
+                1 / 3,
+                2**-14,
+                2**-14 - 2**-25,
+            ],
+            dtype=np.float32,
+        )
+        maps = np.broadcast_to(values[:, None, None], (len(values), 6, 8)).copy()
+        view = fusion.View(maps, geom.intrinsics_matrix(10, 10, 3.5, 2.5), np.eye(4), None, (6, 8))
+        got = fusion.fuse(np.array([[0.0, 0.0, 1.0]]), [view])
+        np.testing.assert_array_equal(
+            got.features[0].view(np.uint16), values.astype(np.float16).view(np.uint16)
+        )
+
     def test_bilinear_matches_grid_sample(self, rng):
         points = rng.uniform(-1.5, 1.5, size=(400, 3))
         views = random_views(rng, 3, channels=3, feature_size=(17, 23), depth=False)

@@ -197,11 +197,13 @@ class FusionAccumulator:
         Raises:
             GeomError: no view was added.
         """
-        out_dtype = _out_dtype(dtype)
-        mean, mask = self._native.finish()
-        return FusedFeatures(
-            mean.astype(out_dtype, copy=False), mask, self._native.counts(), self.num_views
-        )
+        if _out_dtype(dtype) == np.float16:
+            # Rounded in Rust (ties to even, exactly NumPy's astype), without an f32 copy.
+            bits, mask = self._native.finish_half()
+            mean = bits.view(np.float16)
+        else:
+            mean, mask = self._native.finish()
+        return FusedFeatures(mean, mask, self._native.counts(), self.num_views)
 
 
 def fuse(

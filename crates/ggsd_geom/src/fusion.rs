@@ -274,6 +274,22 @@ impl FusionAccumulator {
         Ok(Fused { features, mask })
     }
 
+    /// [`Self::finish`] with the features rounded to IEEE half precision (round to nearest, ties
+    /// to even, as NumPy's `astype(np.float16)` of the `f32` means): `(M, C)` raw `f16` bits.
+    /// Avoids the `M × C` `f32` intermediate of the OpenScene file format.
+    pub fn finish_half(&self) -> Result<(Vec<u16>, Vec<bool>)> {
+        let fused = self.finish()?;
+        let half = parallel::install(|| {
+            fused
+                .features
+                .par_iter()
+                .with_min_len(1 << 16)
+                .map(|&x| f32_to_f16_bits(x))
+                .collect()
+        });
+        Ok((half, fused.mask))
+    }
+
     /// Adds the `C × M` gathered samples into the point-major sums (pass 2).
     fn scatter(&mut self, samples: &Samples, gathered: &[f32]) {
         // Points per parallel task; fixed, so the split never depends on the thread count.
@@ -303,6 +319,45 @@ impl FusionAccumulator {
                 });
         });
     }
+}
+
+/// IEEE 754 binary16 bits of `x`, rounding to nearest with ties to even (overflow gives ±inf,
+/// NaN stays a quiet NaN).
+#[must_use]
+pub fn f32_to_f16_bits(x: f32) -> u16 {
+    let bits = x.to_bits();
+    let sign = ((bits >> 16) & 0x8000) as u16;
+    let exponent = ((bits >> 23) & 0xff) as i32;
+    let mantissa = bits & 0x007f_ffff;
+    if exponent == 0xff {
+        let nan = if mantissa == 0 {
+            0
+        } else {
+            0x0200 | (mantissa >> 13) as u16
+        };
+        return sign | 0x7c00 | nan;
+    }
+    let e = exponent - 127 + 15;
+    if e >= 0x1f {
+        return sign | 0x7c00;
+    }
+    let (value, shift) = if e <= 0 {
+        if e < -10 {
+            return sign;
+        }
+        // Subnormal half: value = h · 2^-24, from the 24-bit significand.
+        (mantissa | 0x0080_0000, (14 - e) as u32)
+    } else {
+        ((e as u32) << 23 | mantissa, 13)
+    };
+    let mut h = value >> shift;
+    let rest = value & ((1 << shift) - 1);
+    let half = 1 << (shift - 1);
+    // A carry out of the mantissa correctly bumps the exponent (up to inf).
+    if rest > half || (rest == half && h & 1 == 1) {
+        h += 1;
+    }
+    sign | h as u16
 }
 
 /// Pass 1: the `C × M` samples of every channel, or the first channel with a non-finite sample.
@@ -474,6 +529,30 @@ mod tests {
         assert!(err.to_string().contains("channel 1"), "{err}");
         assert_eq!(acc.num_views(), 1);
         assert_eq!(acc.finish().unwrap().features, vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn half_precision_rounds_like_numpy() {
+        let cases: [(f32, u16); 12] = [
+            (1.0, 0x3c00),
+            (-2.0, 0xc000),
+            (0.1, 0x2e66),
+            (65504.0, 0x7bff),
+            (65519.0, 0x7bff),
+            (65520.0, 0x7c00),
+            (2f32.powi(-24), 0x0001),
+            (2f32.powi(-25), 0x0000),
+            (1.5 * 2f32.powi(-25), 0x0001),
+            (3.0 * 2f32.powi(-25), 0x0002),
+            (2f32.powi(-14), 0x0400),
+            (1.0 + 2f32.powi(-11), 0x3c00),
+        ];
+        for (x, bits) in cases {
+            assert_eq!(f32_to_f16_bits(x), bits, "{x:e}");
+        }
+        assert_eq!(f32_to_f16_bits(1.0 + 3.0 * 2f32.powi(-11)), 0x3c02);
+        assert_eq!(f32_to_f16_bits(f32::INFINITY), 0x7c00);
+        assert_eq!(f32_to_f16_bits(f32::NAN) & 0x7e00, 0x7e00);
     }
 
     #[test]

@@ -166,6 +166,13 @@ impl FusionAccumulator {
         ))
     }
 
+    /// `(features (M, C) uint16 float16 bits, mask (N,) bool)`: `finish` rounded to half.
+    fn finish_half<'py>(&self, py: Python<'py>) -> PyResult<(Array2<'py, u16>, Array1<'py, bool>)> {
+        let inner = &self.inner;
+        let (half, mask) = detached(py, || inner.finish_half())?;
+        Ok((matrix(py, half, inner.channels())?, vector(py, mask)))
+    }
+
     /// (N,) int64 number of views that saw each point.
     fn counts<'py>(&self, py: Python<'py>) -> Array1<'py, i64> {
         vector(
