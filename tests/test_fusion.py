@@ -138,9 +138,9 @@ class TestFuse:
         maps = np.broadcast_to(values[:, None, None], (len(values), 6, 8)).copy()
         view = fusion.View(maps, geom.intrinsics_matrix(10, 10, 3.5, 2.5), np.eye(4), None, (6, 8))
         got = fusion.fuse(np.array([[0.0, 0.0, 1.0]]), [view])
-        np.testing.assert_array_equal(
-            got.features[0].view(np.uint16), values.astype(np.float16).view(np.uint16)
-        )
+        with np.errstate(over="ignore"):  # ±1e5 overflow to ±inf, as intended
+            want = values.astype(np.float16)
+        np.testing.assert_array_equal(got.features[0].view(np.uint16), want.view(np.uint16))
 
     def test_bilinear_matches_grid_sample(self, rng):
         points = rng.uniform(-1.5, 1.5, size=(400, 3))
