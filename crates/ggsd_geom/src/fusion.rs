@@ -249,6 +249,22 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added.
     pub fn finish(&self) -> Result<Fused> {
+        let (features, mask) = self.means(|x| x)?;
+        Ok(Fused { features, mask })
+    }
+
+    /// [`Self::finish`] with the features rounded to IEEE half precision (round to nearest, ties
+    /// to even, as NumPy's `astype(np.float16)` of the `f32` means): `(M, C)` raw `f16` bits and
+    /// the mask. Writes the halves directly, without an `M × C` `f32` intermediate.
+    pub fn finish_half(&self) -> Result<(Vec<u16>, Vec<bool>)> {
+        self.means(f32_to_f16_bits)
+    }
+
+    /// The `(M, C)` means of the seen points, each converted by `convert`, and the mask.
+    fn means<T: Copy + Default + Send>(
+        &self,
+        convert: impl Fn(f32) -> T + Sync,
+    ) -> Result<(Vec<T>, Vec<bool>)> {
         if self.views == 0 {
             return Err(GeomError::value(
                 "views",
@@ -258,7 +274,7 @@ impl FusionAccumulator {
         let c = self.channels;
         let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
         let seen: Vec<usize> = (0..self.num_points).filter(|&i| mask[i]).collect();
-        let mut features = vec![0.0_f32; seen.len() * c];
+        let mut features = vec![T::default(); seen.len() * c];
         parallel::install(|| {
             features
                 .par_chunks_mut(c)
@@ -267,27 +283,11 @@ impl FusionAccumulator {
                 .for_each(|(out, &p)| {
                     let total = self.weights[p];
                     for (o, s) in out.iter_mut().zip(&self.sums[p * c..(p + 1) * c]) {
-                        *o = s / total;
+                        *o = convert(s / total);
                     }
                 });
         });
-        Ok(Fused { features, mask })
-    }
-
-    /// [`Self::finish`] with the features rounded to IEEE half precision (round to nearest, ties
-    /// to even, as NumPy's `astype(np.float16)` of the `f32` means): `(M, C)` raw `f16` bits.
-    /// Avoids the `M × C` `f32` intermediate of the OpenScene file format.
-    pub fn finish_half(&self) -> Result<(Vec<u16>, Vec<bool>)> {
-        let fused = self.finish()?;
-        let half = parallel::install(|| {
-            fused
-                .features
-                .par_iter()
-                .with_min_len(1 << 16)
-                .map(|&x| f32_to_f16_bits(x))
-                .collect()
-        });
-        Ok((half, fused.mask))
+        Ok((features, mask))
     }
 
     /// Adds the `C × M` gathered samples into the point-major sums (pass 2).
