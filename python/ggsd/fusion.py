@@ -197,6 +197,7 @@ class FusionAccumulator:
         Raises:
             GeomError: no view was added.
         """
+        mean: np.ndarray
         if _out_dtype(dtype) == np.float16:
             # Rounded in Rust (ties to even, exactly NumPy's astype), without an f32 copy.
             bits, mask = self._native.finish_half()
