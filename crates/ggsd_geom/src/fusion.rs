@@ -59,6 +59,10 @@ struct Samples {
     weight: Vec<f32>,
     /// The samples sorted by their first tap's pixel (ties by sample).
     order: Vec<usize>,
+    /// Nearest sampling only: `(pixel, sample, weight)` in `order`, compact (u32) so the gather
+    /// streams 12 bytes per sample instead of chasing `order` → `index`/`weight`. Empty when the
+    /// values do not fit `u32` (the generic path is used then).
+    nearest: Vec<(u32, u32, f32)>,
 }
 
 /// Per-point running sums of features over views, and of the views that saw each point.
@@ -378,14 +382,22 @@ fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) ->
                 // Visit samples in pixel order (`order`): the plane is then read forwards, which
                 // the hardware prefetcher follows; the writes land in a row of M values that
                 // stays in cache.
-                for &k in &samples.order {
-                    let value: f32 = (0..taps)
-                        .map(|t| {
-                            samples.weight[k * taps + t] * feature[samples.index[k * taps + t]]
-                        })
-                        .sum();
-                    finite &= value.is_finite();
-                    out[k] = value;
+                if samples.nearest.len() == m {
+                    for &(i, k, w) in &samples.nearest {
+                        let value = w * feature[i as usize];
+                        finite &= value.is_finite();
+                        out[k as usize] = value;
+                    }
+                } else {
+                    for &k in &samples.order {
+                        let value: f32 = (0..taps)
+                            .map(|t| {
+                                samples.weight[k * taps + t] * feature[samples.index[k * taps + t]]
+                            })
+                            .sum();
+                        finite &= value.is_finite();
+                        out[k] = value;
+                    }
                 }
                 (!finite).then_some(c)
             })
@@ -458,6 +470,14 @@ fn samples(
     out.order = (0..out.points.len()).collect();
     let first_tap = |k: &usize| out.index[k * taps];
     out.order.sort_by_key(first_tap);
+    let fits = |v: usize| u32::try_from(v).is_ok();
+    if taps == 1 && fits(h * w) && fits(out.points.len()) {
+        out.nearest = out
+            .order
+            .iter()
+            .map(|&k| (out.index[k] as u32, k as u32, out.weight[k]))
+            .collect();
+    }
     out
 }
 
