@@ -13,6 +13,7 @@ settings (0.25·D occlusion test, 10-pixel border, nearest sampling) and must ag
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -87,7 +88,8 @@ def main() -> int:
     parser.add_argument("--points", type=int, default=200_000)
     parser.add_argument("--channels", type=int, default=512)
     parser.add_argument("--triangles", type=int, default=100_000)
-    parser.add_argument("--feature-pool", type=int, default=2, help="distinct feature maps")
+    # 4 × 157 MB: more than this machine's L3, so maps are read from memory as in real use.
+    parser.add_argument("--feature-pool", type=int, default=4, help="distinct feature maps")
     parser.add_argument("--repeats", type=int, default=2, help="timed runs (best is reported)")
     args = parser.parse_args()
 
@@ -122,7 +124,12 @@ def main() -> int:
         f"{args.channels}×{SIZE[0]}×{SIZE[1]} float32 features  [{time.perf_counter() - t0:.1f} s]"
     )
 
+    threads = geom.num_threads()
     ours, t_ours = timed(lambda: fusion.fuse(points, views, border=10), args.repeats)
+    # GGSD_NUM_THREADS is read at every call: the same code on the calling thread only.
+    os.environ["GGSD_NUM_THREADS"] = "1"
+    _, t_single = timed(lambda: fusion.fuse(points, views, border=10), args.repeats)
+    del os.environ["GGSD_NUM_THREADS"]
     (ref_features, ref_mask), t_numpy = timed(lambda: numpy_fuse(points, views), 1)
     assert np.array_equal(ours.mask, ref_mask), "mask differs from the NumPy implementation"
     assert np.allclose(
@@ -138,18 +145,24 @@ def main() -> int:
 
     print(
         f"seen points: {int(ours.mask.sum()):,} / {len(points):,}; "
-        f"{visible / len(views):,.0f} visible points per view; threads {geom.num_threads()}"
+        f"{visible / len(views):,.0f} visible points per view"
     )
     print()
-    print(f"{'project + fuse':<28}{'time (s)':>10}{'ms/view':>10}{'GB/s':>8}{'vs NumPy':>10}")
-    for name, t in (("NumPy (vectorised)", t_numpy), ("ggsd (Rust)", t_ours)):
+    print(f"{'project + fuse':<32}{'time (s)':>10}{'ms/view':>10}{'GB/s':>8}{'vs NumPy':>10}")
+    rows = (
+        ("NumPy (vectorised, 1 thread)", t_numpy),
+        (f"ggsd (Rust, {threads} threads)", t_ours),
+        ("ggsd (Rust, 1 thread)", t_single),
+    )
+    for name, t in rows:
         print(
-            f"{name:<28}{t:>10.2f}{1e3 * t / len(views):>10.1f}{traffic / t / 1e9:>8.2f}"
+            f"{name:<32}{t:>10.2f}{1e3 * t / len(views):>10.1f}{traffic / t / 1e9:>8.2f}"
             f"{t_numpy / t:>9.1f}×"
         )
     print(
         f"memory bandwidth (NumPy copy, read+write): {bandwidth / 1e9:.2f} GB/s; ggsd reaches "
-        f"{100 * traffic / t_ours / bandwidth:.0f}% of it (traffic {traffic / 1e9:.2f} GB)"
+        f"{100 * traffic / min(t_ours, t_single) / bandwidth:.0f}% of it at best "
+        f"(traffic {traffic / 1e9:.2f} GB: feature maps once, sums of visible points read+written)"
     )
     print()
 
