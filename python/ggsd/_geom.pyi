@@ -2,7 +2,8 @@
 # Private: users call the validated wrappers in `ggsd.geom`. Native signatures are strict:
 # C-contiguous arrays of exactly the dtypes below.
 
-from typing import Optional, Union, final
+import typing
+from typing import Optional
 
 import numpy as np
 import numpy.typing as npt
@@ -45,14 +46,14 @@ def project_points(
     world_to_camera: npt.NDArray[np.float64],
     image_size: tuple[int, int],
     *,
-    depth: Optional[Union[npt.NDArray[np.uint16], npt.NDArray[np.float32]]] = None,
+    depth: Optional[typing.Union[npt.NDArray[np.uint16], npt.NDArray[np.float32]]] = None,
     depth_scale: float = 1000.0,
     relative_depth_tolerance: float = 0.25,
     absolute_depth_tolerance: float = 0.0,
     border: int = 0,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float32]]: ...
 
-@final
+@typing.final
 class FusionAccumulator:
     def __new__(cls, num_points: int, channels: int) -> FusionAccumulator: ...
     @property
@@ -74,7 +75,7 @@ class FusionAccumulator:
     def finish_half(self) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.bool_]]: ...
     def counts(self) -> npt.NDArray[np.int64]: ...
 
-@final
+@typing.final
 class MeshRaycaster:
     def __new__(
         cls, vertices: npt.NDArray[np.float32], faces: npt.NDArray[np.int64]
