@@ -17,28 +17,6 @@ class ShapeError(GeomError): ...
 
 def num_threads() -> int: ...
 
-# --- voxel hashing and kernel maps ---------------------------------------------------------
-def voxelize(
-    points: npt.NDArray[np.float64],
-    voxel_size: float,
-    *,
-    batch: Optional[npt.NDArray[np.int64]] = None,
-) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
-def downsample(
-    coords: npt.NDArray[np.int32], *, tensor_stride: int, stride: int
-) -> npt.NDArray[np.int32]: ...
-def kernel_map(
-    in_coords: npt.NDArray[np.int32],
-    out_coords: npt.NDArray[np.int32],
-    *,
-    kernel_size: int,
-    tensor_stride: int,
-    dilation: int,
-    transposed: bool,
-) -> tuple[
-    npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
-]: ...
-
 # --- cameras: projection, fusion, mesh depth rendering --------------------------------------
 def project_points(
     points: npt.NDArray[np.float64],
@@ -88,3 +66,25 @@ class MeshRaycaster:
         world_to_camera: npt.NDArray[np.float64],
         image_size: tuple[int, int],
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]: ...
+
+# --- voxel hashing and kernel maps ---------------------------------------------------------
+def voxelize(
+    points: npt.NDArray[np.float64],
+    voxel_size: float,
+    *,
+    batch: Optional[npt.NDArray[np.int64]] = None,
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
+def downsample(
+    coords: npt.NDArray[np.int32], *, tensor_stride: int, stride: int
+) -> npt.NDArray[np.int32]: ...
+def kernel_map(
+    in_coords: npt.NDArray[np.int32],
+    out_coords: npt.NDArray[np.int32],
+    *,
+    kernel_size: int,
+    tensor_stride: int,
+    dilation: int,
+    transposed: bool,
+) -> tuple[
+    npt.NDArray[np.int32], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
+]: ...

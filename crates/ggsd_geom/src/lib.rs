@@ -21,10 +21,6 @@ pub mod voxel;
 #[cfg(feature = "python")]
 mod py;
 
-pub use error::{GeomError, Result};
-pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};
-pub use voxel::{downsample, voxelize, Voxelization};
-
 // Cameras: projection with occlusion test, streaming fusion, mesh depth rendering.
 pub mod camera;
 pub mod fusion;
@@ -32,3 +28,7 @@ pub mod mesh;
 pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
 pub use fusion::{FeatureMap, Fused, FusionAccumulator, Sampling};
 pub use mesh::{DepthRender, MeshRaycaster};
+
+pub use error::{GeomError, Result};
+pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};
+pub use voxel::{downsample, voxelize, Voxelization};

@@ -24,13 +24,13 @@ fn geom_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("COORD_MIN", crate::voxel::COORD_MIN)?;
     m.add("COORD_MAX", crate::voxel::COORD_MAX)?;
     m.add("BATCH_MAX", crate::voxel::BATCH_MAX)?;
+    m.add_function(wrap_pyfunction!(camera::project_points, m)?)?;
+    m.add_class::<camera::FusionAccumulator>()?;
+    m.add_class::<camera::MeshRaycaster>()?;
     m.add_function(wrap_pyfunction!(voxel::voxelize, m)?)?;
     m.add_function(wrap_pyfunction!(voxel::downsample, m)?)?;
     m.add_function(wrap_pyfunction!(voxel::kernel_map, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
-    m.add_function(wrap_pyfunction!(camera::project_points, m)?)?;
-    m.add_class::<camera::FusionAccumulator>()?;
-    m.add_class::<camera::MeshRaycaster>()?;
     Ok(())
 }
 
