@@ -2,6 +2,7 @@
 # Private: users call the validated wrappers in `ggsd.geom`. Native signatures are strict:
 # C-contiguous arrays of exactly the dtypes below.
 
+import typing
 from typing import Optional
 
 import numpy as np
@@ -15,6 +16,56 @@ class GeomError(ValueError): ...
 class ShapeError(GeomError): ...
 
 def num_threads() -> int: ...
+
+# --- cameras: projection, fusion, mesh depth rendering --------------------------------------
+def project_points(
+    points: npt.NDArray[np.float64],
+    intrinsics: npt.NDArray[np.float64],
+    world_to_camera: npt.NDArray[np.float64],
+    image_size: tuple[int, int],
+    *,
+    depth: Optional[typing.Union[npt.NDArray[np.uint16], npt.NDArray[np.float32]]] = None,
+    depth_scale: float = 1000.0,
+    relative_depth_tolerance: float = 0.25,
+    absolute_depth_tolerance: float = 0.0,
+    border: int = 0,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float32]]: ...
+
+@typing.final
+class FusionAccumulator:
+    def __new__(cls, num_points: int, channels: int) -> FusionAccumulator: ...
+    @property
+    def num_points(self) -> int: ...
+    @property
+    def channels(self) -> int: ...
+    @property
+    def num_views(self) -> int: ...
+    def add_view(
+        self,
+        pixels: npt.NDArray[np.int64],
+        image_size: tuple[int, int],
+        features: npt.NDArray[np.float32],
+        *,
+        bilinear: bool = False,
+        weights: Optional[npt.NDArray[np.float32]] = None,
+    ) -> None: ...
+    def finish(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
+    def finish_half(self) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.bool_]]: ...
+    def counts(self) -> npt.NDArray[np.int64]: ...
+
+@typing.final
+class MeshRaycaster:
+    def __new__(
+        cls, vertices: npt.NDArray[np.float32], faces: npt.NDArray[np.int64]
+    ) -> MeshRaycaster: ...
+    @property
+    def num_triangles(self) -> int: ...
+    def render_depth(
+        self,
+        intrinsics: npt.NDArray[np.float64],
+        world_to_camera: npt.NDArray[np.float64],
+        image_size: tuple[int, int],
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]: ...
 
 # --- voxel hashing and kernel maps ---------------------------------------------------------
 def voxelize(

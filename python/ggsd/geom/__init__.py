@@ -10,6 +10,19 @@ Conventions: ``points`` are (N, 3) metres; voxel coordinates are int32 ``[batch,
 ``TypeError``. ``GGSD_NUM_THREADS`` sets the core's thread count (1 = single-threaded).
 """
 
+from ggsd.geom.camera import (
+    SCANNET_INTRINSICS_SIZE,
+    DepthRender,
+    MeshRaycaster,
+    Projection,
+    intrinsics_matrix,
+    invert_pose,
+    is_valid_pose,
+    project_points,
+    render_depth,
+    resize_depth,
+    scale_intrinsics,
+)
 from ggsd.geom.superpoints import (
     PlaneFit,
     Supervoxels,
@@ -33,19 +46,30 @@ from ggsd.geom.voxel import (
 )
 
 __all__ = [
+    "SCANNET_INTRINSICS_SIZE",
+    "DepthRender",
     "KernelMap",
+    "MeshRaycaster",
     "PlaneFit",
+    "Projection",
     "Supervoxels",
     "Voxelization",
     "downsample",
     "estimate_normals",
     "euclidean_clusters",
+    "intrinsics_matrix",
+    "invert_pose",
+    "is_valid_pose",
     "kernel_map",
     "kernel_offsets",
     "normalize_colors",
     "num_threads",
     "outdoor_superpoints",
+    "project_points",
     "ransac_plane",
+    "render_depth",
+    "resize_depth",
+    "scale_intrinsics",
     "supervoxels",
     "transposed_kernel_map",
     "vccs",

@@ -101,8 +101,10 @@ class SyncSparseBatchNorm(SparseBatchNorm):
 
 
 def convert_sync_batchnorm(module: nn.Module) -> nn.Module:
-    """Replaces every :class:`SparseBatchNorm` of ``module`` by a :class:`SyncSparseBatchNorm`
-    holding the same parameters and statistics (in place; returns ``module``)."""
+    """Swaps every :class:`SparseBatchNorm` of ``module`` for a :class:`SyncSparseBatchNorm`.
+
+    The new modules hold the same parameters and statistics; in place, returns ``module``.
+    """
     for name, child in module.named_children():
         if isinstance(child, SparseBatchNorm) and not isinstance(child, SyncSparseBatchNorm):
             sync = SyncSparseBatchNorm(

@@ -9,6 +9,7 @@
 #![allow(clippy::needless_pass_by_value)]
 
 mod arrays;
+mod camera;
 mod errors;
 mod superpoints;
 mod voxel;
@@ -24,6 +25,9 @@ fn geom_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("COORD_MIN", crate::voxel::COORD_MIN)?;
     m.add("COORD_MAX", crate::voxel::COORD_MAX)?;
     m.add("BATCH_MAX", crate::voxel::BATCH_MAX)?;
+    m.add_function(wrap_pyfunction!(camera::project_points, m)?)?;
+    m.add_class::<camera::FusionAccumulator>()?;
+    m.add_class::<camera::MeshRaycaster>()?;
     m.add_function(wrap_pyfunction!(voxel::voxelize, m)?)?;
     m.add_function(wrap_pyfunction!(voxel::downsample, m)?)?;
     m.add_function(wrap_pyfunction!(voxel::kernel_map, m)?)?;

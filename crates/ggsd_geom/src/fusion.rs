@@ -1,0 +1,600 @@
+//! Streaming multi-view feature fusion: the mean of a 2D teacher's per-pixel features over the
+//! views that see each point (OpenScene's fused features, GGSD paper §3.1).
+//!
+//! Entry point: [`FusionAccumulator`] — [`FusionAccumulator::add_view`] once per view (any
+//! number of views, memory `O(points × channels)`), then [`FusionAccumulator::finish`].
+//!
+//! Layout: feature maps are `(C, h, w)` row-major `f32` (PyTorch's CHW). Pixels come from
+//! [`crate::project_points`] at the projection image's resolution `(H, W)` and are mapped to the
+//! feature map by pixel centres: continuous feature coordinate `x_f = (x + 0.5)·w/W − 0.5`
+//! (`align_corners=False`, as `torch.nn.functional.interpolate`), then the nearest feature pixel
+//! or a bilinear blend of the four around it (clamped at the edges).
+//!
+//! A view is added in two cache-friendly passes. (1) Gather: in parallel over channels, each
+//! thread reads one `h × w` plane in pixel order (forwards, so the prefetcher streams it and
+//! every line of the map is fetched once) and writes the samples of the `M` visible points into
+//! one row of a `C × M` buffer kept between views. (2) Scatter: in parallel over fixed chunks of
+//! points, each visible point's `C` samples are added to its row of the point-major `N × C`
+//! running sums (a point's channels are contiguous, so it costs `C·4` bytes of sums traffic, not
+//! `C` cache lines). Every sum is updated by one thread, in view order: the result does not
+//! depend on the thread count. Memory: `N × C` sums plus the `M × C` buffer (`M ≤ N`).
+
+use rayon::prelude::*;
+
+use crate::error::{check_finite, GeomError, Result};
+use crate::parallel;
+
+/// How a feature map is sampled at a projected pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sampling {
+    /// The feature pixel whose centre is nearest (OpenScene).
+    Nearest,
+    /// Bilinear interpolation between the four nearest feature pixel centres.
+    Bilinear,
+}
+
+/// A `(channels, height, width)` row-major feature map.
+#[derive(Debug, Clone, Copy)]
+pub struct FeatureMap<'a> {
+    /// `channels × height × width` values.
+    pub data: &'a [f32],
+    /// C.
+    pub channels: usize,
+    /// h, rows.
+    pub height: usize,
+    /// w, columns.
+    pub width: usize,
+}
+
+/// The feature-map taps of the visible points of one view, in ascending point order.
+#[derive(Debug, Default)]
+struct Samples {
+    /// `(M,)` the point of each sample.
+    points: Vec<usize>,
+    /// Taps per sample: 1 (nearest) or 4 (bilinear).
+    taps: usize,
+    /// `(M, taps)` flat feature-pixel indices.
+    index: Vec<usize>,
+    /// `(M, taps)` tap weights (bilinear weight × view weight).
+    weight: Vec<f32>,
+    /// The samples sorted by their first tap's pixel (ties by sample).
+    order: Vec<usize>,
+    /// Nearest sampling only: `(pixel, sample, weight)` in `order`, compact (u32) so the gather
+    /// streams 12 bytes per sample instead of chasing `order` → `index`/`weight`. Empty when the
+    /// values do not fit `u32` (the generic path is used then).
+    nearest: Vec<(u32, u32, f32)>,
+}
+
+/// Per-point running sums of features over views, and of the views that saw each point.
+#[derive(Debug, Clone)]
+pub struct FusionAccumulator {
+    num_points: usize,
+    channels: usize,
+    /// `N × C` point-major sums of weighted features.
+    sums: Vec<f32>,
+    /// `(N,)` sums of view weights (1 per view without weighting).
+    weights: Vec<f32>,
+    /// `(N,)` number of views that saw each point.
+    counts: Vec<u32>,
+    views: usize,
+    /// The per-view `C × M` gather buffer, kept between views (fresh pages cost more than the
+    /// gather itself).
+    scratch: Vec<f32>,
+}
+
+/// The fused features of the points seen at least once.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fused {
+    /// `(M, C)` row-major mean features of the seen points, in ascending point order.
+    pub features: Vec<f32>,
+    /// `(N,)` whether each point was seen by at least one view (M of them are).
+    pub mask: Vec<bool>,
+}
+
+impl FusionAccumulator {
+    /// An empty accumulator for `num_points` points and `channels` feature channels (> 0).
+    pub fn new(num_points: usize, channels: usize) -> Result<Self> {
+        if channels == 0 {
+            return Err(GeomError::value("channels", "must be > 0, got 0"));
+        }
+        let len = num_points
+            .checked_mul(channels)
+            .ok_or_else(|| GeomError::value("channels", "points × channels overflows"))?;
+        Ok(Self {
+            num_points,
+            channels,
+            sums: vec![0.0; len],
+            weights: vec![0.0; num_points],
+            counts: vec![0; num_points],
+            views: 0,
+            scratch: Vec::new(),
+        })
+    }
+
+    /// Number of points N.
+    #[must_use]
+    pub fn num_points(&self) -> usize {
+        self.num_points
+    }
+
+    /// Number of channels C.
+    #[must_use]
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Views added so far.
+    #[must_use]
+    pub fn num_views(&self) -> usize {
+        self.views
+    }
+
+    /// `(N,)` number of views that saw each point.
+    #[must_use]
+    pub fn counts(&self) -> &[u32] {
+        &self.counts
+    }
+
+    /// Adds one view.
+    ///
+    /// * `pixels`: `(N, 2)` row-major `(row, col)` at the projection resolution `image_size`
+    ///   `(H, W)`; a negative row or column means the point is not seen (as
+    ///   [`crate::Projection::pixels`]).
+    /// * `features`: the view's `(C, h, w)` teacher features covering the same field of view
+    ///   (`h/H` and `w/W` may differ from 1, e.g. LSeg's 240×320 maps on 480×640 depth, but must
+    ///   agree within 2%: a different aspect ratio means the map does not cover the image).
+    /// * `weights`: optional `(N,)` non-negative per-point weight of this view (e.g. by viewing
+    ///   angle or distance); `None` is the paper's plain average.
+    ///
+    /// Errors (including a non-finite feature at a sampled pixel; unsampled pixels are not
+    /// read) leave the accumulator unchanged.
+    pub fn add_view(
+        &mut self,
+        pixels: &[i64],
+        image_size: [usize; 2],
+        features: &FeatureMap<'_>,
+        sampling: Sampling,
+        weights: Option<&[f32]>,
+    ) -> Result<()> {
+        let n = self.num_points;
+        if pixels.len() != 2 * n {
+            return Err(GeomError::shape(
+                "pixels",
+                format!("({n}, 2)"),
+                format!("{} values", pixels.len()),
+            ));
+        }
+        let FeatureMap {
+            data,
+            channels,
+            height: h,
+            width: w,
+        } = *features;
+        if channels != self.channels {
+            return Err(GeomError::shape(
+                "features",
+                format!("({}, h, w) (the accumulator's channels)", self.channels),
+                format!("({channels}, {h}, {w})"),
+            ));
+        }
+        if h == 0 || w == 0 || data.len() != channels * h * w {
+            return Err(GeomError::shape(
+                "features",
+                format!("({channels}, {h}, {w}) with h, w > 0"),
+                format!("{} values", data.len()),
+            ));
+        }
+        let [big_h, big_w] = image_size;
+        if big_h == 0 || big_w == 0 {
+            return Err(GeomError::value(
+                "image_size",
+                format!("must be positive, got {image_size:?}"),
+            ));
+        }
+        let (sy, sx) = (h as f64 / big_h as f64, w as f64 / big_w as f64);
+        if (sy / sx - 1.0).abs() > 0.02 {
+            return Err(GeomError::shape(
+                "features",
+                format!("a (C, h, w) map with the aspect ratio of image_size {image_size:?}"),
+                format!("({channels}, {h}, {w})"),
+            ));
+        }
+        if let Some(wts) = weights {
+            if wts.len() != n {
+                return Err(GeomError::shape(
+                    "weights",
+                    format!("({n},)"),
+                    format!("({},)", wts.len()),
+                ));
+            }
+            check_finite("weights", wts)?;
+            if let Some(i) = wts.iter().position(|&v| v < 0.0) {
+                return Err(GeomError::value(
+                    "weights",
+                    format!("must be >= 0, got {} at index {i}", wts[i]),
+                ));
+            }
+        }
+        if let Some(i) = (0..n).find(|&i| {
+            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+            r >= 0 && c >= 0 && (r as usize >= big_h || c as usize >= big_w)
+        }) {
+            return Err(GeomError::value(
+                "pixels",
+                format!(
+                    "row {i} = ({}, {}) is outside image_size {image_size:?}",
+                    pixels[2 * i],
+                    pixels[2 * i + 1]
+                ),
+            ));
+        }
+        let samples = samples(pixels, [sy, sx], [h, w], sampling, weights);
+        let needed = samples.points.len() * self.channels;
+        if self.scratch.len() < needed {
+            self.scratch.resize(needed, 0.0);
+        }
+        let mut gathered = std::mem::take(&mut self.scratch);
+        let result = gather(&samples, features, &mut gathered[..needed]);
+        if result.is_ok() {
+            self.scatter(&samples, &gathered[..needed]);
+        }
+        self.scratch = gathered;
+        result?;
+        for &p in &samples.points {
+            self.counts[p] += 1;
+            self.weights[p] += weights.map_or(1.0, |wts| wts[p]);
+        }
+        self.views += 1;
+        Ok(())
+    }
+
+    /// The mean feature (weighted sum / weight sum) of every point seen at least once (with
+    /// positive total weight), and the mask of those points. Does not reset the accumulator.
+    ///
+    /// Errors: no view was added.
+    pub fn finish(&self) -> Result<Fused> {
+        let (features, mask) = self.means(|x| x)?;
+        Ok(Fused { features, mask })
+    }
+
+    /// [`Self::finish`] with the features rounded to IEEE half precision (round to nearest, ties
+    /// to even, as NumPy's `astype(np.float16)` of the `f32` means): `(M, C)` raw `f16` bits and
+    /// the mask. Writes the halves directly, without an `M × C` `f32` intermediate.
+    pub fn finish_half(&self) -> Result<(Vec<u16>, Vec<bool>)> {
+        self.means(f32_to_f16_bits)
+    }
+
+    /// The `(M, C)` means of the seen points, each converted by `convert`, and the mask.
+    fn means<T: Copy + Default + Send>(
+        &self,
+        convert: impl Fn(f32) -> T + Sync,
+    ) -> Result<(Vec<T>, Vec<bool>)> {
+        if self.views == 0 {
+            return Err(GeomError::value(
+                "views",
+                "must contain at least one view, got none",
+            ));
+        }
+        let c = self.channels;
+        let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
+        let seen: Vec<usize> = (0..self.num_points).filter(|&i| mask[i]).collect();
+        let mut features = vec![T::default(); seen.len() * c];
+        parallel::install(|| {
+            features
+                .par_chunks_mut(c)
+                .zip(seen.par_iter())
+                .with_min_len(64)
+                .for_each(|(out, &p)| {
+                    let total = self.weights[p];
+                    for (o, s) in out.iter_mut().zip(&self.sums[p * c..(p + 1) * c]) {
+                        *o = convert(s / total);
+                    }
+                });
+        });
+        Ok((features, mask))
+    }
+
+    /// Adds the `C × M` gathered samples into the point-major sums (pass 2).
+    fn scatter(&mut self, samples: &Samples, gathered: &[f32]) {
+        // Points per parallel task; fixed, so the split never depends on the thread count.
+        const POINTS: usize = 1024;
+        let c = self.channels;
+        let m = samples.points.len();
+        if m == 0 {
+            return;
+        }
+        let points = &samples.points;
+        parallel::install(|| {
+            self.sums
+                .par_chunks_mut(POINTS * c)
+                .enumerate()
+                .for_each(|(chunk, rows)| {
+                    let first = chunk * POINTS;
+                    let lo = points.partition_point(|&p| p < first);
+                    let hi = points.partition_point(|&p| p < first + POINTS);
+                    // Row by row (contiguous adds); the C lines of `gathered` that a block of
+                    // samples reads stay in L1 across the block.
+                    for k in lo..hi {
+                        let row = &mut rows[(points[k] - first) * c..(points[k] - first + 1) * c];
+                        for (ch, sum) in row.iter_mut().enumerate() {
+                            *sum += gathered[ch * m + k];
+                        }
+                    }
+                });
+        });
+    }
+}
+
+/// IEEE 754 binary16 bits of `x`, rounding to nearest with ties to even (overflow gives ±inf,
+/// NaN stays a quiet NaN).
+#[must_use]
+pub fn f32_to_f16_bits(x: f32) -> u16 {
+    let bits = x.to_bits();
+    let sign = ((bits >> 16) & 0x8000) as u16;
+    let exponent = ((bits >> 23) & 0xff) as i32;
+    let mantissa = bits & 0x007f_ffff;
+    if exponent == 0xff {
+        let nan = if mantissa == 0 {
+            0
+        } else {
+            0x0200 | (mantissa >> 13) as u16
+        };
+        return sign | 0x7c00 | nan;
+    }
+    let e = exponent - 127 + 15;
+    if e >= 0x1f {
+        return sign | 0x7c00;
+    }
+    let (value, shift) = if e <= 0 {
+        if e < -10 {
+            return sign;
+        }
+        // Subnormal half: value = h · 2^-24, from the 24-bit significand.
+        (mantissa | 0x0080_0000, (14 - e) as u32)
+    } else {
+        ((e as u32) << 23 | mantissa, 13)
+    };
+    let mut h = value >> shift;
+    let rest = value & ((1 << shift) - 1);
+    let half = 1 << (shift - 1);
+    // A carry out of the mantissa correctly bumps the exponent (up to inf).
+    if rest > half || (rest == half && h & 1 == 1) {
+        h += 1;
+    }
+    sign | h as u16
+}
+
+/// Pass 1: the `C × M` samples of every channel, or the first channel with a non-finite sample.
+fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) -> Result<()> {
+    let m = samples.points.len();
+    let plane = features.height * features.width;
+    if m == 0 {
+        return Ok(());
+    }
+    let taps = samples.taps;
+    let bad_channel = parallel::install(|| {
+        gathered
+            .par_chunks_mut(m)
+            .enumerate()
+            .filter_map(|(c, out)| {
+                let feature = &features.data[c * plane..(c + 1) * plane];
+                let mut finite = true;
+                // Visit samples in pixel order (`order`): the plane is then read forwards, which
+                // the hardware prefetcher follows; the writes land in a row of M values that
+                // stays in cache.
+                if samples.nearest.len() == m {
+                    for &(i, k, w) in &samples.nearest {
+                        let value = w * feature[i as usize];
+                        finite &= value.is_finite();
+                        out[k as usize] = value;
+                    }
+                } else {
+                    for &k in &samples.order {
+                        let value: f32 = (0..taps)
+                            .map(|t| {
+                                samples.weight[k * taps + t] * feature[samples.index[k * taps + t]]
+                            })
+                            .sum();
+                        finite &= value.is_finite();
+                        out[k] = value;
+                    }
+                }
+                (!finite).then_some(c)
+            })
+            .min()
+    });
+    match bad_channel {
+        None => Ok(()),
+        Some(c) => Err(GeomError::value(
+            "features",
+            format!("must be finite, found a non-finite value at a sampled pixel of channel {c}"),
+        )),
+    }
+}
+
+/// The feature-map taps of the visible points of one view, in point order.
+fn samples(
+    pixels: &[i64],
+    scale: [f64; 2],
+    size: [usize; 2],
+    sampling: Sampling,
+    weights: Option<&[f32]>,
+) -> Samples {
+    let n = pixels.len() / 2;
+    let [h, w] = size;
+    // Continuous feature coordinate of a pixel centre, clamped to the map's centres.
+    let coord =
+        |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
+    let taps = match sampling {
+        Sampling::Nearest => 1,
+        Sampling::Bilinear => 4,
+    };
+    let mut out = Samples {
+        taps,
+        ..Samples::default()
+    };
+    for i in 0..n {
+        let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+        if r < 0 || c < 0 {
+            continue;
+        }
+        let wt = weights.map_or(1.0, |wts| wts[i]);
+        if wt == 0.0 {
+            continue;
+        }
+        let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
+        out.points.push(i);
+        match sampling {
+            Sampling::Nearest => {
+                // The nearest centre, halves going up: floor(x_f + 0.5) = floor((x + 0.5)·s)
+                // inside the map.
+                let (fy, fx) = ((y + 0.5).floor() as usize, (x + 0.5).floor() as usize);
+                out.index.push(fy.min(h - 1) * w + fx.min(w - 1));
+                out.weight.push(wt);
+            }
+            Sampling::Bilinear => {
+                let (y0, x0) = (y.floor() as usize, x.floor() as usize);
+                let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
+                let (ty, tx) = ((y - y0 as f64) as f32, (x - x0 as f64) as f32);
+                out.index
+                    .extend([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1]);
+                out.weight.extend([
+                    wt * (1.0 - ty) * (1.0 - tx),
+                    wt * (1.0 - ty) * tx,
+                    wt * ty * (1.0 - tx),
+                    wt * ty * tx,
+                ]);
+            }
+        }
+    }
+    out.order = (0..out.points.len()).collect();
+    let first_tap = |k: &usize| out.index[k * taps];
+    out.order.sort_by_key(first_tap);
+    let fits = |v: usize| u32::try_from(v).is_ok();
+    if taps == 1 && fits(h * w) && fits(out.points.len()) {
+        out.nearest = out
+            .order
+            .iter()
+            .map(|&k| (out.index[k] as u32, k as u32, out.weight[k]))
+            .collect();
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map(data: &[f32]) -> FeatureMap<'_> {
+        FeatureMap {
+            data,
+            channels: 2,
+            height: 2,
+            width: 2,
+        }
+    }
+
+    #[test]
+    fn mean_of_two_views_with_downscaled_features() {
+        // 3 points on a 4×4 image; features are 2×2 (scale 0.5), 2 channels.
+        let mut acc = FusionAccumulator::new(3, 2).unwrap();
+        let plane_a = [1.0, 2.0, 3.0, 4.0, 10.0, 20.0, 30.0, 40.0];
+        let plane_b = [5.0, 6.0, 7.0, 8.0, 50.0, 60.0, 70.0, 80.0];
+        // View a sees points 0 (pixel (0,0) → feature (0,0)) and 2 (pixel (3,3) → (1,1)).
+        acc.add_view(
+            &[0, 0, -1, -1, 3, 3],
+            [4, 4],
+            &map(&plane_a),
+            Sampling::Nearest,
+            None,
+        )
+        .unwrap();
+        // View b sees point 2 at pixel (2, 1) → feature (1, 0).
+        acc.add_view(
+            &[-1, -1, -1, -1, 2, 1],
+            [4, 4],
+            &map(&plane_b),
+            Sampling::Nearest,
+            None,
+        )
+        .unwrap();
+        let fused = acc.finish().unwrap();
+        assert_eq!(fused.mask, vec![true, false, true]);
+        assert_eq!(fused.features, vec![1.0, 10.0, 5.5, 55.0]);
+        assert_eq!(acc.counts(), &[1, 0, 2]);
+    }
+
+    #[test]
+    fn non_finite_sampled_feature_is_rejected_without_side_effects() {
+        let mut acc = FusionAccumulator::new(2, 2).unwrap();
+        let mut data = [0.0; 8];
+        data[4 + 3] = f32::NAN; // channel 1, pixel (1, 1): never sampled below
+        acc.add_view(
+            &[0, 0, -1, -1],
+            [2, 2],
+            &map(&data),
+            Sampling::Nearest,
+            None,
+        )
+        .unwrap();
+        let err = acc
+            .add_view(
+                &[1, 1, -1, -1],
+                [2, 2],
+                &map(&data),
+                Sampling::Nearest,
+                None,
+            )
+            .unwrap_err();
+        assert!(err.to_string().contains("channel 1"), "{err}");
+        assert_eq!(acc.num_views(), 1);
+        assert_eq!(acc.finish().unwrap().features, vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn half_precision_rounds_like_numpy() {
+        let cases: [(f32, u16); 12] = [
+            (1.0, 0x3c00),
+            (-2.0, 0xc000),
+            (0.1, 0x2e66),
+            (65504.0, 0x7bff),
+            (65519.0, 0x7bff),
+            (65520.0, 0x7c00),
+            (2f32.powi(-24), 0x0001),
+            (2f32.powi(-25), 0x0000),
+            (1.5 * 2f32.powi(-25), 0x0001),
+            (3.0 * 2f32.powi(-25), 0x0002),
+            (2f32.powi(-14), 0x0400),
+            (1.0 + 2f32.powi(-11), 0x3c00),
+        ];
+        for (x, bits) in cases {
+            assert_eq!(f32_to_f16_bits(x), bits, "{x:e}");
+        }
+        assert_eq!(f32_to_f16_bits(1.0 + 3.0 * 2f32.powi(-11)), 0x3c02);
+        assert_eq!(f32_to_f16_bits(f32::INFINITY), 0x7c00);
+        assert_eq!(f32_to_f16_bits(f32::NAN) & 0x7e00, 0x7e00);
+    }
+
+    #[test]
+    fn rejects_mismatches() {
+        let mut acc = FusionAccumulator::new(1, 2).unwrap();
+        assert!(acc.finish().is_err());
+        let data = [0.0; 8];
+        let map = FeatureMap {
+            data: &data,
+            channels: 2,
+            height: 2,
+            width: 2,
+        };
+        assert!(acc
+            .add_view(&[0, 0], [4, 8], &map, Sampling::Nearest, None)
+            .is_err());
+        assert!(acc
+            .add_view(&[4, 0], [4, 4], &map, Sampling::Nearest, None)
+            .is_err());
+        let three = FeatureMap { channels: 3, ..map };
+        assert!(acc
+            .add_view(&[0, 0], [4, 4], &three, Sampling::Nearest, None)
+            .is_err());
+    }
+}
