@@ -23,7 +23,7 @@ class _SyncBatchNorm(torch.autograd.Function):
     """y = (x − μ) / σ · γ + β with μ, σ² over all processes' rows."""
 
     @staticmethod
-    def forward(  # type: ignore[override]
+    def forward(
         ctx: Any,
         x: torch.Tensor,
         weight: torch.Tensor,
@@ -53,7 +53,7 @@ class _SyncBatchNorm(torch.autograd.Function):
         return y.to(x.dtype), mean, var, count
 
     @staticmethod
-    def backward(  # type: ignore[override]
+    def backward(
         ctx: Any, grad_y: torch.Tensor, *_: Any
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, None]:
         xhat, weight, invstd, count = ctx.saved_tensors
@@ -89,7 +89,7 @@ class SyncSparseBatchNorm(SparseBatchNorm):
         if not self.affine:  # pragma: no cover - MinkUNet's batch norms are affine
             raise NotImplementedError("SyncSparseBatchNorm needs affine=True")
         y, mean, var, count = _SyncBatchNorm.apply(x.features, self.weight, self.bias, self.eps)
-        if self.track_running_stats and self.running_mean is not None:
+        if self.running_mean is not None and self.running_var is not None:
             with torch.no_grad():
                 m = self.momentum if self.momentum is not None else 0.1
                 unbiased = var * count / (count - 1).clamp(min=1)
