@@ -15,8 +15,8 @@ import time
 import numpy as np
 import torch
 
+from _room_cloud import generated_room
 from ggsd import geom
-from ggsd.cli import _generated_room
 
 
 def best_of(fn, repeats: int) -> float:
@@ -103,7 +103,7 @@ def main() -> None:
     header = f"{'points':>9} {'voxels':>9} {'ggsd':>8} {'numpy':>8} {'open3d':>8} {'numpy/ggsd':>11} {'o3d/ggsd':>9}"
     print(header)
     for n in (200_000, 1_000_000):
-        points = _generated_room(rng, n)
+        points = generated_room(rng, n)
         points32 = points.astype(np.float32)
         v = geom.voxelize(points, voxel)
         unique, _, _ = numpy_voxelize(points, voxel)
@@ -125,7 +125,7 @@ def main() -> None:
         f"{'voxels':>9} {'pairs':>10} {'ggsd':>8} {'numpy':>8} {'torch':>8} {'numpy/ggsd':>11} {'torch/ggsd':>11}"
     )
     # ~100k voxels: two generated rooms (one per batch entry) at 2 cm, 70k points each.
-    rooms = [_generated_room(rng, 70_000) for _ in range(2)]
+    rooms = [generated_room(rng, 70_000) for _ in range(2)]
     batch = np.repeat([0, 1], [len(r) for r in rooms])
     coords = geom.voxelize(np.concatenate(rooms), voxel, batch=batch).batch_coords
     offsets = geom.kernel_offsets(3, 1)

@@ -45,7 +45,7 @@ def make_tiny_dataset(
             write_scene_3d(scene_3d_path(root, "synthetic", split, name), s)
             mask = rng.random(s.num_points) < 0.8
             gt = np.where(s.labels == 255, 0, s.labels)
-            feats = class_emb[gt[mask]] + 0.8 * rng.normal(size=(int(mask.sum()), DIM))
+            feats = class_emb[gt[mask]] + 0.3 * rng.normal(size=(int(mask.sum()), DIM))
             write_fused_features(
                 features_path(root, "synthetic", "tiny", name, 0), feats.astype(np.float16), mask
             )

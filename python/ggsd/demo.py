@@ -1,0 +1,191 @@
+"""``ggsd demo``: the whole method on a SYNTHETIC benchmark, on CPU, in minutes.
+
+1. Writes a synthetic indoor dataset in the OpenScene layout (generated rooms, a simulated 2D
+   teacher fused onto the points, VCCS superpoints): :mod:`ggsd.data.synthetic_teacher`.
+2. Trains the rows of the paper's Table 4 with the real training engine:
+
+   * *pixel-point distillation* (OpenScene): ``L_p`` only, for all epochs;
+   * *geometry guided distillation*: ``L_p + L_sp`` for all epochs;
+   * *GGSD*: ``L_p + L_sp`` for the stage-1 epochs, then + ``L_sd`` with EMA pseudo-labels voted
+     within superpoints — it shares its stage-1 run with the row above, which continues
+     without ``L_sd`` for the same number of epochs (same total epochs for every row).
+3. Evaluates each on the validation scenes, plus the fused teacher itself ("2D fusion
+   projection"), prints the table and writes PLY/PNG renderings of a validation scene.
+
+Everything is synthetic and says so; no number printed here is a ScanNet result.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from ggsd.config import Config, load_config
+from ggsd.eval.evaluate import EvalReport, evaluate
+from ggsd.train import checkpoint as ckpt
+from ggsd.train.engine import train
+
+CONFIG = Path(__file__).resolve().parent / "configs" / "synthetic_indoor.toml"
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    """How big the demo is (scenes, points per scene, epochs)."""
+
+    train_scenes: int
+    val_scenes: int
+    num_points: int
+    stage1_epochs: int
+    stage2_epochs: int
+    num_frames: int = 25
+
+
+SIZES = {
+    "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6),
+    "default": DemoSize(16, 4, 10_000, 15, 8),
+    "large": DemoSize(48, 12, 20_000, 40, 20),
+}
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """The rows of the ablation table."""
+
+    rows: tuple[tuple[str, EvalReport], ...]
+    output_dir: Path
+    pictures: tuple[Path, ...]
+    seconds: float
+
+    def table(self) -> str:
+        """The table the demo prints."""
+        lines = [
+            "SYNTHETIC indoor benchmark (generated rooms, simulated 2D teacher) — not ScanNet",
+            f"{'method':<36} {'mIoU':>6} {'mAcc':>6} {'gain':>6}",
+        ]
+        previous: Optional[float] = None
+        for name, report in self.rows:
+            miou = 100 * report.scores.miou
+            gain = "" if previous is None else f"{miou - previous:+6.1f}"
+            lines.append(f"{name:<36} {miou:6.1f} {100 * report.scores.macc:6.1f} {gain:>6}")
+            previous = miou
+        return "\n".join(lines)
+
+
+def run_demo(
+    output_dir: Path,
+    size: DemoSize,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    config_path: Path = CONFIG,
+    reuse_data: bool = True,
+) -> DemoResult:
+    """Runs the demo into ``output_dir`` and returns its table."""
+    from ggsd.data.synthetic_teacher import write_synthetic_dataset
+    from ggsd.text import MiniLMTextEncoder
+
+    start = time.perf_counter()
+    output_dir = Path(output_dir)
+    data = output_dir / "data"
+    marker = data / "COMPLETE"
+    encoder = MiniLMTextEncoder()
+    if not (reuse_data and marker.is_file()):
+        shutil.rmtree(data, ignore_errors=True)
+        print(f"writing the synthetic dataset to {data} ...", flush=True)
+        info = write_synthetic_dataset(
+            data,
+            encoder,
+            train_scenes=size.train_scenes,
+            val_scenes=size.val_scenes,
+            num_points=size.num_points,
+            num_frames=size.num_frames,
+            seed=seed,
+            progress=progress,
+        )
+        marker.write_text(f"{info.train} {info.val}\n")
+        print(
+            f"  {len(info.train)} train + {len(info.val)} val scenes, {size.num_points:,} points "
+            f"each; the teacher sees {100 * info.coverage:.0f}% of the points",
+            flush=True,
+        )
+    common = [
+        f'data.root="{data}"',
+        f"experiment.seed={seed}",
+        f"train.stage1_epochs={size.stage1_epochs}",
+        f"train.stage2_epochs={size.stage2_epochs}",
+    ]
+    total = size.stage1_epochs + size.stage2_epochs
+
+    def run(name: str, *overrides: str, resume_from: Optional[Path] = None) -> Config:
+        out = output_dir / "runs" / name
+        config = load_config(config_path, [*common, f'experiment.output_dir="{out}"', *overrides])
+        if resume_from is not None:
+            (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(resume_from, ckpt.last_path(out))
+        elif ckpt.last_path(out).is_file():
+            ckpt.last_path(out).unlink()
+        print(f"training: {name}", flush=True)
+        train(config, resume=resume_from is not None, progress=progress)
+        return config
+
+    def score(config: Config, mode: str = "distill") -> EvalReport:
+        from ggsd.train.checkpoint import load_model
+
+        model = None
+        if mode != "fusion":
+            model, _ = load_model(ckpt.last_path(config.experiment.output_dir))
+        return evaluate(model, config, mode=mode, encoder=encoder, progress=False)
+
+    pixel = run(
+        "pixel_point",
+        "train.superpoint_loss=false",
+        f"train.stage1_epochs={total}",
+        "train.stage2_epochs=0",
+    )
+    ggsd_cfg = run("ggsd")
+    geometry = run(
+        "geometry_guided",
+        "train.self_distillation=false",
+        resume_from=ckpt.stage1_path(ggsd_cfg.experiment.output_dir),
+    )
+    rows = (
+        ("2D fusion projection (teacher)", score(pixel, "fusion")),
+        ("pixel-point distillation", score(pixel)),
+        ("geometry guided distillation", score(geometry)),
+        ("GGSD (+ self-distillation, voting)", score(ggsd_cfg)),
+    )
+    pictures = _pictures(ggsd_cfg, output_dir / "pictures", encoder)
+    return DemoResult(rows, output_dir, pictures, time.perf_counter() - start)
+
+
+def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:
+    from ggsd.builders import build_source, label_set
+    from ggsd.predict import Segmenter, save_heatmap, save_segmentation
+    from ggsd.render import palette, render_labels_png
+
+    labels = label_set(config)
+    seg = Segmenter.from_checkpoint(ckpt.last_path(config.experiment.output_dir), encoder=encoder)
+    scene = build_source(config, config.data.val_split, teacher=False, superpoints=False).load(0)
+    result = seg.segment(scene.points, list(labels.class_names))
+    written = list(save_segmentation(folder / f"{scene.name}_ggsd", scene.points, result))
+    if scene.labels is None:
+        raise ValueError(f"validation scene {scene.name} has no labels")
+    truth = np.where(scene.labels == labels.ignore_index, -1, scene.labels)
+    written.append(
+        render_labels_png(
+            folder / f"{scene.name}_ground_truth.png",
+            scene.points,
+            truth,
+            labels.class_names,
+            palette(len(labels.class_names)),
+            title="ground truth (synthetic)",
+        )
+    )
+    heat = seg.query(scene.points, "a chair in a scene")
+    written.extend(save_heatmap(folder / f"{scene.name}_query_chair", scene.points, heat, "chair"))
+    return tuple(p for p in written if p.suffix in (".png", ".ply"))

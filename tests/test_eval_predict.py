@@ -1,0 +1,109 @@
+"""Evaluation modes, inference (Segmenter), renderings and the CLI commands on a tiny run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from plyfile import PlyData
+
+from ggsd.cli import main
+from ggsd.config import load_config
+from ggsd.data.synthetic import generate_indoor_scene
+from ggsd.eval.evaluate import evaluate
+from ggsd.predict import Segmenter
+from ggsd.text import EmbeddingFile
+from ggsd.train.checkpoint import load_model
+from ggsd.train.engine import train
+from tiny_dataset import make_tiny_dataset, tiny_overrides
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = make_tiny_dataset(tmp_path_factory.mktemp("data"))
+    out = tmp_path_factory.mktemp("run")
+    train(load_config(None, tiny_overrides(root, out)), progress=False)
+    return root, out / "checkpoints" / "last.pt"
+
+
+def test_eval_modes(run: tuple[Path, Path]) -> None:
+    _, checkpoint = run
+    model, config = load_model(checkpoint)
+    reports = {m: evaluate(model, config, mode=m, progress=False) for m in ("distill", "ensemble")}
+    reports["fusion"] = evaluate(None, config, mode="fusion", progress=False)
+    for mode, report in reports.items():
+        s = report.scores
+        assert 0.0 <= s.miou <= 1.0 and s.num_points > 0, mode
+        assert s.miou_all <= s.miou + 1e-12  # dividing by all K can only lower the mean
+    assert reports["distill"].coverage == 1.0
+    assert 0.5 < reports["fusion"].coverage < 1.0  # the tiny teacher sees 80% of the points
+    # The tiny teacher is a noisy one-hot of the truth: fusion is far above chance.
+    assert reports["fusion"].scores.miou > 0.3
+    table = reports["distill"].table()
+    assert "mean (present classes)" in table and "OpenScene" in table
+
+
+def test_eval_tta_sums_passes(run: tuple[Path, Path]) -> None:
+    _, checkpoint = run
+    model, config = load_model(checkpoint)
+    one = evaluate(model, config, tta=1, progress=False)
+    again = evaluate(model, config, tta=1, progress=False)
+    assert one.scores.miou == again.scores.miou  # deterministic by default
+    evaluate(model, config, tta=3, progress=False)
+
+
+def test_segmenter_segments_and_queries(run: tuple[Path, Path], tmp_path: Path) -> None:
+    _, checkpoint = run
+    seg = Segmenter.from_checkpoint(checkpoint)
+    scene = generate_indoor_scene(9, 2000).to_scene()
+    result = seg.segment(scene.points, ["wall", "floor", "chair"])
+    assert result.labels.shape == (2000,) and set(np.unique(result.labels)) <= {0, 1, 2}
+    heat = seg.query(scene.points, "chair")
+    assert heat.shape == (2000,) and np.all(np.abs(heat) <= 1 + 1e-5)
+    with pytest.raises(ValueError, match="names"):
+        seg.segment(scene.points, [])
+    with pytest.raises(ValueError, match="points"):
+        seg.segment(np.zeros((0, 3)), ["wall"])
+    assert isinstance(seg.encoder, EmbeddingFile)
+
+
+def test_cli_eval_predict_query(run: tuple[Path, Path], tmp_path: Path, capsys) -> None:
+    _, checkpoint = run
+    assert main(["eval", "--checkpoint", str(checkpoint), "--output", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "eval_distill_val.json").read_text())
+    assert 0 <= report["miou"] <= 1 and (tmp_path / "eval_distill_val.csv").is_file()
+    scene = generate_indoor_scene(4, 3000).to_scene().replace(name="mine")
+    ply = tmp_path / "mine.ply"
+    from ggsd.render import write_ply
+
+    write_ply(ply, scene.points, (scene.colors * 255).astype(np.uint8))
+    assert (
+        main(["predict", "--checkpoint", str(checkpoint), "--labels", "wall,floor,table", str(ply)])
+        == 0
+    )
+    out = PlyData.read(str(tmp_path / "mine_ggsd.ply"))
+    assert len(out["vertex"]) == 3000 and "label" in out["vertex"].data.dtype.names
+    assert (tmp_path / "mine_ggsd.png").stat().st_size > 1000
+    assert main(["query", "--checkpoint", str(checkpoint), "a table", str(ply)]) == 0
+    assert (tmp_path / "mine_query.png").is_file() and (tmp_path / "mine_query.ply").is_file()
+    printed = capsys.readouterr().out
+    assert "wall" in printed and "similarity" in printed
+
+
+def test_cli_errors_are_clean(tmp_path: Path, capsys) -> None:
+    assert main(["eval", "--mode", "distill"]) == 1
+    assert "--checkpoint is required" in capsys.readouterr().err
+    assert (
+        main(["predict", "--checkpoint", str(tmp_path / "none.pt"), "--labels", "a", "x.ply"]) == 1
+    )
+
+
+def test_demo_smoke(tmp_path: Path, capsys) -> None:
+    assert main(["demo", "--smoke", "--quiet", "--output", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    for row in ("2D fusion projection", "pixel-point distillation", "geometry guided", "GGSD"):
+        assert row in printed
+    assert "SYNTHETIC" in printed
+    assert list((tmp_path / "pictures").glob("*.png"))
