@@ -35,11 +35,11 @@ Or precompute the maps once and read them with :class:`PrecomputedFeatures`.
 
 from __future__ import annotations
 
+import itertools
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Optional, Protocol, Sequence, Union
+from typing import Any, Callable, Iterable, Iterator, Optional, Protocol, Union
 
 import numpy as np
 
@@ -325,15 +325,37 @@ class FrameLike(Protocol):
         ...
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class Frame:
-    """One RGB-D frame (see :class:`FrameLike` for the fields)."""
+    """One RGB-D frame: the concrete :class:`FrameLike` (``ggsd.data.scannet.iter_frames`` yields it).
+
+    Attributes:
+        name: frame id (file stem, e.g. ``"120"``).
+        color: (H_c, W_c, 3) uint8 RGB, or None when not loaded (depth-only work).
+        depth: (H, W) depth image (float32 metres, 0 = invalid, or uint16 raw), or None.
+        camera_to_world: (4, 4) float64 pose, camera frame → world (x right, y down, z forward).
+        intrinsics: (3, 3) float64 pinhole matrix in pixels of the depth image (of ``color``
+            without depth).
+    """
 
     name: str
-    color: np.ndarray
+    color: Optional[np.ndarray]
     depth: Optional[np.ndarray]
     camera_to_world: np.ndarray
     intrinsics: np.ndarray
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(height, width) of the depth image (of ``color`` without depth)."""
+        image = self.depth if self.depth is not None else self.color
+        if image is None:
+            raise DataError(f"frame {self.name!r} has neither depth nor color")
+        return (int(image.shape[0]), int(image.shape[1]))
+
+    @property
+    def world_to_camera(self) -> np.ndarray:
+        """(4, 4) float64 inverse of ``camera_to_world`` (:func:`ggsd.geom.invert_pose`)."""
+        return invert_pose(self.camera_to_world)
 
 
 class FeatureExtractor(Protocol):
@@ -420,33 +442,24 @@ class PrecomputedFeatures:
         raise DataError(f"no feature map for frame {frame.name!r} in {self.folder} (.npy or .pt)")
 
 
-def save_fused_features(path: Union[str, os.PathLike], fused: FusedFeatures) -> None:
+def save_fused_features(path: Union[str, os.PathLike], fused: FusedFeatures) -> Path:
     """Writes OpenScene's fused-feature file, atomically (temp file + ``os.replace``).
 
     The file is ``torch.save`` of ``{"feat": float16 tensor (M, C), "mask_full": bool tensor
-    (N,)}``; it loads with ``torch.load(path, weights_only=True)``.
-    """
-    import torch
+    (N,)}``; it loads with ``torch.load(path, weights_only=True)``. The format is written in one
+    place, :func:`ggsd.data.openscene.write_fused_features`.
 
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "feat": torch.from_numpy(np.ascontiguousarray(fused.features, dtype=np.float16)),
-        "mask_full": torch.from_numpy(np.ascontiguousarray(fused.mask, dtype=np.bool_)),
-    }
-    handle, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(handle, "wb") as file:
-            torch.save(payload, file)
-        os.replace(temp, target)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    Returns:
+        ``path`` as a :class:`Path`.
+    """
+    from ggsd.data.openscene import write_fused_features
+
+    return write_fused_features(path, fused.features, fused.mask)
 
 
 def fuse_scene(
     points: Any,
-    frames: Sequence[FrameLike],
+    frames: Iterable[FrameLike],
     extractor: FeatureExtractor,
     output: Optional[Union[str, os.PathLike]] = None,
     *,
@@ -461,14 +474,15 @@ def fuse_scene(
 ) -> FusedFeatures:
     """Fuses a scene's teacher features over its frames (OpenScene's ScanNet recipe by default).
 
-    Walks ``frames[::frame_step]``; frames whose pose is not finite/invertible (ScanNet marks lost
+    Walks ``frames[::frame_step]`` (any iterable, consumed lazily: a generator such as
+    :func:`ggsd.data.scannet.iter_frames` streams frames without holding them all); frames whose pose is not finite/invertible (ScanNet marks lost
     tracking with ``-inf`` poses) are skipped and listed in ``skipped``. Each kept frame's
     features come from ``extractor(frame)``; they are projected at the depth image's resolution
     (the colour image's without depth) with ``frame.intrinsics``.
 
     Args:
         points: (N, 3) float world coordinates of the scene, metres.
-        frames: the scene's frames in order (any sequence of :class:`FrameLike`).
+        frames: the scene's frames in order (any iterable of :class:`FrameLike`).
         extractor: the 2D teacher (see :class:`FeatureExtractor`).
         output: optional path of the ``.pt`` file to write (:func:`save_fused_features`).
         frame_step: use every ``frame_step``-th frame (20 for ScanNet, as OpenScene).
@@ -492,7 +506,7 @@ def fuse_scene(
     skipped: list[str] = []
 
     def views() -> Iterator[View]:
-        for frame in frames[::step]:
+        for frame in itertools.islice(frames, 0, None, step):
             if not is_valid_pose(frame.camera_to_world):
                 skipped.append(str(frame.name))
                 continue

@@ -17,7 +17,6 @@ import json
 import os
 import pickle
 import re
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 from ggsd.data.labels import IGNORE_INDEX
 from ggsd.data.scene import Scene
 from ggsd.errors import DataError
+from ggsd.io import torch_save
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -94,26 +94,15 @@ def safe_load(path: PathLike) -> Any:
 
 
 def atomic_save(obj: Any, path: PathLike) -> Path:
-    """``torch.save`` to a temporary file in the target folder, then ``os.replace``.
+    """``torch.save`` of ``obj`` to ``path``, atomically (:func:`ggsd.io.torch_save`).
 
     Readers never see a partial file; a crash leaves at most a ``.tmp`` file beside it.
-    """
-    import torch
 
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
+    Returns:
+        ``path`` as a :class:`Path`.
+    """
+    torch_save(obj, path)
+    return Path(path)
 
 
 def _as_numpy(value: Any, path: Path, key: str) -> np.ndarray:

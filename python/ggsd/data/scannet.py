@@ -25,6 +25,8 @@ from ggsd.data.labels import nyu40_to_index, nyu40_to_scannet20
 from ggsd.data.openscene import PathLike, read_scene_3d
 from ggsd.data.scene import Scene, mesh_vertex_normals
 from ggsd.errors import ConfigError, DataError
+from ggsd.fusion import Frame  # the one concrete frame record (re-exported here)
+from ggsd.geom.camera import scale_intrinsics  # one implementation (re-exported here)
 
 #: ScanNet's default depth intrinsics (fx = fy, cx, cy) at 640 × 480 (DESIGN.md).
 SCANNET_DEPTH_INTRINSICS = np.array(
@@ -287,55 +289,6 @@ def read_scannet_aggregated_labels(
 
 
 # --- RGB-D frames ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
-class Frame:
-    """One RGB-D frame.
-
-    Attributes:
-        name: frame id (file stem, e.g. ``"120"``).
-        color: (H_c, W_c, 3) uint8 RGB, or None when not loaded.
-        depth: (H, W) float32 depth, metres (0 = invalid).
-        camera_to_world: (4, 4) float64 pose, camera frame → world (x right, y down, z forward).
-        intrinsics: (3, 3) float64 pinhole matrix for the ``depth`` image's size.
-    """
-
-    name: str
-    color: Optional[np.ndarray]
-    depth: np.ndarray
-    camera_to_world: np.ndarray
-    intrinsics: np.ndarray
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        """(height, width) of the depth image."""
-        return (int(self.depth.shape[0]), int(self.depth.shape[1]))
-
-    @property
-    def world_to_camera(self) -> np.ndarray:
-        """(4, 4) float64 inverse of ``camera_to_world``."""
-        return np.linalg.inv(self.camera_to_world)
-
-
-def scale_intrinsics(
-    intrinsics: Any, from_size: tuple[int, int], to_size: tuple[int, int]
-) -> np.ndarray:
-    """Rescales a 3×3 pinhole matrix from image size ``from_size`` to ``to_size`` (height, width).
-
-    Pixel centres stay aligned: ``c' = (c + 0.5) · s − 0.5`` and ``f' = f · s`` per axis.
-    """
-    k = np.array(intrinsics, dtype=np.float64)
-    if k.shape != (3, 3):
-        raise DataError(f"intrinsics must be 3×3, got {k.shape}")
-    sy = to_size[0] / from_size[0]
-    sx = to_size[1] / from_size[1]
-    out = k.copy()
-    out[0, 0] *= sx
-    out[0, 2] = (k[0, 2] + 0.5) * sx - 0.5
-    out[1, 1] *= sy
-    out[1, 2] = (k[1, 2] + 0.5) * sy - 0.5
-    return out
 
 
 def read_image(path: PathLike) -> np.ndarray:
