@@ -233,6 +233,96 @@ def _run_query(args: argparse.Namespace) -> int:
     return 0
 
 
+def _prepare_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "prepare",
+        help="compute superpoints (and fused 2D features) per scene, resumable",
+        description="Writes <output>/<dataset>_superpoints/<scene>.pt (and, with --frames and "
+        "--features or --extractor, <output>/<dataset>_multiview_<teacher>/<scene>_<k>.pt) for "
+        "every scene of an OpenScene-layout dataset, or of a user's scan file / folder of scans "
+        "(also written as <output>/<dataset>_3d/<split>/<scene>.pth). Scenes whose outputs exist "
+        "are skipped, so a killed run resumes.",
+    )
+    p.add_argument("input", help="dataset root, or a scan file (.ply, mesh, …) or folder of scans")
+    p.add_argument("--dataset", help="dataset prefix (scannet, nuscenes, …); default: custom scans")
+    p.add_argument("--splits", default="train,val", help="comma-separated splits (dataset root)")
+    p.add_argument("--split", default="train", help="split of user scans")
+    p.add_argument("--output", help="output root (default: the dataset root; required for scans)")
+    p.add_argument("--superpoints", choices=("vccs", "outdoor", "none"), default="vccs")
+    p.add_argument("--voxel-size", type=float, default=0.02, help="VCCS voxel, m (paper 0.02)")
+    p.add_argument("--seed-spacing", type=float, default=0.5, help="VCCS seeds, m (paper 0.5)")
+    p.add_argument("--search-radius", type=float, default=0.5, help="VCCS radius, m (paper 0.5)")
+    p.add_argument("--adjacency-radius", type=float, help="VCCS centroid links, m (default 26-nbr)")
+    p.add_argument("--plane-threshold", type=float, default=0.2, help="outdoor RANSAC, m")
+    p.add_argument("--cluster-radius", type=float, default=0.2, help="outdoor clusters, m")
+    p.add_argument("--frames", help="RGB-D frames: <frames>/<scene>/{color,depth,pose}")
+    p.add_argument("--features", help="precomputed maps <features>/<scene>/<frame>.npy|.pt")
+    p.add_argument("--extractor", help="2D teacher as module:factory (returns a FeatureExtractor)")
+    p.add_argument("--teacher", help="feature folder suffix: <dataset>_multiview_<teacher>")
+    p.add_argument("--frame-step", type=int, default=20, help="every k-th frame (ScanNet 20)")
+    p.add_argument("--depth-scale", type=float, default=1000.0, help="depth units per metre")
+    p.add_argument("--chunk-points", type=int, help="split train features into ~N-point chunks")
+    p.add_argument("--seed", type=int, default=0, help="seed of the feature chunks")
+    p.add_argument("--shard", default="0/1", help="I/N: this machine's share of the scenes")
+    p.add_argument("--workers", type=int, help="worker processes (default min(2, cpus))")
+    p.add_argument("--overwrite", action="store_true", help="recompute finished scenes")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_prepare)
+
+
+def _run_prepare(args: argparse.Namespace) -> int:
+    from ggsd.prepare import parse_shard, prepare_dataset, prepare_scans
+
+    shard = parse_shard(args.shard)
+    options: dict[str, Any] = {
+        "voxel_size": args.voxel_size,
+        "seed_spacing": args.seed_spacing,
+        "search_radius": args.search_radius,
+        "adjacency_radius": args.adjacency_radius,
+        "plane_threshold": args.plane_threshold,
+        "cluster_radius": args.cluster_radius,
+        "frame_step": args.frame_step,
+        "depth_scale": args.depth_scale,
+        "chunk_points": args.chunk_points,
+        "seed": args.seed,
+    }
+    common: dict[str, Any] = {
+        "superpoints": args.superpoints,
+        "frames": args.frames,
+        "extractor": args.extractor,
+        "features": args.features,
+        "teacher": args.teacher,
+        "shard": shard,
+        "workers": args.workers,
+        "overwrite": args.overwrite,
+        "progress": not args.quiet,
+    }
+    source = Path(args.input)
+    if not source.exists():
+        raise FileNotFoundError(f"input: {source}: no such file or folder")
+    if source.is_dir() and args.dataset and (source / f"{args.dataset}_3d").is_dir():
+        splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+        summary = prepare_dataset(
+            source, args.dataset, splits=splits, output=args.output, **common, **options
+        )
+    else:
+        found = sorted(d.name for d in source.glob("*_3d")) if source.is_dir() else []
+        if found:  # a dataset root, but not of --dataset
+            raise ValueError(f"input: {source} has {found}; pass --dataset <prefix> of one")
+        if not args.output:
+            raise ValueError("--output is required for a scan file or folder of scans")
+        summary = prepare_scans(
+            source,
+            args.output,
+            dataset=args.dataset or "custom",
+            split=args.split,
+            **common,
+            **options,
+        )
+    print(summary.table())
+    return 1 if summary.failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``ggsd`` command."""
     parser = argparse.ArgumentParser(
@@ -246,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     _eval_parser(sub)
     _predict_parser(sub)
     _query_parser(sub)
+    _prepare_parser(sub)
     return parser
 
 

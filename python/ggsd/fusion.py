@@ -327,7 +327,7 @@ class FrameLike(Protocol):
 
 @dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class Frame:
-    """One RGB-D frame: the concrete :class:`FrameLike` (``ggsd.data.scannet.iter_frames`` yields it).
+    """One RGB-D frame, the concrete :class:`FrameLike` (``ggsd.data.scannet.iter_frames``).
 
     Attributes:
         name: frame id (file stem, e.g. ``"120"``).
@@ -475,10 +475,11 @@ def fuse_scene(
     """Fuses a scene's teacher features over its frames (OpenScene's ScanNet recipe by default).
 
     Walks ``frames[::frame_step]`` (any iterable, consumed lazily: a generator such as
-    :func:`ggsd.data.scannet.iter_frames` streams frames without holding them all); frames whose pose is not finite/invertible (ScanNet marks lost
-    tracking with ``-inf`` poses) are skipped and listed in ``skipped``. Each kept frame's
-    features come from ``extractor(frame)``; they are projected at the depth image's resolution
-    (the colour image's without depth) with ``frame.intrinsics``.
+    :func:`ggsd.data.scannet.iter_frames` streams the frames without holding them all); frames
+    whose pose is not finite/invertible (ScanNet marks lost tracking with ``-inf`` poses) are
+    skipped and listed in ``skipped``. Each kept frame's features come from
+    ``extractor(frame)``; they are projected at the depth image's resolution (the colour image's
+    without depth) with ``frame.intrinsics``.
 
     Args:
         points: (N, 3) float world coordinates of the scene, metres.
