@@ -121,8 +121,9 @@ class FusionOptions:
         depth_scale: raw depth units per metre (ScanNet 1000, Matterport 4000).
         relative_depth_tolerance: occlusion tolerance, fraction of the depth (ScanNet 0.25).
         border: pixels cut at each image edge (OpenScene: 10).
-        chunk_points: split the fused features of ``chunk_splits`` into seeded random chunks
-            ``<scene>_<k>.pt`` of about this many seen points each (None: one file).
+        chunk_points: split the fused features of ``chunk_splits`` into a seeded random
+            partition ``<scene>_<k>.pt`` of ``ceil(M / chunk_points)`` equal shares of the M
+            seen points (at most ``chunk_points`` each; None: one file ``<scene>_0.pt``).
         chunk_splits: the splits that are chunked (training splits).
         seed: seed of the chunking (mixed with the scene name).
     """
@@ -491,6 +492,44 @@ def _run_task(
     )
 
 
+_TEMP = re.compile(r"^\.(?P<target>.+)\.[^.]+\.tmp$")  # ggsd.io.atomic_open's temporary names
+
+
+def _scene_of_target(target: str) -> str:
+    """The scene name of an output file name: ``room_vh_clean_2.pth``, ``room_3.pt`` → room."""
+    stem = target.rsplit(".", 1)[0]
+    stem = stem[: -len(SCANNET_SUFFIX)] if stem.endswith(SCANNET_SUFFIX) else stem
+    return stem
+
+
+def remove_stale_temporaries(
+    tasks: list[_Task], output: Path, dataset: str, fusion: Optional[FusionOptions]
+) -> int:
+    """Deletes temporary files a killed run left for these scenes (not other shards'); count."""
+    names = {t.name for t in tasks}
+    folders = {output / f"{dataset}_superpoints"}
+    folders |= {output / f"{dataset}_3d" / t.split for t in tasks if t.is_scan}
+    feature_folder = None
+    if fusion is not None:
+        feature_folder = output / f"{dataset}_multiview_{fusion.teacher}"
+        folders.add(feature_folder)
+    removed = 0
+    for folder in folders:
+        if not folder.is_dir():
+            continue
+        for entry in folder.iterdir():
+            match = _TEMP.match(entry.name)
+            if not match:
+                continue
+            scene = _scene_of_target(match.group("target"))
+            if folder == feature_folder and scene not in names:
+                scene = re.sub(r"_\d+$", "", scene)  # <scene>_<k>.pt
+            if scene in names:
+                entry.unlink(missing_ok=True)
+                removed += 1
+    return removed
+
+
 def _worker_init() -> None:
     # One Rust thread per worker process: the processes already use every core.
     os.environ["GGSD_NUM_THREADS"] = "1"
@@ -515,10 +554,21 @@ def _run(
         workers = min(2, os.cpu_count() or 1)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers must be an int >= 1, got {workers!r}")
-    workers = max(1, min(workers, len(tasks)))
     args = (output, dataset, superpoints, fusion, overwrite)
+    remove_stale_temporaries(tasks, output, dataset, fusion)
     results: list[SceneResult] = []
     bar = tqdm(total=len(tasks), disable=not progress, unit="scene", desc="prepare")
+    if not overwrite:  # finished scenes are recognised here, without starting workers
+        todo = []
+        for task in tasks:
+            found = _existing(task, *args[:-1])
+            if found is None:
+                todo.append(task)
+            else:
+                results.append(SceneResult(task.name, task.split, "skipped", *found))
+                bar.update()
+        tasks = todo
+    workers = max(1, min(workers, len(tasks)))
     try:
         if workers == 1:
             for task in tasks:
@@ -792,6 +842,7 @@ def prepare_scene(
             raise DataError(f"features: {features}: no such folder")
         extractor = PrecomputedFeatures(features)
     fusion = _fusion_options(frames, extractor, None, teacher, fusion_kwargs)
+    remove_stale_temporaries([task], Path(output), dataset, fusion)
     result = _prepare_task(task, Path(output), dataset, sp, fusion, overwrite)
     if result.status == "failed":
         raise DataError(f"scene {result.name}: {result.error}")
@@ -808,6 +859,7 @@ __all__ = [
     "prepare_dataset",
     "prepare_scans",
     "prepare_scene",
+    "remove_stale_temporaries",
     "scan_tasks",
     "shard_tasks",
 ]
