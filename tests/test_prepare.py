@@ -220,6 +220,27 @@ def test_single_ply(tmp_path):
     assert superpoints_path(tmp_path / "cli", "custom", "my_room").is_file()
 
 
+def test_folder_of_scans_becomes_a_dataset(tmp_path):
+    from ggsd.data import OpenSceneDataset
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i in range(3):
+        synthetic = generate_indoor_scene(10 + i, 2000)
+        _write_ply(scans / f"room{i}.ply", synthetic.points, synthetic.colors)
+    out = tmp_path / "out"
+    argv = ["prepare", str(scans), "--output", str(out), "--quiet", "--voxel-size", "0.05"]
+    assert main(argv) == 0
+    loaded = OpenSceneDataset(out, "custom", "train", superpoints=True)
+    assert loaded.names == ["room0", "room1", "room2"]
+    for scene in loaded:
+        direct = geom.vccs(scene.points, scene.colors, voxel_size=0.05)
+        np.testing.assert_array_equal(scene.superpoint_ids, direct)
+    mtimes = [p.stat().st_mtime_ns for p in sorted((out / "custom_superpoints").iterdir())]
+    assert main(argv) == 0  # resumable: nothing recomputed
+    assert mtimes == [p.stat().st_mtime_ns for p in sorted((out / "custom_superpoints").iterdir())]
+
+
 def _write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
     from plyfile import PlyData, PlyElement
 
@@ -279,19 +300,17 @@ def test_fusion_and_chunks_match_fuse_scene(tmp_path, rng):
         )
         _write_frames(frames_root / name, maps_root / name, synthetic, rng)
         synthetics[name] = synthetic
-    summary = prepare_dataset(
-        root,
-        DATASET,
-        splits="train",
-        superpoints="none",
-        frames=frames_root,
-        features=maps_root,
-        teacher="toy",
-        frame_step=1,
-        chunk_points=300,
-        workers=2,
-        progress=False,
-    )
+    settings = {
+        "splits": "train",
+        "superpoints": "none",
+        "frames": frames_root,
+        "features": maps_root,
+        "teacher": "toy",
+        "frame_step": 1,
+        "chunk_points": 300,
+        "progress": False,
+    }
+    summary = prepare_dataset(root, DATASET, workers=2, **settings)
     assert summary.count("done") == 2, summary.table()
     for result in summary.scenes:
         scene = read_scene_3d(scene_3d_path(root, DATASET, "train", result.name))
@@ -317,19 +336,7 @@ def test_fusion_and_chunks_match_fuse_scene(tmp_path, rng):
             np.testing.assert_array_equal(chunk.features, dense[chunk.feature_mask])
         np.testing.assert_array_equal(union, direct.mask)
     # Resumable too: a second run skips both scenes.
-    again = prepare_dataset(
-        root,
-        DATASET,
-        splits="train",
-        superpoints="none",
-        frames=frames_root,
-        features=maps_root,
-        teacher="toy",
-        frame_step=1,
-        chunk_points=300,
-        workers=1,
-        progress=False,
-    )
+    again = prepare_dataset(root, DATASET, workers=1, **settings)
     assert again.count("skipped") == 2
 
 

@@ -311,6 +311,27 @@ def _run_prepare(args: argparse.Namespace) -> int:
             raise ValueError(f"input: {source} has {found}; pass --dataset <prefix> of one")
         if not args.output:
             raise ValueError("--output is required for a scan file or folder of scans")
+        if source.is_file():  # one scan; --frames is its own frame folder
+            from ggsd.prepare import prepare_scene
+
+            scene_options = {k: v for k, v in common.items() if k not in ("shard", "workers")}
+            scene_options.pop("progress")
+            result = prepare_scene(
+                source,
+                args.output,
+                dataset=args.dataset or "custom",
+                split=args.split,
+                **scene_options,
+                **options,
+            )
+            counts = (
+                f"{result.num_points:,} points, {result.num_superpoints:,} superpoints, "
+                f"{result.num_feature_files} feature files"
+            )
+            print(
+                f"{result.split}/{result.name}: {result.status}, {counts} [{result.seconds:.1f} s]"
+            )
+            return 0
         summary = prepare_scans(
             source,
             args.output,

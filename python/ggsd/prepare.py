@@ -767,40 +767,32 @@ def prepare_scans(
     *,
     dataset: str = "custom",
     split: str = "train",
-    superpoints: str = "vccs",
-    frames: Optional[PathLike] = None,
-    extractor: Optional[ExtractorSpec] = None,
-    features: Optional[PathLike] = None,
-    teacher: Optional[str] = None,
-    shard: Any = (0, 1),
-    workers: Optional[int] = None,
     overwrite: bool = False,
-    progress: bool = True,
-    **options: Any,
+    **kwargs: Any,
 ) -> PrepareSummary:
     """:func:`prepare_dataset` for a user's scans: one file (PLY, mesh, ``.pth``…) or a folder.
 
-    Each scan is written as ``<output>/<dataset>_3d/<split>/<name>.pth`` next to its caches, so
-    ``output`` is an OpenScene-layout dataset (``data.root = output``, ``data.dataset =
-    dataset``). Frames: for one file, ``frames`` is its ScanNet-style frame folder; for a folder
-    of scans, ``<frames>/<scan stem>``. Other arguments as :func:`prepare_dataset`.
+    Each scan is first written as ``<output>/<dataset>_3d/<split>/<name>.pth`` (scans already
+    there are kept unless ``overwrite``), so ``output`` becomes an OpenScene-layout dataset
+    (``data.root = output``, ``data.dataset = dataset``); then ``prepare_dataset(output, dataset,
+    splits=split, **kwargs)`` computes the caches of that split. Frames of scan ``<stem>`` are
+    ``<frames>/<stem>/`` (for one scan with its own frame folder, see :func:`prepare_scene`).
+
+    Args:
+        source: a scan file or a folder of them (``SCAN_SUFFIXES``).
+        output: the dataset root to write.
+        dataset: the dataset prefix of ``output``.
+        split: the split the scans go to.
+        overwrite: re-import the scans and recompute their caches.
+        **kwargs: the keyword arguments of :func:`prepare_dataset`.
     """
-    shard_pair = parse_shard(shard) if isinstance(shard, str) else _check_shard(shard)
-    sp, fusion_kwargs = _split_options(options)
-    sp = dataclasses.replace(sp, method=superpoints)
-    fusion = _fusion_options(frames, extractor, features, teacher, fusion_kwargs)
-    tasks = shard_tasks(scan_tasks(source, split=split, frames=frames), shard_pair)
-    return _run(
-        tasks,
-        Path(output),
-        dataset,
-        sp,
-        fusion,
-        workers=workers,
-        overwrite=overwrite,
-        progress=progress,
-        shard=shard_pair,
-    )
+    from ggsd.data.scannet import read_point_cloud
+
+    for task in scan_tasks(source, split=split):
+        target = scene_3d_path(output, dataset, split, task.name)
+        if overwrite or not target.is_file():  # written atomically: present means complete
+            write_scene_3d(target, read_point_cloud(task.source, task.name))
+    return prepare_dataset(output, dataset, splits=split, overwrite=overwrite, **kwargs)
 
 
 def prepare_scene(
