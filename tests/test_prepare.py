@@ -355,6 +355,20 @@ def test_bad_inputs(indoor, tmp_path, capsys):
         prepare_dataset(root, DATASET, voxelsize=0.02, progress=False)
     with pytest.raises(ConfigError, match="exactly one of extractor and features"):
         prepare_dataset(root, DATASET, frames=tmp_path, teacher="t", progress=False)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    unpicklable = fusion.ImageFeatureExtractor(lambda color: color, channels=3)
+    with pytest.raises(ConfigError, match="extractor must be picklable"):
+        prepare_dataset(
+            root,
+            DATASET,
+            output=tmp_path,
+            frames=frames,
+            extractor=unpicklable,
+            teacher="t",
+            workers=2,
+            progress=False,
+        )
     with pytest.raises(ConfigError, match="workers"):
         prepare_dataset(root, DATASET, output=tmp_path, workers=0, progress=False)
     assert main(["prepare", str(tmp_path / "missing"), "--dataset", DATASET]) == 1

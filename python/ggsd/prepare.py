@@ -28,6 +28,7 @@ import dataclasses
 import importlib
 import multiprocessing
 import os
+import pickle
 import re
 import time
 import zlib
@@ -569,6 +570,14 @@ def _run(
                 bar.update()
         tasks = todo
     workers = max(1, min(workers, len(tasks)))
+    if workers > 1 and fusion is not None and not isinstance(fusion.extractor, (str, type(None))):
+        try:
+            pickle.dumps(fusion.extractor)
+        except (pickle.PicklingError, TypeError, AttributeError) as err:
+            raise ConfigError(
+                f"extractor must be picklable to run in {workers} worker processes ({err}); "
+                "pass workers=1 or the extractor as 'module:factory'"
+            ) from None
     try:
         if workers == 1:
             for task in tasks:
