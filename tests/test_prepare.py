@@ -402,3 +402,28 @@ def test_hundred_scenes(tmp_path):
     assert summary.count("done") == 100 and not summary.failed
     print(f"\n{summary.table()}\n100 scenes × 20k points: {seconds:.1f} s")
     assert sorted(p.stem for p in (tmp_path / f"{DATASET}_superpoints").iterdir()) == names
+
+
+def test_extractor_given_as_module_factory(tmp_path, rng, monkeypatch):
+    (tmp_path / "my_teacher.py").write_text(
+        "import numpy as np\n"
+        "from ggsd.fusion import ImageFeatureExtractor\n"
+        "def make():\n"
+        "    return ImageFeatureExtractor(\n"
+        "        lambda color: np.full((3, 6, 8), color.shape[1], np.float32), channels=3)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    root, frames = tmp_path / "data", tmp_path / "frames"
+    synthetic = generate_indoor_scene(3, 3000)
+    write_scene_3d(scene_3d_path(root, DATASET, "val", "room"), synthetic.to_scene())
+    _write_frames(frames / "room", tmp_path / "unused", synthetic, rng, count=2)
+    argv = ["prepare", str(root), "--dataset", DATASET, "--superpoints", "none", "--quiet"]
+    argv += ["--frames", str(frames), "--extractor", "my_teacher:make", "--teacher", "mine"]
+    argv += ["--splits", "val", "--frame-step", "1", "--workers", "1"]
+    assert main(argv) == 0
+    stored = read_fused_features(features_path(root, DATASET, "mine", "room", 0), 3000)
+    assert stored.feature_mask.sum() > 100
+    np.testing.assert_array_equal(stored.features, 64)  # the colour width, as the model says
+    # Done scenes are skipped before any extractor is imported.
+    assert main([*argv, "--extractor", "not_imported:make"]) == 0
+    assert main([*argv, "--extractor", "nomodule"]) == 1

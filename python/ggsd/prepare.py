@@ -611,6 +611,8 @@ def _fusion_options(
         return None
     if (extractor is None) == (features is None):
         raise ConfigError("fusion needs exactly one of extractor and features (given frames)")
+    if isinstance(extractor, str) and not re.fullmatch(r"[\w.]+:[\w.]+", extractor):
+        raise ConfigError(f"extractor must be 'module:factory', got {extractor!r}")
     if not teacher:
         raise ConfigError("fusion needs a teacher name (the <dataset>_multiview_<teacher> folder)")
     if not Path(frames).is_dir():
