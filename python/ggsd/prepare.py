@@ -344,9 +344,13 @@ def _chunk_masks(mask: np.ndarray, chunk_points: int, seed: int, name: str) -> l
 
 
 def _features_done(feature_dir: Path, name: str) -> int:
-    """Readable feature files of a complete scene (chunk 0 is written last), else 0."""
+    """Readable feature files of a complete scene, else 0.
+
+    Complete: chunks ``<scene>_0.pt`` … (chunk 0 is written last) or a single ``<scene>.pt``
+    (nuScenes' published layout).
+    """
     paths = fused_feature_paths(feature_dir, name)
-    if not paths or paths[0].name != f"{name}_0.pt":
+    if not paths or paths[0].name not in (f"{name}_0.pt", f"{name}.pt"):
         return 0
     try:
         for path in paths:
@@ -381,9 +385,11 @@ def _fuse(
     dense_rows = np.full(fused.num_points, -1, np.int64)
     dense_rows[fused.mask] = np.arange(int(fused.mask.sum()))
     feature_dir = features_path(root, dataset, fusion.teacher, task.name).parent
-    # Stale chunks of an earlier run with more chunks would be read as this scene's.
+    # Stale chunks of an earlier run with more chunks would be read as this scene's (only the
+    # <scene>_<k>.pt files this writes; a <scene>.pt is never deleted).
     for path in fused_feature_paths(feature_dir, task.name):
-        path.unlink()
+        if path.name != f"{task.name}.pt":
+            path.unlink()
     # Chunk 0 last: its presence marks the scene's feature files complete.
     for k in reversed(range(len(masks))):
         rows = dense_rows[masks[k]]
