@@ -86,7 +86,8 @@ def test_cli_eval_predict_query(run: tuple[Path, Path], tmp_path: Path, capsys) 
     out = PlyData.read(str(tmp_path / "mine_ggsd.ply"))
     assert len(out["vertex"]) == 3000 and "label" in out["vertex"].data.dtype.names
     assert (tmp_path / "mine_ggsd.png").stat().st_size > 1000
-    assert main(["query", "--checkpoint", str(checkpoint), "a table", str(ply)]) == 0
+    # An embeddings file only knows its names: query one of them.
+    assert main(["query", "--checkpoint", str(checkpoint), "table", str(ply)]) == 0
     assert (tmp_path / "mine_query.png").is_file() and (tmp_path / "mine_query.ply").is_file()
     printed = capsys.readouterr().out
     assert "wall" in printed and "similarity" in printed

@@ -171,7 +171,7 @@ def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:
     labels = label_set(config)
     seg = Segmenter.from_checkpoint(ckpt.last_path(config.experiment.output_dir), encoder=encoder)
     scene = build_source(config, config.data.val_split, teacher=False, superpoints=False).load(0)
-    result = seg.segment(scene.points, list(labels.class_names))
+    result = seg.segment(scene.points, list(labels.class_names), colors=scene.colors)
     written = list(save_segmentation(folder / f"{scene.name}_ggsd", scene.points, result))
     if scene.labels is None:
         raise ValueError(f"validation scene {scene.name} has no labels")
@@ -186,6 +186,6 @@ def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:
             title="ground truth (synthetic)",
         )
     )
-    heat = seg.query(scene.points, "a chair in a scene")
+    heat = seg.query(scene.points, "a chair in a scene", colors=scene.colors)
     written.extend(save_heatmap(folder / f"{scene.name}_query_chair", scene.points, heat, "chair"))
     return tuple(p for p in written if p.suffix in (".png", ".ply"))
