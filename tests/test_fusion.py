@@ -8,18 +8,7 @@ import torch
 
 from ggsd import fusion, geom
 from ggsd.errors import DataError, GeomError, ShapeError
-
-
-def random_pose(rng, distance=3.0):
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q @ np.diag(np.sign(np.diag(r)))
-    if np.linalg.det(q) < 0:
-        q[:, 0] *= -1
-    pose = np.eye(4)
-    pose[:3, :3] = q
-    pose[:3, 3] = rng.uniform(-0.5, 0.5, 3) + np.array([0, 0, distance])
-    return pose
-
+from poses import random_pose
 
 K = geom.intrinsics_matrix(60.0, 60.0, 31.5, 23.5)
 SIZE = (48, 64)
@@ -33,7 +22,7 @@ def random_views(rng, count, channels=5, feature_size=(24, 32), depth=True):
             fusion.View(
                 features=rng.normal(size=(channels, *feature_size)).astype(np.float32),
                 intrinsics=K,
-                world_to_camera=random_pose(rng),
+                world_to_camera=random_pose(rng, jitter=0.5),
                 depth=raw,
                 image_size=SIZE,
             )

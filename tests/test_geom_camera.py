@@ -7,6 +7,7 @@ import pytest
 
 from ggsd import geom
 from ggsd.errors import GeomError, ShapeError
+from poses import random_pose
 
 
 def reference_project(
@@ -48,17 +49,6 @@ def reference_project(
         visible &= ok
     pixels = np.stack([np.where(visible, rows, -1), np.where(visible, cols, -1)], axis=1)
     return pixels, visible
-
-
-def random_pose(rng, distance=3.0):
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q @ np.diag(np.sign(np.diag(r)))
-    if np.linalg.det(q) < 0:
-        q[:, 0] *= -1
-    pose = np.eye(4)
-    pose[:3, :3] = q
-    pose[:3, 3] = rng.uniform(-1, 1, 3) + np.array([0, 0, distance])
-    return pose
 
 
 def assert_same(points, k, pose, size, **kwargs):
