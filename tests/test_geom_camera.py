@@ -401,3 +401,87 @@ class TestRenderDepth:
             geom.render_depth(vertices, faces.astype(np.float64), k, np.eye(4), (8, 8))
         with pytest.raises(GeomError, match="invertible"):
             geom.render_depth(vertices, faces, k, np.zeros((4, 4)) + np.eye(4)[3], (8, 8))
+
+
+def reference_cast(vertices, faces, origins, directions):
+    """Brute-force first hit of each ray (Möller–Trumbore over all triangles, float64)."""
+    o = np.asarray(origins, np.float64)
+    d = np.asarray(directions, np.float64)
+    v0, v1, v2 = (np.asarray(vertices, np.float64)[faces[:, i]] for i in range(3))
+    e1, e2 = v1 - v0, v2 - v0
+    best = np.full(len(d), np.inf)
+    ids = np.full(len(d), -1)
+    for f in range(len(faces)):
+        p = np.cross(d, e2[f])
+        det = p @ e1[f]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_det = 1.0 / det
+            s = o - v0[f]
+            a = (p * s).sum(1) * inv_det
+            q = np.cross(s, e1[f])
+            b = (d * q).sum(1) * inv_det
+            t = (q @ e2[f]) * inv_det
+        hit = (np.abs(det) > 1e-12) & (a >= 0) & (b >= 0) & (a + b <= 1) & (t > 0) & (t < best)
+        best[hit] = t[hit]
+        ids[hit] = f
+    return best, ids
+
+
+class TestCastRays:
+    def test_matches_brute_force(self, rng):
+        vertices = rng.uniform(-1.5, 1.5, size=(60, 3))
+        faces = rng.integers(0, 60, size=(40, 3))
+        origins = rng.uniform(-3, 3, size=(2000, 3))
+        directions = rng.normal(size=(2000, 3))
+        got = geom.MeshRaycaster(vertices, faces).cast_rays(origins, directions)
+        t, ids = reference_cast(vertices, faces, origins, directions)
+        assert got.hit.sum() > 200 and got.distances.dtype == np.float32
+        assert (got.hit != (ids >= 0)).sum() <= 5  # silhouette edges (float32 vs float64)
+        both = got.hit & (ids >= 0)
+        assert (got.triangle_ids[both] == ids[both]).mean() > 0.99
+        same = both & (got.triangle_ids == ids)
+        np.testing.assert_allclose(got.distances[same], t[same], rtol=1e-4, atol=1e-4)
+        assert np.isinf(got.distances[~got.hit]).all()
+
+    def test_one_origin_max_distance_and_coercion(self):
+        vertices, faces = two_planes()
+        mesh = geom.MeshRaycaster(vertices, faces)
+        directions = np.array([[0, 0, 1], [0.45, 0, 2], [0, 0, -1], [2, 0, 4]], np.int64)
+        hits = mesh.cast_rays([0, 0, 0], directions)  # int directions, one list origin
+        np.testing.assert_array_equal(hits.hit, [True, True, False, True])
+        np.testing.assert_allclose(hits.distances[:2], [2.0, 1.0], rtol=1e-6)
+        assert hits.triangle_ids[0] in (0, 1) and hits.triangle_ids[3] in (2, 3)
+        near = mesh.cast_rays(np.zeros((4, 3)), directions.astype(np.float64), max_distance=1.5)
+        np.testing.assert_array_equal(near.hit, [False, True, False, True])  # t in |direction|s
+        # Non-contiguous and torch inputs give the same answer.
+        strided = np.zeros((4, 6))
+        strided[:, ::2] = directions
+        again = mesh.cast_rays(np.zeros(3), strided[:, ::2])
+        np.testing.assert_array_equal(again.triangle_ids, hits.triangle_ids)
+        torch = pytest.importorskip("torch")
+        tensor = mesh.cast_rays(torch.zeros(3), torch.from_numpy(directions).float())
+        np.testing.assert_array_equal(tensor.triangle_ids, hits.triangle_ids)
+        empty = mesh.cast_rays(np.zeros(3), np.zeros((0, 3)))
+        assert empty.distances.shape == (0,) and empty.triangle_ids.dtype == np.int64
+
+    def test_bad_inputs(self):
+        vertices, faces = two_planes()
+        mesh = geom.MeshRaycaster(vertices, faces)
+        d = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+        with pytest.raises(ShapeError, match="origins"):
+            mesh.cast_rays(np.zeros((3, 3)), d)
+        with pytest.raises(ShapeError, match="origins"):
+            mesh.cast_rays(np.zeros(2), d)
+        with pytest.raises(ShapeError, match="directions"):
+            mesh.cast_rays(np.zeros(3), d[:, :2])
+        with pytest.raises(GeomError, match="directions must be non-zero"):
+            mesh.cast_rays(np.zeros(3), np.zeros((2, 3)))
+        with pytest.raises(GeomError, match="origins must be finite"):
+            mesh.cast_rays([np.nan, 0, 0], d)
+        with pytest.raises(GeomError, match="directions must be finite"):
+            mesh.cast_rays(np.zeros(3), d + np.array([np.inf, 0, 0]))
+        for bad in (0.0, -1.0, float("nan")):
+            with pytest.raises(GeomError, match="max_distance"):
+                mesh.cast_rays(np.zeros(3), d, max_distance=bad)
+        with pytest.raises(TypeError):
+            mesh.cast_rays(np.zeros(3), d.astype(bool))

@@ -66,6 +66,13 @@ class MeshRaycaster:
         world_to_camera: npt.NDArray[np.float64],
         image_size: tuple[int, int],
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]: ...
+    def cast_rays(
+        self,
+        origins: npt.NDArray[np.float32],
+        directions: npt.NDArray[np.float32],
+        *,
+        max_distance: float = ...,
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]: ...
 
 # --- voxel hashing and kernel maps ---------------------------------------------------------
 def voxelize(

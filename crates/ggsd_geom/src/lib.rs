@@ -29,7 +29,7 @@ pub mod fusion;
 pub mod mesh;
 pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
 pub use fusion::{FeatureMap, Fused, FusionAccumulator, Sampling};
-pub use mesh::{DepthRender, MeshRaycaster};
+pub use mesh::{DepthRender, MeshRaycaster, RayHits};
 
 pub use error::{GeomError, Result};
 pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};

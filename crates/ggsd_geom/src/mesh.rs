@@ -1,9 +1,11 @@
 //! Depth rendering of triangle meshes by ray casting (parry3d's `TriMesh` and its BVH).
 //!
-//! Entry points: [`MeshRaycaster::new`] (builds the BVH once) and
-//! [`MeshRaycaster::render_depth`] (one view; rows in parallel). Used to make depth images for
-//! scenes that have a mesh but no depth frames, and by the synthetic data generator, which also
-//! needs the hit triangle of each pixel to look colours and labels up.
+//! Entry points: [`MeshRaycaster::new`] (builds the BVH once),
+//! [`MeshRaycaster::render_depth`] (one pinhole view; rows in parallel) and
+//! [`MeshRaycaster::cast_rays`] (arbitrary rays, e.g. a spinning LiDAR's beams; in parallel).
+//! Used to make depth images for scenes that have a mesh but no depth frames, and by the
+//! synthetic data generators, which also need the hit triangle of each pixel or LiDAR return to
+//! look colours and labels up.
 //!
 //! The ray of pixel `(row, col)` goes through its centre, the continuous pixel `(u, v) = (col,
 //! row)` of [`crate::Camera`]'s convention, so a rendered surface point projects back exactly onto
@@ -41,6 +43,19 @@ pub struct DepthRender {
     /// `(H, W)` row-major index of the hit triangle in `faces`; -1 where the ray hits nothing.
     pub triangle_ids: Vec<i64>,
 }
+
+/// The first surface hit along each of a batch of rays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RayHits {
+    /// `(N,)` time of impact `t` of the hit `origin + t · direction` (metres for unit
+    /// directions); `f32::INFINITY` where the ray hits nothing within `max_distance`.
+    pub distances: Vec<f32>,
+    /// `(N,)` index of the hit triangle in `faces`; -1 where the ray hits nothing.
+    pub triangle_ids: Vec<i64>,
+}
+
+/// Rays per parallel task: large enough to amortise scheduling, small enough to balance.
+const RAY_CHUNK: usize = 1024;
 
 impl MeshRaycaster {
     /// Builds the ray-casting structure of a mesh: `vertices` `(V, 3)` row-major metres,
@@ -143,5 +158,85 @@ impl MeshRaycaster {
             depth,
             triangle_ids,
         }
+    }
+
+    /// Casts `N` rays and returns the first surface each one hits: `origins` and `directions`
+    /// `(N, 3)` row-major (metres; directions need not be unit, `t` is in their units), and
+    /// `max_distance` > 0 the largest time of impact kept (`f32::INFINITY` for no limit).
+    ///
+    /// Results do not depend on the thread count (each ray is independent).
+    ///
+    /// ```
+    /// let v = [-1.0, -1.0, 3.0, 1.0, -1.0, 3.0, 1.0, 1.0, 3.0, -1.0, 1.0, 3.0];
+    /// let mesh = ggsd_geom::MeshRaycaster::new(&v, &[0, 1, 2, 0, 2, 3]).unwrap();
+    /// let origins = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    /// let directions = [0.0, 0.0, 1.0, 0.0, 0.0, -1.0]; // towards the square, and away
+    /// let hits = mesh.cast_rays(&origins, &directions, f32::INFINITY).unwrap();
+    /// assert!((hits.distances[0] - 3.0).abs() < 1e-6);
+    /// assert!(hits.distances[1].is_infinite() && hits.triangle_ids[1] == -1);
+    /// ```
+    ///
+    /// # Errors
+    /// [`GeomError::Shape`] when `origins` and `directions` are not `(N, 3)` of the same `N`;
+    /// [`GeomError::Value`] for non-finite values, a zero direction or `max_distance` ≤ 0.
+    pub fn cast_rays(
+        &self,
+        origins: &[f32],
+        directions: &[f32],
+        max_distance: Real,
+    ) -> Result<RayHits> {
+        let n = rows_of("origins", origins.len(), 3)?;
+        let nd = rows_of("directions", directions.len(), 3)?;
+        if nd != n {
+            return Err(GeomError::shape(
+                "directions",
+                format!("({n}, 3) like origins"),
+                format!("({nd}, 3)"),
+            ));
+        }
+        check_finite("origins", origins)?;
+        check_finite("directions", directions)?;
+        if let Some(i) = directions
+            .chunks_exact(3)
+            .position(|d| d.iter().all(|&x| x == 0.0))
+        {
+            return Err(GeomError::value(
+                "directions",
+                format!("must be non-zero, got (0, 0, 0) at row {i}"),
+            ));
+        }
+        // NaN and values <= 0 are rejected; +inf is allowed (no limit).
+        if max_distance.is_nan() || max_distance <= 0.0 {
+            return Err(GeomError::value(
+                "max_distance",
+                format!("must be > 0, got {max_distance}"),
+            ));
+        }
+        let mut distances = vec![Real::INFINITY; n];
+        let mut triangle_ids = vec![-1_i64; n];
+        let shape = CompositeShapeRef(&self.mesh);
+        parallel::install(|| {
+            distances
+                .par_chunks_mut(RAY_CHUNK)
+                .zip(triangle_ids.par_chunks_mut(RAY_CHUNK))
+                .enumerate()
+                .for_each(|(chunk, (dist_out, id_out))| {
+                    let start = chunk * RAY_CHUNK;
+                    for (k, (dist, id)) in dist_out.iter_mut().zip(id_out.iter_mut()).enumerate() {
+                        let o = &origins[3 * (start + k)..3 * (start + k) + 3];
+                        let d = &directions[3 * (start + k)..3 * (start + k) + 3];
+                        let ray =
+                            Ray::new(Point::new(o[0], o[1], o[2]), Vector::new(d[0], d[1], d[2]));
+                        if let Some((face, toi)) = shape.cast_local_ray(&ray, max_distance, true) {
+                            *dist = toi;
+                            *id = i64::from(face);
+                        }
+                    }
+                });
+        });
+        Ok(RayHits {
+            distances,
+            triangle_ids,
+        })
     }
 }

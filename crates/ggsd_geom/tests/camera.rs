@@ -251,6 +251,84 @@ fn render_matches_brute_force() {
 }
 
 #[test]
+fn cast_rays_matches_brute_force() {
+    // The same kind of triangle soup, rays from scattered origins in random directions.
+    let mut state = 987_654_u64;
+    let mut next = || {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 33) as f64 / f64::from(1u32 << 31)) * 2.0 - 1.0
+    };
+    let vertices: Vec<f32> = (0..270).map(|_| (next() * 1.5) as f32).collect();
+    let faces: Vec<i64> = (0..90_i64).collect();
+    let mesh = MeshRaycaster::new(&vertices, &faces).unwrap();
+    let n = 3000; // more than one parallel chunk
+    let mut origins = Vec::with_capacity(3 * n);
+    let mut directions = Vec::with_capacity(3 * n);
+    for _ in 0..n {
+        origins.extend([
+            (next() * 3.0) as f32,
+            (next() * 3.0) as f32,
+            (next() * 3.0) as f32,
+        ]);
+        directions.extend([next() as f32, next() as f32, (next() + 1e-3) as f32]);
+    }
+    let hits = mesh
+        .cast_rays(&origins, &directions, f32::INFINITY)
+        .unwrap();
+    let (mut found, mut disagree) = (0, 0);
+    for i in 0..n {
+        let o = [0, 1, 2].map(|j| f64::from(origins[3 * i + j]));
+        let d = [0, 1, 2].map(|j| f64::from(directions[3 * i + j]));
+        match oracle_ray(&vertices, &faces, o, d) {
+            Some((t, f)) => {
+                found += 1;
+                if hits.triangle_ids[i] == f {
+                    assert!((f64::from(hits.distances[i]) - t).abs() < 1e-3 * t.max(1.0));
+                } else {
+                    disagree += 1;
+                }
+            }
+            None => {
+                if hits.triangle_ids[i] >= 0 {
+                    disagree += 1;
+                } else {
+                    assert!(hits.distances[i].is_infinite(), "a miss has distance inf");
+                }
+            }
+        }
+    }
+    assert!(found > 300, "only {found} hits");
+    assert!(disagree <= n / 200, "{disagree} of {n} disagree");
+    // max_distance cuts the far hits off, keeping the near ones unchanged.
+    let near = mesh.cast_rays(&origins, &directions, 1.0).unwrap();
+    for i in 0..n {
+        if hits.distances[i] <= 1.0 {
+            assert_eq!(near.triangle_ids[i], hits.triangle_ids[i]);
+        } else {
+            assert_eq!(near.triangle_ids[i], -1);
+        }
+    }
+}
+
+#[test]
+fn cast_rays_rejects_bad_input() {
+    let v = [0.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 1.0];
+    let mesh = MeshRaycaster::new(&v, &[0, 1, 2]).unwrap();
+    let o = [0.0; 6];
+    assert!(mesh.cast_rays(&o, &[0.0, 0.0, 1.0], 1.0).is_err());
+    assert!(mesh.cast_rays(&o[..4], &[0.0; 4], 1.0).is_err());
+    let zero = mesh.cast_rays(&o, &[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], 1.0);
+    assert!(zero.unwrap_err().to_string().contains("row 1"));
+    assert!(mesh.cast_rays(&o[..3], &[0.0, 0.0, 1.0], 0.0).is_err());
+    assert!(mesh.cast_rays(&o[..3], &[0.0, 0.0, 1.0], f32::NAN).is_err());
+    assert!(mesh.cast_rays(&o[..3], &[f32::NAN, 0.0, 1.0], 1.0).is_err());
+    let empty = mesh.cast_rays(&[], &[], 1.0).unwrap();
+    assert!(empty.distances.is_empty());
+}
+
+#[test]
 fn render_then_project_hides_the_back_surface() {
     // Front 1×1 m square at z = 2, back 10×10 m square at z = 4.
     let vertices = [

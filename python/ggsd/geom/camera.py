@@ -1,4 +1,4 @@
-"""Pinhole cameras: occlusion-tested projection of points to pixels, and mesh depth rendering.
+"""Pinhole cameras: occlusion-tested projection of points to pixels; mesh rendering, ray casting.
 
 Conventions (``DESIGN.md``): ``intrinsics`` K is 3×3 ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in
 pixels (or the four numbers ``(fx, fy, cx, cy)``); ``world_to_camera`` is a 4×4 affine matrix (the
@@ -273,8 +273,30 @@ class DepthRender:
         return self.triangle_ids >= 0
 
 
+@dataclass(frozen=True)
+class RayHits:
+    """The first surface hit by each of N rays (:meth:`MeshRaycaster.cast_rays`).
+
+    Attributes:
+        distances: (N,) float32 time of impact ``t`` of the hit ``origin + t · direction``
+            (metres for unit directions); ``inf`` where nothing is hit within ``max_distance``.
+        triangle_ids: (N,) int64 row of the hit triangle in ``faces``; -1 where nothing is hit.
+    """
+
+    distances: np.ndarray
+    triangle_ids: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        """(N,) bool, rays that hit the mesh."""
+        return self.triangle_ids >= 0
+
+
 class MeshRaycaster:
-    """A triangle mesh with its ray-casting BVH (parry3d), to render many views of one scene.
+    """A triangle mesh with its ray-casting BVH (parry3d), for many views or rays of one scene.
+
+    :meth:`render_depth` renders a pinhole view; :meth:`cast_rays` casts arbitrary rays (a
+    LiDAR sweep).
 
     Args:
         vertices: (V, 3) float vertex positions, world metres.
@@ -313,6 +335,37 @@ class MeshRaycaster:
         )
         return DepthRender(depth, ids)
 
+    def cast_rays(
+        self, origins: Any, directions: Any, *, max_distance: float = float("inf")
+    ) -> RayHits:
+        """The first surface along each ray (rays in parallel, the GIL released).
+
+        Args:
+            origins: (N, 3) float ray origins, world metres, or one (3,) origin for every ray.
+            directions: (N, 3) float non-zero ray directions, world frame (unit directions give
+                distances in metres).
+            max_distance: hits farther than this (in units of ``directions``) count as misses;
+                ``inf`` = no limit.
+
+        Returns:
+            Per ray the time of impact (``inf`` = miss) and the hit triangle (-1 = miss).
+
+        Raises:
+            ShapeError: wrong shapes, or origins and directions of different N.
+            GeomError: non-finite values, a zero direction, ``max_distance`` <= 0 or NaN.
+        """
+        d = float_array("directions", directions, (None, 3), np.float32)
+        o = to_numpy(origins)
+        if o.ndim == 1:
+            check_shape("origins", o, (3,))
+            o = np.broadcast_to(o, d.shape)
+        o = float_array("origins", o, (d.shape[0], 3), np.float32)
+        limit = float(max_distance)
+        if limit != float("inf"):
+            limit = positive("max_distance", limit)
+        distances, ids = self._mesh.cast_rays(o, d, max_distance=limit)
+        return RayHits(distances, ids)
+
 
 def render_depth(
     vertices: Any, faces: Any, intrinsics: Any, world_to_camera: Any, image_size: Any
@@ -341,6 +394,7 @@ __all__ = [
     "DepthRender",
     "MeshRaycaster",
     "Projection",
+    "RayHits",
     "intrinsics_matrix",
     "invert_pose",
     "is_valid_pose",

@@ -1,4 +1,5 @@
-//! Wrappers of [`crate::camera`], [`crate::fusion`] and [`crate::mesh`].
+//! Wrappers of [`crate::camera`], [`crate::fusion`] and [`crate::mesh`] (depth rendering and
+//! ray casting).
 //!
 //! The two stateful objects are `#[pyclass]`es: `FusionAccumulator` (running sums over a stream
 //! of views) and `MeshRaycaster` (a mesh with its BVH, rendered from many cameras). Neither is
@@ -223,5 +224,21 @@ impl MeshRaycaster {
             matrix(py, out.depth, image_size.1)?,
             matrix(py, out.triangle_ids, image_size.1)?,
         ))
+    }
+
+    /// `(distances (N,) float32 or inf, triangle_ids (N,) int64 or -1)` of `N` rays.
+    #[pyo3(signature = (origins, directions, *, max_distance=f32::INFINITY))]
+    fn cast_rays<'py>(
+        &self,
+        py: Python<'py>,
+        origins: PyReadonlyArray2<'py, f32>,
+        directions: PyReadonlyArray2<'py, f32>,
+        max_distance: f32,
+    ) -> PyResult<(Array1<'py, f32>, Array1<'py, i64>)> {
+        let o = slice("origins", &origins, Some(3))?;
+        let d = slice("directions", &directions, Some(3))?;
+        let inner = &self.inner;
+        let hits = detached(py, || inner.cast_rays(o, d, max_distance))?;
+        Ok((vector(py, hits.distances), vector(py, hits.triangle_ids)))
     }
 }
