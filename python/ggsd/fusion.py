@@ -36,14 +36,14 @@ Or precompute the maps once and read them with :class:`PrecomputedFeatures`.
 from __future__ import annotations
 
 import itertools
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Optional, Protocol, Union
+from typing import Any, Callable, Iterable, Iterator, Optional, Protocol
 
 import numpy as np
 
 from ggsd import _geom
+from ggsd._types import PathLike
 from ggsd._validate import check_shape, float_array, int_array, positive_int, to_numpy
 from ggsd.errors import DataError, GeomError, ShapeError
 from ggsd.geom.camera import Projection, invert_pose, is_valid_pose, project_points
@@ -77,24 +77,30 @@ class View:
     image_size: Optional[tuple[int, int]] = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class FusedFeatures:
     """Mean teacher features of the points seen by at least one view.
+
+    A fusion result, or one fused-feature file read back
+    (:func:`ggsd.data.openscene.read_fused_features`).
 
     Attributes:
         features: (M, C) float16 or float32 mean features of the seen points, ascending point
             order (OpenScene's ``feat``).
         mask: (N,) bool, the points seen at least once (OpenScene's ``mask_full``); M of them.
-        counts: (N,) int64, views that saw each point.
-        num_views: views fused.
+        counts: (N,) int64, views that saw each point; None when read from a file (the format
+            does not store them).
+        num_views: views fused; None when read from a file.
         skipped: names of frames skipped because their pose was invalid (:func:`fuse_scene`).
+        path: the file it was read from; None for a fusion result.
     """
 
     features: np.ndarray
     mask: np.ndarray
-    counts: np.ndarray
-    num_views: int
+    counts: Optional[np.ndarray] = None
+    num_views: Optional[int] = None
     skipped: tuple[str, ...] = field(default=())
+    path: Optional[Path] = None
 
     @property
     def num_points(self) -> int:
@@ -409,7 +415,7 @@ class PrecomputedFeatures:
             frame's map is missing or not a (C, h, w) array.
     """
 
-    def __init__(self, folder: Union[str, os.PathLike], channels: Optional[int] = None) -> None:
+    def __init__(self, folder: PathLike, channels: Optional[int] = None) -> None:
         self.folder = Path(folder)
         if channels is None:
             maps = sorted(self.folder.glob("*.npy")) + sorted(self.folder.glob("*.pt"))
@@ -442,7 +448,7 @@ class PrecomputedFeatures:
         raise DataError(f"no feature map for frame {frame.name!r} in {self.folder} (.npy or .pt)")
 
 
-def save_fused_features(path: Union[str, os.PathLike], fused: FusedFeatures) -> Path:
+def save_fused_features(path: PathLike, fused: FusedFeatures) -> Path:
     """Writes OpenScene's fused-feature file, atomically (temp file + ``os.replace``).
 
     The file is ``torch.save`` of ``{"feat": float16 tensor (M, C), "mask_full": bool tensor
@@ -461,7 +467,7 @@ def fuse_scene(
     points: Any,
     frames: Iterable[FrameLike],
     extractor: FeatureExtractor,
-    output: Optional[Union[str, os.PathLike]] = None,
+    output: Optional[PathLike] = None,
     *,
     frame_step: int = SCANNET_FRAME_STEP,
     depth_scale: float = 1000.0,

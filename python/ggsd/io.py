@@ -11,9 +11,9 @@ import contextlib
 import os
 import tempfile
 from pathlib import Path
-from typing import IO, Any, Callable, Iterator, Union
+from typing import IO, Any, Callable, Iterator
 
-PathLike = Union[str, "os.PathLike[str]"]
+from ggsd._types import PathLike
 
 
 @contextlib.contextmanager

@@ -38,9 +38,9 @@ from typing import Any, Optional, Union
 
 import numpy as np
 
+from ggsd._types import PathLike
 from ggsd.data.openscene import (
     SCANNET_SUFFIX,
-    PathLike,
     features_path,
     fused_feature_paths,
     read_fused_features,
@@ -398,7 +398,7 @@ def _fuse(
             fused.features[rows],
             masks[k],
         )
-    return len(masks), fused.num_views
+    return len(masks), fused.num_views or 0  # always set by fuse_scene
 
 
 def _prepare_task(

@@ -8,15 +8,14 @@ from __future__ import annotations
 
 import colorsys
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Optional, Sequence
 
 import numpy as np
 from plyfile import PlyData, PlyElement
 
+from ggsd._types import PathLike
 from ggsd._validate import float_array
 from ggsd.io import atomic_save
-
-PathLike = Union[str, Path]
 
 
 def palette(count: int) -> np.ndarray:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Optional, Protocol, Union, runtime_checkable
@@ -24,11 +23,10 @@ from typing import Any, Optional, Protocol, Union, runtime_checkable
 import numpy as np
 import torch
 
+from ggsd._types import PathLike
 from ggsd.data.labels import PROMPT_TEMPLATE
 from ggsd.data.openscene import atomic_save, safe_load
 from ggsd.errors import ConfigError, DataError
-
-PathLike = Union[str, "os.PathLike[str]"]
 
 
 @runtime_checkable

@@ -14,22 +14,21 @@ NumPy globals these files need), so a file carrying code is rejected, and writte
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Optional
 
 import numpy as np
 
+from ggsd._types import PathLike
 from ggsd.data.labels import IGNORE_INDEX
 from ggsd.data.scene import Scene
 from ggsd.errors import DataError
+from ggsd.fusion import FusedFeatures
 from ggsd.io import torch_save
-
-PathLike = Union[str, "os.PathLike[str]"]
 
 #: ScanNet's OpenScene 3D files carry this suffix after the scene name.
 SCANNET_SUFFIX = "_vh_clean_2"
@@ -212,21 +211,6 @@ def write_scene_3d(path: PathLike, scene: Scene) -> Path:
 # --- fused features --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
-class FusedFeatures:
-    """One fused-feature file: features of the points where ``feature_mask`` is true.
-
-    Attributes:
-        features: (M, C) float16 (as stored) feature rows in ascending point order.
-        feature_mask: (N,) bool over the scene's points, exactly M true.
-        path: the file it was read from.
-    """
-
-    features: np.ndarray
-    feature_mask: np.ndarray
-    path: Optional[Path] = None
-
-
 def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> FusedFeatures:
     """Reads a fused-feature ``.pt``.
 
@@ -235,6 +219,10 @@ def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> Fus
     the published LSeg features, where ``feat`` has a row per true ``mask_full`` entry and
     ``mask`` (bool over those rows, or their indices) marks the rows that really have a feature;
     ``feat`` of shape (M, C, 1) is squeezed. Tensors or NumPy arrays.
+
+    Returns:
+        A :class:`ggsd.fusion.FusedFeatures`: ``features`` (M, C) as stored (float16), ``mask``
+        (N,) bool, ``path``; no view counts (the file has none).
 
     Args:
         path: the file.
@@ -280,7 +268,7 @@ def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> Fus
         rows = np.flatnonzero(mask_full)
         mask_full[rows[~visible]] = False
         feat = feat[visible]
-    return FusedFeatures(np.ascontiguousarray(feat), mask_full, p)
+    return FusedFeatures(np.ascontiguousarray(feat), mask_full, path=p)
 
 
 def write_fused_features(path: PathLike, features: Any, feature_mask: Any) -> Path:
@@ -484,7 +472,7 @@ class OpenSceneDataset(Sequence[Scene]):
             if not 0 <= chunk < len(chunks):
                 raise IndexError(f"chunk {chunk} out of range for {len(chunks)} feature files")
             fused = read_fused_features(chunks[chunk], scene.num_points)
-            scene = scene.replace(features=fused.features, feature_mask=fused.feature_mask)
+            scene = scene.replace(features=fused.features, feature_mask=fused.mask)
         if self.superpoints_dir is not None:
             sp = read_superpoints(self.superpoints_dir / f"{scene.name}.pt", scene.num_points)
             scene = scene.replace(superpoint_ids=sp.superpoint_ids)

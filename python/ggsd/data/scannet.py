@@ -21,8 +21,9 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ggsd._types import PathLike
 from ggsd.data.labels import nyu40_to_index, nyu40_to_scannet20
-from ggsd.data.openscene import PathLike, read_scene_3d
+from ggsd.data.openscene import read_scene_3d
 from ggsd.data.scene import Scene, mesh_vertex_normals
 from ggsd.errors import ConfigError, DataError
 from ggsd.fusion import Frame  # the one concrete frame record (re-exported here)
