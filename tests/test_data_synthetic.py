@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ggsd.data import synthetic as G
-from ggsd.data.labels import NUSCENES16, NYU40, SCANNET20
+from ggsd.data.labels import NYU40, SCANNET20
 from ggsd.errors import ConfigError
 
 
@@ -82,17 +82,3 @@ def test_indoor_nyu40_label_space() -> None:
     assert (s.labels == ceiling).any()
     with pytest.raises(ConfigError):
         G.generate_indoor_scene(0, 10, label_set="coco")
-
-
-def test_outdoor_lidar_scene() -> None:
-    s = G.generate_outdoor_scene(0, 8000)
-    assert s.points.shape == (8000, 3)
-    assert _same(s, G.generate_outdoor_scene(0, 8000))
-    names = {NUSCENES16.class_names[i] for i in np.unique(s.labels)}
-    assert {"driveable surface", "sidewalk", "terrain", "car", "manmade", "vegetation"} <= names
-    # Rings: every point's elevation from the sensor is within the beam tolerance of a beam.
-    rel = s.points.astype(np.float64) - [0, 0, G.LIDAR_HEIGHT]
-    elev = np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))
-    gap = np.abs(elev[:, None] - G.LIDAR_ELEVATIONS[None]).min(1)
-    assert gap.max() < np.deg2rad(0.15) + 1e-6
-    assert s.to_scene().colors is not None

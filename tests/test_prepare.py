@@ -25,7 +25,8 @@ from ggsd.data.openscene import (
     superpoints_path,
     write_scene_3d,
 )
-from ggsd.data.synthetic import generate_indoor_scene, generate_outdoor_scene
+from ggsd.data.synthetic import generate_indoor_scene
+from ggsd.data.synthetic_lidar import LidarSpec, generate_outdoor_scene
 from ggsd.errors import ConfigError, DataError
 from ggsd.prepare import (
     dataset_tasks,
@@ -44,8 +45,12 @@ def make_dataset(
     """Writes ``count`` generated scenes (2/3 train, 1/3 val); returns their names."""
     names = []
     for i in range(count):
-        generator = generate_outdoor_scene if outdoor else generate_indoor_scene
-        scene = generator(seed + i, points).to_scene().replace(name=f"scene{i:03d}")
+        if outdoor:  # a LiDAR sweep of about `points` returns
+            lidar = LidarSpec(azimuth_steps=points // 30)
+            synthetic = generate_outdoor_scene(seed + i, lidar=lidar)
+        else:
+            synthetic = generate_indoor_scene(seed + i, points)
+        scene = synthetic.to_scene().replace(name=f"scene{i:03d}")
         split = "val" if i % 3 == 2 else "train"
         write_scene_3d(scene_3d_path(root, DATASET, split, scene.name), scene)
         names.append(scene.name)

@@ -47,6 +47,64 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _synthetic_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "synthetic",
+        help="write a generated SYNTHETIC dataset in the OpenScene layout",
+        description="Writes generated scenes, a simulated 2D teacher fused onto them and their "
+        "superpoints under OUTPUT in the OpenScene layout: indoor rooms (ScanNet style, "
+        "configs/synthetic_indoor.toml) or outdoor streets with a ray-cast 32-beam LiDAR sweep "
+        "and six cameras (nuScenes style, configs/synthetic_outdoor.toml). Nothing is "
+        "downloaded; everything written is synthetic.",
+    )
+    p.add_argument("kind", choices=("indoor", "outdoor"))
+    p.add_argument("output", help="dataset root to write")
+    p.add_argument("--train-scenes", type=int, default=16)
+    p.add_argument("--val-scenes", type=int, default=4)
+    p.add_argument("--points", type=int, default=20_000, help="indoor: points per room")
+    p.add_argument(
+        "--azimuth-steps", type=int, default=1080, help="outdoor: LiDAR firings per revolution"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_synthetic)
+
+
+def _run_synthetic(args: argparse.Namespace) -> int:
+    import time
+
+    from ggsd.text import MiniLMTextEncoder
+
+    start = time.perf_counter()
+    common: dict[str, Any] = {
+        "train_scenes": args.train_scenes,
+        "val_scenes": args.val_scenes,
+        "seed": args.seed,
+        "progress": not args.quiet,
+    }
+    if args.kind == "indoor":
+        from ggsd.data.synthetic_teacher import write_synthetic_dataset
+
+        written = write_synthetic_dataset(
+            args.output, MiniLMTextEncoder(), num_points=args.points, **common
+        )
+    else:
+        from ggsd.data.synthetic_lidar import LidarSpec, write_synthetic_outdoor_dataset
+
+        lidar = LidarSpec(azimuth_steps=args.azimuth_steps)
+        written = write_synthetic_outdoor_dataset(
+            args.output, MiniLMTextEncoder(), lidar=lidar, **common
+        )
+    print(
+        f"SYNTHETIC {args.kind}: {len(written.train)} train + {len(written.val)} val scenes in "
+        f"{written.root}, teacher coverage {100 * written.coverage:.1f}% of the points, "
+        f"{time.perf_counter() - start:.1f} s"
+    )
+    config = f"configs/synthetic_{args.kind}.toml"
+    print(f'train: ggsd train --config {config} --set data.root="{written.root}"')
+    return 0
+
+
 def _config_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument(
         "--config",
@@ -322,6 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
     _predict_parser(sub)
     _query_parser(sub)
     _prepare_parser(sub)
+    _synthetic_parser(sub)
     return parser
 
 

@@ -4,13 +4,9 @@
   pictures, and furniture (tables, chairs, sofas, beds, cabinets, desks, bookshelves, toilets,
   sinks, counters) plus small tail objects (boxes, lamps, pillows) — as a triangle mesh of boxes
   with per-face NYU40 ids and colours, and points sampled on its surface.
-* :func:`generate_outdoor_scene`: a seeded street — road, sidewalks, terrain, cars, pedestrians,
-  poles, buildings, trees — with nuScenes16 labels and LiDAR-like rings.
 
-Outdoor LiDAR approximation (this part): surface points are sampled by area and then kept only
-within a thin elevation band around each of 32 beam angles of a sensor 1.8 m above the road, so
-the cloud shows rings whose density falls with range; there is **no occlusion** (a ray-cast
-version comes with the camera core's mesh rendering).
+The outdoor street with its ray-cast LiDAR sweep (nuScenes style) is in
+:mod:`ggsd.data.synthetic_lidar`; it builds its mesh with the helpers here.
 
 Difficulty of the scene itself: ``color_noise`` (per-point RGB noise σ), per-object colour jitter
 around each class's base colour (classes share similar palettes: wood tables/desks/cabinets/
@@ -25,11 +21,7 @@ from typing import Optional
 
 import numpy as np
 
-from ggsd.data.labels import (
-    IGNORE_INDEX,
-    NUSCENES16,
-    get_label_set,
-)
+from ggsd.data.labels import IGNORE_INDEX, get_label_set
 from ggsd.data.scene import Scene
 from ggsd.errors import ConfigError
 
@@ -70,14 +62,6 @@ _INDOOR_COLORS = {
     COUNTER: (0.70, 0.68, 0.65), BOX: (0.65, 0.50, 0.32), LAMP: (0.90, 0.85, 0.60),
 }  # fmt: skip
 
-# nuScenes16 class indices used outdoors.
-_NU = {name: NUSCENES16.class_index(name) for name in NUSCENES16.class_names}
-_OUTDOOR_COLORS = {
-    "driveable surface": (0.25, 0.25, 0.27), "sidewalk": (0.60, 0.58, 0.55),
-    "terrain": (0.35, 0.50, 0.25), "car": (0.50, 0.10, 0.10), "pedestrian": (0.30, 0.25, 0.40),
-    "manmade": (0.65, 0.60, 0.55), "vegetation": (0.20, 0.45, 0.15), "other flat": (0.5, 0.5, 0.5),
-}  # fmt: skip
-
 
 @dataclass(frozen=True, eq=False)  # arrays: identity equality, hashable
 class SyntheticScene:
@@ -87,11 +71,12 @@ class SyntheticScene:
         name: ``"synthetic_indoor_<seed>"`` / ``"synthetic_outdoor_<seed>"``.
         mesh_vertices: (V, 3) float32 vertex positions, metres (z up, floor at z = 0).
         mesh_faces: (F, 3) int64 triangles, counter-clockwise seen from outside.
-        face_dataset_ids: (F,) int64 NYU40 id (indoor) or nuScenes16 index (outdoor) per face.
+        face_dataset_ids: (F,) int64 NYU40 id (indoor) or index in
+            :data:`ggsd.data.synthetic_lidar.OUTDOOR_VOCABULARY` (outdoor) per face.
         face_labels: (F,) int64 class index per face in ``label_set`` (255 = not in it).
         face_colors: (F, 3) float32 RGB in [0, 1].
         face_instances: (F,) int64 object id per face (0 = room structure / ground).
-        points: (N, 3) float32 surface samples, metres.
+        points: (N, 3) float32 surface samples (outdoor: LiDAR returns), metres.
         colors: (N, 3) float32 in [0, 1] (face colour + noise).
         normals: (N, 3) float32 unit face normals.
         labels: (N,) int64 class index in ``label_set`` (255 = ignore).
@@ -479,144 +464,9 @@ def _finish(
     )
 
 
-# --- outdoor ---------------------------------------------------------------------------------
-
-#: Elevation angles of the 32 simulated beams (radians), −30°…+10° like a 32-beam spinning LiDAR.
-LIDAR_ELEVATIONS = np.deg2rad(np.linspace(-30.0, 10.0, 32))
-LIDAR_HEIGHT = 1.8
-
-
-def generate_outdoor_scene(
-    seed: int,
-    num_points: int = 35_000,
-    *,
-    extent: float = 40.0,
-    color_noise: float = 0.03,
-    beam_width_deg: float = 0.15,
-) -> SyntheticScene:
-    """A SYNTHETIC street scene with nuScenes16 labels, sampled in LiDAR-like rings.
-
-    Args:
-        seed: the generator's seed.
-        num_points: points N of the cloud.
-        extent: half-size of the square scene, metres (sensor at the origin, 1.8 m up).
-        color_noise: σ of the colour noise (nuScenes has no colours; kept for rendering).
-        beam_width_deg: elevation tolerance around each beam (see the module doc: no occlusion).
-    """
-    if num_points < 1:
-        raise ConfigError(f"num_points must be >= 1, got {num_points}")
-    rng = np.random.default_rng(seed)
-    mb = _MeshBuilder()
-    e = float(extent)
-    road = float(rng.uniform(3.5, 5.0))  # half width
-    walk = road + float(rng.uniform(2.0, 3.5))
-    cols = {k: np.asarray(v) for k, v in _OUTDOOR_COLORS.items()}
-    nu = _NU
-    mb.box((-e, -road, -0.05), (e, road, 0), nu["driveable surface"], cols["driveable surface"], 0)
-    for sgn in (-1, 1):
-        lo, hi = sorted((sgn * road, sgn * walk))
-        mb.box((-e, lo, 0), (e, hi, 0.12), nu["sidewalk"], cols["sidewalk"], 0)
-        lo, hi = sorted((sgn * walk, sgn * e))
-        mb.box((-e, lo, -0.05), (e, hi, 0.02), nu["terrain"], cols["terrain"], 0)
-    inst = 1
-    for _ in range(int(rng.integers(4, 10))):  # cars on the road
-        x = float(rng.uniform(-e + 3, e - 5))
-        lane = float(rng.choice([-1, 1])) * road / 2
-        if abs(x) < 3 and abs(lane) < 2:
-            continue
-        length, width = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9)
-        col = _jitter(rng, tuple(cols["car"]), 0.2)
-        y0 = lane - width / 2
-        mb.box((x, y0, 0.25), (x + length, y0 + width, 0.95), nu["car"], col, inst)
-        mb.box((x + 1.0, y0 + 0.1, 0.95), (x + length - 1.0, y0 + width - 0.1, 1.5), nu["car"],
-               col * 0.8, inst)  # fmt: skip
-        inst += 1
-    for _ in range(int(rng.integers(3, 9))):  # pedestrians on the sidewalks
-        x = float(rng.uniform(-e + 2, e - 2))
-        y = float(rng.choice([-1, 1])) * rng.uniform(road + 0.4, walk - 0.4)
-        col = _jitter(rng, tuple(cols["pedestrian"]), 0.15)
-        mb.box((x - 0.2, y - 0.15, 0.12), (x + 0.2, y + 0.15, 1.75), nu["pedestrian"], col, inst)
-        inst += 1
-    for x in np.arange(-e + rng.uniform(2, 8), e, rng.uniform(10, 16)):  # poles
-        for sgn in (-1, 1):
-            y = sgn * (road + 0.5)
-            mb.box((x - 0.1, y - 0.1, 0.12), (x + 0.1, y + 0.1, 6.0), nu["manmade"],
-                   cols["manmade"] * 0.7, inst)  # fmt: skip
-            inst += 1
-    for sgn in (-1, 1):  # buildings behind the terrain strip, trees in front of them
-        x = -e
-        while x < e - 4:
-            w = float(rng.uniform(8, 18))
-            depth = float(rng.uniform(6, 12))
-            y0 = sgn * (walk + rng.uniform(3, 6))
-            lo, hi = sorted((y0, y0 + sgn * depth))
-            col = _jitter(rng, tuple(cols["manmade"]), 0.1)
-            mb.box((x, lo, 0), (min(x + w, e), hi, rng.uniform(6, 15)), nu["manmade"], col, inst)
-            inst += 1
-            x += w + rng.uniform(1, 4)
-        for tx in rng.uniform(-e + 2, e - 2, int(rng.integers(3, 8))):
-            ty = sgn * (walk + rng.uniform(0.8, 2.5))
-            col = _jitter(rng, tuple(cols["vegetation"]), 0.08)
-            mb.box((tx - 0.15, ty - 0.15, 0), (tx + 0.15, ty + 0.15, 2.5), nu["vegetation"],
-                   col * 0.6, inst)  # fmt: skip
-            r = float(rng.uniform(1.0, 2.0))
-            mb.box(
-                (tx - r, ty - r, 2.2), (tx + r, ty + r, 2.2 + 1.6 * r), nu["vegetation"], col, inst
-            )
-            inst += 1
-    vertices, faces, ids, face_colors, face_inst = mb.build()
-    points_faces = _lidar_rings(vertices, faces, num_points, rng, np.deg2rad(beam_width_deg))
-    return _finish(
-        f"synthetic_outdoor_{seed}", vertices, faces, ids, ids.copy(), face_colors, face_inst,
-        num_points, rng, color_noise, "nuscenes16", points_faces,
-    )  # fmt: skip
-
-
-def _lidar_rings(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    num_points: int,
-    rng: np.random.Generator,
-    tolerance: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Surface samples kept within ``tolerance`` of a beam elevation (no occlusion)."""
-    kept_p, kept_f, kept_n = [], [], []
-    total = 0
-    batch = max(num_points * 20, 100_000)
-    for _ in range(50):
-        p, f, n = sample_surface(vertices, faces, batch, rng)
-        rel = p - np.array([0.0, 0.0, LIDAR_HEIGHT])
-        rng_xy = np.hypot(rel[:, 0], rel[:, 1])
-        elev = np.arctan2(rel[:, 2], rng_xy)
-        # The beams are evenly spaced: the nearest one is a rounding away (O(N), no N×32 table).
-        step = LIDAR_ELEVATIONS[1] - LIDAR_ELEVATIONS[0]
-        beam = np.clip(np.rint((elev - LIDAR_ELEVATIONS[0]) / step), 0, len(LIDAR_ELEVATIONS) - 1)
-        nearest = np.abs(elev - LIDAR_ELEVATIONS[beam.astype(np.int64)])
-        # Area sampling within an angular band already thins with range ~1/r; this extra 1/r
-        # thinning gives the ~1/r² density falloff of a real spinning sensor.
-        keep = (nearest < tolerance) & (rng_xy > 1.0)
-        keep &= rng.random(len(p)) < np.clip(8.0 / np.maximum(rng_xy, 1.0), 0, 1)
-        kept_p.append(p[keep])
-        kept_f.append(f[keep])
-        kept_n.append(n[keep])
-        total += int(keep.sum())
-        if total >= num_points:
-            break
-    points, face, normals = (np.concatenate(x) for x in (kept_p, kept_f, kept_n))
-    if len(points) < num_points:
-        raise ConfigError(
-            f"could only place {len(points)} LiDAR points; lower num_points or widen the beams"
-        )
-    pick = np.sort(rng.choice(len(points), num_points, replace=False))
-    return points[pick], face[pick], normals[pick]
-
-
 __all__ = [
     "IGNORE_INDEX",
-    "LIDAR_ELEVATIONS",
-    "LIDAR_HEIGHT",
     "SyntheticScene",
     "generate_indoor_scene",
-    "generate_outdoor_scene",
     "sample_surface",
 ]

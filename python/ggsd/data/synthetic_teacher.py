@@ -27,12 +27,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional, Union
+from typing import Iterator, Optional
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from ggsd import geom
+from ggsd._types import PathLike
 from ggsd.data.labels import PROMPT_TEMPLATE, get_label_set
 from ggsd.data.openscene import (
     features_path,
@@ -43,10 +44,9 @@ from ggsd.data.openscene import (
     write_superpoints,
 )
 from ggsd.data.synthetic import SyntheticScene, generate_indoor_scene
+from ggsd.errors import ConfigError
 from ggsd.fusion import View, fuse
 from ggsd.text import TextEncoder
-
-PathLike = Union[str, Path]
 
 #: The dataset prefix and teacher name of the synthetic benchmark's OpenScene layout.
 DATASET = "synthetic"
@@ -124,7 +124,6 @@ def render_frames(
     caster = raycaster or geom.MeshRaycaster(scene.mesh_vertices, scene.mesh_faces)
     normals = _face_normals(scene.mesh_vertices, scene.mesh_faces)
     low, high = scene.points.min(0), scene.points.max(0)
-    light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     for i in range(num_frames):
         eye = np.array(
             [
@@ -136,58 +135,97 @@ def render_frames(
         target = scene.points[rng.integers(len(scene.points))].astype(np.float64)
         if np.linalg.norm(target - eye) < 0.5:
             target = eye + np.array([1.0, 0.0, -0.5])
-        pose = look_at(eye, target)
-        render = caster.render_depth(k, geom.invert_pose(pose), image_size)
-        hit = render.triangle_ids >= 0
-        tri = np.where(hit, render.triangle_ids, 0)
-        n = normals[tri]
-        lambert = np.abs(n @ light)
-        shading = np.where(hit, 0.25 + 0.75 * lambert, 0.0).astype(np.float32)
-        # Per-pixel view rays in world coordinates, for the grazing-angle test.
-        rows, cols = np.mgrid[0:height, 0:width]
-        rays = np.stack(
-            [(cols - k[0, 2]) / k[0, 0], (rows - k[1, 2]) / k[1, 1], np.ones_like(rows, float)], -1
-        )
-        rays = rays @ pose[:3, :3].T
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        cosine = np.where(hit, np.abs((rays * n).sum(-1)), 0.0).astype(np.float32)
-        color = scene.face_colors[tri].astype(np.float64) * shading[..., None]
-        color = np.where(hit[..., None], color, 0.0)
-        yield SyntheticFrame(
-            name=f"{i:06d}",
-            color=np.clip(color * 255.0, 0, 255).astype(np.uint8),
-            depth=render.depth.astype(np.float32),
-            triangle_ids=render.triangle_ids,
-            shading=shading,
-            cosine=cosine,
-            intrinsics=k,
-            camera_to_world=pose,
-        )
+        yield render_frame(scene, caster, k, look_at(eye, target), image_size, f"{i:06d}", normals)
+
+
+def render_frame(
+    scene: SyntheticScene,
+    raycaster: geom.MeshRaycaster,
+    intrinsics: np.ndarray,
+    camera_to_world: np.ndarray,
+    image_size: tuple[int, int],
+    name: str,
+    face_normals: Optional[np.ndarray] = None,
+) -> SyntheticFrame:
+    """One view of ``scene`` ray cast from ``camera_to_world``: depth, ids, shading, colour.
+
+    Args:
+        scene: the scene (its mesh is ``raycaster``'s).
+        raycaster: the scene mesh's ray caster (built once per scene).
+        intrinsics: (3, 3) K in pixels of ``image_size``.
+        camera_to_world: (4, 4) pose (x right, y down, z ahead), metres.
+        image_size: (height, width).
+        name: the frame's name.
+        face_normals: (F, 3) unit face normals (computed when not given).
+    """
+    height, width = image_size
+    k, pose = intrinsics, camera_to_world
+    if face_normals is None:
+        face_normals = _face_normals(scene.mesh_vertices, scene.mesh_faces)
+    light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    render = raycaster.render_depth(k, geom.invert_pose(pose), image_size)
+    hit = render.triangle_ids >= 0
+    tri = np.where(hit, render.triangle_ids, 0)
+    n = face_normals[tri]
+    lambert = np.abs(n @ light)
+    shading = np.where(hit, 0.25 + 0.75 * lambert, 0.0).astype(np.float32)
+    # Per-pixel view rays in world coordinates, for the grazing-angle test.
+    rows, cols = np.mgrid[0:height, 0:width]
+    rays = np.stack(
+        [(cols - k[0, 2]) / k[0, 0], (rows - k[1, 2]) / k[1, 1], np.ones_like(rows, float)], -1
+    )
+    rays = rays @ pose[:3, :3].T
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    cosine = np.where(hit, np.abs((rays * n).sum(-1)), 0.0).astype(np.float32)
+    color = scene.face_colors[tri].astype(np.float64) * shading[..., None]
+    color = np.where(hit[..., None], color, 0.0)
+    return SyntheticFrame(
+        name=name,
+        color=np.clip(color * 255.0, 0, 255).astype(np.uint8),
+        depth=render.depth.astype(np.float32),
+        triangle_ids=render.triangle_ids,
+        shading=shading,
+        cosine=cosine,
+        intrinsics=k,
+        camera_to_world=pose,
+    )
 
 
 @dataclass
 class SimulatedTeacher:
     """A simulated open-vocabulary 2D segmentor (SYNTHETIC; see the module docstring).
 
-    Its vocabulary is NYU40 (the class of each mesh face), embedded with ``encoder`` and the
-    prompt template, so its features live in the same space as the evaluation prompts.
+    Its vocabulary is NYU40 by default (the class of each mesh face of an indoor room), embedded
+    with ``encoder`` and the prompt template, so its features live in the same space as the
+    evaluation prompts. The outdoor scenes (:mod:`ggsd.data.synthetic_lidar`) pass their own
+    vocabulary (nuScenes16's prompt names and the sky).
 
     Args:
         encoder: text encoder of the feature space (MiniLM for the synthetic benchmark).
         noise: the difficulty knobs.
         template: prompt template.
         stride: feature map subsampling of the image (2: half resolution, as LSeg).
+        vocabulary: the names the teacher can say (default: NYU40's 40 classes).
+        vocabulary_ids: the value of ``scene.face_dataset_ids`` that stands for each name
+            (default: the NYU40 ids 1..40).
     """
 
     encoder: TextEncoder
     noise: TeacherNoise = field(default_factory=TeacherNoise)
     template: str = PROMPT_TEMPLATE
     stride: int = 2
+    vocabulary: Optional[tuple[str, ...]] = None
+    vocabulary_ids: Optional[tuple[int, ...]] = None
 
     def __post_init__(self) -> None:
         nyu40 = get_label_set("nyu40")
-        self.names = list(nyu40.class_names)
-        self.ids = np.asarray(nyu40.dataset_ids, np.int64)
+        self.names = list(nyu40.class_names if self.vocabulary is None else self.vocabulary)
+        ids = nyu40.dataset_ids if self.vocabulary_ids is None else self.vocabulary_ids
+        self.ids = np.asarray(ids, np.int64)
+        if self.ids.shape != (len(self.names),) or (self.ids < 0).any():
+            raise ConfigError(
+                f"vocabulary_ids must be {len(self.names)} non-negative ids, got {self.ids.shape}"
+            )
         self.embeddings = self.encoder.embed(self.names, self.template).numpy().astype(np.float32)
         self.embeddings_t = np.ascontiguousarray(self.embeddings.T)
         similarity = self.embeddings @ self.embeddings.T
@@ -202,7 +240,7 @@ class SimulatedTeacher:
         return int(self.embeddings.shape[1])
 
     def systematic_errors(self, scene: SyntheticScene, rng: np.random.Generator) -> np.ndarray:
-        """(40,) class → class the teacher always sees instead, for this scene."""
+        """(V,) vocabulary index → the one the teacher always sees instead, for this scene."""
         table = np.arange(len(self.names))
         for c in np.unique(self.index_of_id[scene.face_dataset_ids]):
             if rng.random() < self.noise.systematic:
