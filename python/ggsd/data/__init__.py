@@ -1,7 +1,8 @@
 """Datasets: label sets, the Scene record, dataset readers and SYNTHETIC scenes.
 
 Submodules: :mod:`ggsd.data.labels`, :mod:`ggsd.data.scene`, :mod:`ggsd.data.openscene`,
-:mod:`ggsd.data.scannet`, :mod:`ggsd.data.synthetic`.
+:mod:`ggsd.data.scannet`, :mod:`ggsd.data.synthetic` (rooms), :mod:`ggsd.data.synthetic_teacher`,
+:mod:`ggsd.data.synthetic_lidar` (streets).
 """
 
 from ggsd.data.labels import PROMPT_TEMPLATE, LabelSet, get_label_set
