@@ -41,6 +41,15 @@ def test_eval_modes(run: tuple[Path, Path]) -> None:
     assert 0.5 < reports["fusion"].coverage < 1.0  # the tiny teacher sees 80% of the points
     # The tiny teacher is a noisy one-hot of the truth: fusion is far above chance.
     assert reports["fusion"].scores.miou > 0.3
+    # Unseen points count as misses (OpenScene's convention) unless skipped: skipping them scores
+    # fewer points and can only raise every class's accuracy.
+    seen = evaluate(None, config, mode="fusion", unseen="skip", progress=False)
+    assert seen.scores.num_points < reports["fusion"].scores.num_points
+    assert seen.scores.num_points == round(
+        reports["fusion"].coverage * reports["fusion"].scores.num_points
+    )
+    assert seen.scores.macc > reports["fusion"].scores.macc
+    assert seen.unseen == "skip" and reports["fusion"].unseen == "miss"
     table = reports["distill"].table()
     assert "mean (present classes)" in table and "OpenScene" in table
 

@@ -41,3 +41,21 @@ def test_merge_adds():
     b.update([1], [0])
     a.merge(b)
     assert a.matrix.tolist() == [[1, 1], [0, 1]]
+
+
+def test_missed_points_count_against_their_class_only():
+    # OpenScene's mark_no_feature_to_unknown: an unseen point is a miss of its class, no one's
+    # false positive.
+    cm = ConfusionMatrix(["a", "b"])
+    cm.update([0, 1], [0, 1])
+    cm.update_missed([0, 0, 255])
+    s = cm.scores()
+    np.testing.assert_allclose(s.iou, [1 / 3, 1.0])
+    np.testing.assert_allclose(s.accuracy, [1 / 3, 1.0])
+    assert s.num_points == 4 and s.overall_accuracy == pytest.approx(2 / 4)
+    with pytest.raises(ValueError, match=r"labels must be in 0\.\.1"):
+        cm.update_missed([5])
+    other = ConfusionMatrix(["a", "b"])
+    other.update_missed([1])
+    cm.merge(other)
+    assert cm.missed.tolist() == [2, 1]

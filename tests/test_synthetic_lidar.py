@@ -172,7 +172,10 @@ def test_fused_outdoor_teacher_is_above_chance_and_below_truth(
     miou = {}
     for name, root in (("noisy", outdoor), ("clean", tmp_path)):
         config = load_config(CONFIG, _overrides(root))
-        report = evaluate(None, config, mode="fusion", split="val", encoder=encoder, progress=False)
+        # The teacher's quality on the points it sees (unseen ones are no prediction, not wrong).
+        report = evaluate(
+            None, config, mode="fusion", split="val", unseen="skip", encoder=encoder, progress=False
+        )
         miou[name] = report.scores.miou
     chance = 1 / 8  # ~8 nuScenes16 classes present per street
     assert miou["noisy"] > 2 * chance  # clearly above chance

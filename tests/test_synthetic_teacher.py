@@ -64,8 +64,8 @@ def _fusion_miou(root: Path, encoder: MiniLMTextEncoder) -> float:
         ],
     )
     return evaluate(
-        None, config, mode="fusion", split="val", encoder=encoder, progress=False
-    ).scores.miou
+        None, config, mode="fusion", split="val", unseen="skip", encoder=encoder, progress=False
+    ).scores.miou  # the teacher's quality on the points it sees
 
 
 def test_fused_teacher_is_above_chance_and_below_truth(tmp_path: Path, encoder) -> None:

@@ -171,6 +171,12 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=("distill", "fusion", "ensemble"), help="default: eval.mode")
     p.add_argument("--split", help="default: eval.split")
     p.add_argument("--tta", type=int, help="test-time augmentation passes (default: eval.tta)")
+    p.add_argument(
+        "--unseen",
+        choices=("miss", "skip"),
+        help="fusion mode: points no view sees count as wrong (miss, OpenScene's) or are "
+        "skipped (default: eval.unseen)",
+    )
     p.add_argument("--weights", choices=("model", "ema"), default="model")
     p.add_argument("--output", help="folder for eval.json / eval.csv (default: the run folder)")
     p.set_defaults(run=_run_eval)
@@ -195,7 +201,9 @@ def _run_eval(args: argparse.Namespace) -> int:
         config = load_config(args.config, args.overrides)
     else:
         raise ValueError("--checkpoint is required unless --mode fusion")
-    report = evaluate(model, config, split=args.split, mode=args.mode, tta=args.tta)
+    report = evaluate(
+        model, config, split=args.split, mode=args.mode, tta=args.tta, unseen=args.unseen
+    )
     print(report.table())
     out = args.output or config.experiment.output_dir
     paths = report.write(out, f"eval_{report.mode}_{report.split}")

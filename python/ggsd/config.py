@@ -105,6 +105,10 @@ class EvalConfig:
     mode: str = "distill"  # "distill" (3D only, the paper's), "fusion" (2D fused), "ensemble"
     tta: int = 1  # >1: OpenScene's test-time augmentation (sum of logits over N passes)
     split: str = "val"
+    # Fusion mode, points no view sees: "miss" counts them as wrong (OpenScene's evaluation,
+    # mark_no_feature_to_unknown; the paper's "2D Fusion Projection" rows), "skip" scores only
+    # the seen points.
+    unseen: str = "miss"
 
 
 @dataclass(frozen=True)
@@ -137,6 +141,7 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "train.lr_schedule": ("constant", "poly"),
     "train.supervision": ("ema", "frozen", "teacher"),
     "eval.mode": ("distill", "fusion", "ensemble"),
+    "eval.unseen": ("miss", "skip"),
 }
 
 

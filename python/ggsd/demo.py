@@ -10,7 +10,9 @@
      within superpoints — it shares its stage-1 run with the row above, which continues
      without ``L_sd`` for the same number of epochs (same total epochs for every row).
 3. Evaluates each on the validation scenes, plus the fused teacher itself ("2D fusion
-   projection"), prints the table and writes PLY/PNG renderings of a validation scene.
+   projection", its unseen points counted as wrong as in OpenScene's evaluation; the score on
+   the seen points alone is printed too), prints the table and writes PLY/PNG renderings of a
+   validation scene.
 
 Everything is synthetic and says so; no number printed here is a ScanNet result.
 """
@@ -60,6 +62,7 @@ class DemoResult:
     output_dir: Path
     pictures: tuple[Path, ...]
     seconds: float
+    fusion_seen: Optional[EvalReport] = None  # the teacher scored on the points it sees only
 
     def table(self) -> str:
         """The table the demo prints."""
@@ -73,6 +76,16 @@ class DemoResult:
             gain = "" if previous is None else f"{miou - previous:+6.1f}"
             lines.append(f"{name:<36} {miou:6.1f} {100 * report.scores.macc:6.1f} {gain:>6}")
             previous = miou
+        fusion = self.rows[0][1]
+        if fusion.coverage < 1.0:
+            note = (
+                f"(the teacher sees {100 * fusion.coverage:.0f}% of the labelled points; the rest "
+                "count as wrong, as in OpenScene's evaluation"
+            )
+            if self.fusion_seen is not None:
+                s = self.fusion_seen.scores
+                note += f"; on the seen points alone: {100 * s.miou:.1f} / {100 * s.macc:.1f}"
+            lines.append(note + ")")
         return "\n".join(lines)
 
 
@@ -133,13 +146,13 @@ def run_demo(
         train(config, resume=resume_from is not None, progress=progress)
         return config
 
-    def score(config: Config, mode: str = "distill") -> EvalReport:
+    def score(config: Config, mode: str = "distill", unseen: str = "miss") -> EvalReport:
         from ggsd.train.checkpoint import load_model
 
         model = None
         if mode != "fusion":
             model, _ = load_model(ckpt.last_path(config.experiment.output_dir))
-        return evaluate(model, config, mode=mode, encoder=encoder, progress=False)
+        return evaluate(model, config, mode=mode, unseen=unseen, encoder=encoder, progress=False)
 
     pixel = run(
         "pixel_point",
@@ -160,7 +173,8 @@ def run_demo(
         ("GGSD (+ self-distillation, voting)", score(ggsd_cfg)),
     )
     pictures = _pictures(ggsd_cfg, output_dir / "pictures", encoder)
-    return DemoResult(rows, output_dir, pictures, time.perf_counter() - start)
+    seen = score(pixel, "fusion", unseen="skip")
+    return DemoResult(rows, output_dir, pictures, time.perf_counter() - start, seen)
 
 
 def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:

@@ -4,8 +4,10 @@ Modes (``eval.mode``):
 
 * ``distill`` — the 3D network alone, the paper's setting (and the default);
 * ``fusion`` — the fused 2D teacher features themselves ("2D Fusion Projection" in the paper's
-  tables); only points that some view sees have a prediction, so the scores cover those points
-  (the coverage is reported);
+  tables); only points that some view sees have a prediction. As in OpenScene's evaluation
+  (``mark_no_feature_to_unknown``) the unseen points count as wrong (``eval.unseen = "miss"``,
+  the default, comparable with the 3D rows, which predict every point); ``"skip"`` scores the
+  seen points only. The coverage is reported either way;
 * ``ensemble`` — OpenScene's 2D-3D ensemble: per point, the 2D or the 3D prediction, whichever has
   the higher similarity score (3D where no view sees the point).
 
@@ -50,6 +52,7 @@ class EvalReport:
     num_scenes: int
     coverage: float  # share of labelled points that received a prediction
     groups: dict[str, tuple[float, float]]  # group name → (mIoU, mAcc)
+    unseen: str = "miss"  # fusion mode: unseen points counted as wrong ("miss") or "skip"ped
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
@@ -58,6 +61,7 @@ class EvalReport:
             "split": self.split,
             "num_scenes": self.num_scenes,
             "coverage": self.coverage,
+            "unseen": self.unseen,
             "groups": {k: {"miou": v[0], "macc": v[1]} for k, v in self.groups.items()},
             **self.scores.to_dict(),
         }
@@ -80,6 +84,11 @@ class EvalReport:
         lines.append(
             f"{self.mode} on {self.split}: {self.num_scenes} scenes, {s.num_points:,} labelled "
             f"points, coverage {100 * self.coverage:.1f}%"
+            + (
+                f" (unseen points {'count as wrong' if self.unseen == 'miss' else 'skipped'})"
+                if self.coverage < 1.0
+                else ""
+            )
         )
         return "\n".join(lines)
 
@@ -174,6 +183,7 @@ def evaluate(
     split: Optional[str] = None,
     mode: Optional[str] = None,
     tta: Optional[int] = None,
+    unseen: Optional[str] = None,
     encoder: Optional[TextEncoder] = None,
     progress: bool = True,
     cache_dir: Optional[Path] = None,
@@ -182,6 +192,9 @@ def evaluate(
     mode = mode or config.eval.mode
     split = split or config.eval.split
     tta = config.eval.tta if tta is None else tta
+    unseen = unseen or config.eval.unseen
+    if unseen not in ("miss", "skip"):
+        raise ValueError(f"unseen must be 'miss' or 'skip', got {unseen!r}")
     labels = label_set(config)
     prompts = class_embeddings(config, labels.prompt_names, encoder=encoder, cache_dir=cache_dir)
     if model is not None:
@@ -200,6 +213,8 @@ def evaluate(
         labelled += int((gt != labels.ignore_index).sum())
         covered += int(keep.sum())
         matrix.update(pred[keep], gt[keep])
+        if unseen == "miss":
+            matrix.update_missed(gt[pred < 0])
     scores = matrix.scores()
     groups = {
         name: scores.subset([labels.class_names[i] for i in members])
@@ -212,4 +227,5 @@ def evaluate(
         num_scenes=len(source),
         coverage=covered / labelled if labelled else float("nan"),
         groups=groups,
+        unseen=unseen,
     )

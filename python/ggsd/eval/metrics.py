@@ -75,7 +75,13 @@ class SegmentationScores:
 
 
 class ConfusionMatrix:
-    """Accumulates a K×K confusion matrix (rows: ground truth, columns: prediction)."""
+    """Accumulates a K×K confusion matrix (rows: ground truth, columns: prediction).
+
+    Points that got no prediction at all (the fused 2D teacher's unseen points) can be counted
+    with :meth:`update_missed`: they are misses of their ground-truth class (in its accuracy's
+    denominator and its IoU's union) without being a false positive of any class — OpenScene's
+    ``mark_no_feature_to_unknown``, which predicts a non-class (256) for them.
+    """
 
     def __init__(self, class_names: Sequence[str], ignore_index: int = IGNORE_INDEX) -> None:
         if not class_names:
@@ -83,6 +89,7 @@ class ConfusionMatrix:
         self.class_names = tuple(class_names)
         self.ignore_index = ignore_index
         self.matrix = np.zeros((len(self.class_names), len(self.class_names)), np.int64)
+        self.missed = np.zeros(len(self.class_names), np.int64)
 
     @property
     def num_classes(self) -> int:
@@ -110,17 +117,38 @@ class ConfusionMatrix:
                 )
         self.matrix += np.bincount(gt * k + pred, minlength=k * k).reshape(k, k)
 
+    def update_missed(self, labels: Any) -> None:
+        """Adds (N,) labels of points that received no prediction (ignore labels are skipped).
+
+        Raises:
+            ValueError: values outside 0..K-1 (other than the ignore label).
+        """
+        gt = np.asarray(labels).reshape(-1).astype(np.int64)
+        gt = gt[gt != self.ignore_index]
+        k = self.num_classes
+        if gt.size and (gt.min() < 0 or gt.max() >= k):
+            raise ValueError(
+                f"labels must be in 0..{k - 1} (or {self.ignore_index} = ignore), "
+                f"got {gt.min()}..{gt.max()}"
+            )
+        self.missed += np.bincount(gt, minlength=k)
+
     def merge(self, other: ConfusionMatrix) -> None:
         """Adds another matrix of the same classes (e.g. from another process)."""
         if other.class_names != self.class_names:
             raise ValueError("cannot merge confusion matrices of different classes")
         self.matrix += other.matrix
+        self.missed += other.missed
 
-    def scores(self, matrix: Optional[np.ndarray] = None) -> SegmentationScores:
-        """The metrics of the accumulated matrix."""
+    def scores(
+        self, matrix: Optional[np.ndarray] = None, missed: Optional[np.ndarray] = None
+    ) -> SegmentationScores:
+        """The metrics of the accumulated matrix (and misses; see the class docstring)."""
         m = self.matrix if matrix is None else matrix
+        if missed is None:
+            missed = self.missed if matrix is None else np.zeros(self.num_classes, np.int64)
         tp = np.diag(m).astype(np.float64)
-        gt = m.sum(axis=1).astype(np.float64)
+        gt = m.sum(axis=1).astype(np.float64) + missed
         pred = m.sum(axis=0).astype(np.float64)
         union = gt + pred - tp
         with np.errstate(invalid="ignore", divide="ignore"):

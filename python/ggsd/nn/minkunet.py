@@ -29,8 +29,13 @@ class MinkUNetConfig:
     init_dim: int = 32
 
 
-#: MinkowskiEngine's configurations (all with BasicBlock).
+#: MinkowskiEngine's configurations (all with BasicBlock), plus ``MinkUNet14S``: MinkUNet14A at
+#: half width (about a quarter of the multiply-adds), not one of MinkowskiEngine's — it sizes the
+#: CPU demo and the synthetic benchmark, never a paper experiment.
 CONFIGS: dict[str, MinkUNetConfig] = {
+    "MinkUNet14S": MinkUNetConfig(
+        (1, 1, 1, 1, 1, 1, 1, 1), (16, 32, 64, 128, 64, 64, 48, 48), init_dim=16
+    ),
     "MinkUNet14A": MinkUNetConfig((1, 1, 1, 1, 1, 1, 1, 1), (32, 64, 128, 256, 128, 128, 96, 96)),
     "MinkUNet18A": MinkUNetConfig((2, 2, 2, 2, 2, 2, 2, 2), (32, 64, 128, 256, 128, 128, 96, 96)),
     "MinkUNet34C": MinkUNetConfig((2, 3, 4, 6, 2, 2, 2, 2), (32, 64, 128, 256, 256, 128, 96, 96)),
@@ -152,7 +157,8 @@ def build_backbone(name: str, in_channels: int, out_channels: int) -> MinkUNet:
     """Builds a MinkUNet by MinkowskiEngine's name.
 
     Args:
-        name: ``"MinkUNet14A"``, ``"MinkUNet18A"`` (the paper's student) or ``"MinkUNet34C"``.
+        name: ``"MinkUNet14A"``, ``"MinkUNet18A"`` (the paper's student), ``"MinkUNet34C"``, or
+            ``"MinkUNet14S"`` (half-width 14A for CPU demos).
         in_channels: input feature width (3 for RGB).
         out_channels: output width (512 LSeg, 768 OpenSeg).
 
