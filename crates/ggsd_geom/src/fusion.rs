@@ -10,19 +10,28 @@
 //! (`align_corners=False`, as `torch.nn.functional.interpolate`), then the nearest feature pixel
 //! or a bilinear blend of the four around it (clamped at the edges).
 //!
-//! A view is added in two cache-friendly passes. (1) Gather: in parallel over channels, each
-//! thread reads one `h × w` plane in pixel order (forwards, so the prefetcher streams it and
-//! every line of the map is fetched once) and writes the samples of the `M` visible points into
-//! one row of a `C × M` buffer kept between views. (2) Scatter: in parallel over fixed chunks of
-//! points, each visible point's `C` samples are added to its row of the point-major `N × C`
-//! running sums (a point's channels are contiguous, so it costs `C·4` bytes of sums traffic, not
-//! `C` cache lines). Every sum is updated by one thread, in view order: the result does not
-//! depend on the thread count. Memory: `N × C` sums plus the `M × C` buffer (`M ≤ N`).
+//! A view is added in two cache-friendly passes; each sum is written by exactly one task, in
+//! view order, so the result does not depend on the thread count:
+//!
+//! 1. Gather, in parallel over groups of [`GROUP`] (16) channels: the visible points are visited
+//!    in pixel order, so each task reads its 16 feature planes forwards — 16 sequential streams,
+//!    which the hardware prefetcher follows, and every cache line of the map is fetched once —
+//!    and writes each point's 16 samples (one 64-byte line) into a group-major `M × 16` block of
+//!    a buffer kept between views. Non-finite samples are found here, before any sum changes.
+//! 2. Scatter, in parallel over fixed chunks of points: each visible point's `C` sums (one
+//!    contiguous row of the point-major `N × C` sums) get its `C / 16` buffer lines added.
+//!
+//! No loop strides across channels of the map (its plane stride `h·w·4` bytes is a multiple of
+//! 4 KiB for common sizes, so channel-strided accesses all alias the same cache sets); the
+//! buffer's group blocks are padded by one line for the same reason. Traffic per view: the
+//! feature map once, the `M × C` sums of the visible points read and written, the `M × C` buffer
+//! written and read in order. Memory: `N × C` sums plus the buffer (`M ≤ N`), both on huge pages
+//! where available (`memory.rs`).
 
 use rayon::prelude::*;
 
 use crate::error::{check_finite, GeomError, Result};
-use crate::parallel;
+use crate::{memory, parallel};
 
 /// How a feature map is sampled at a projected pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -46,23 +55,28 @@ pub struct FeatureMap<'a> {
     pub width: usize,
 }
 
-/// The feature-map taps of the visible points of one view, in ascending point order.
-#[derive(Debug, Default)]
+/// Channels per gather task: one 64-byte cache line of `f32` per point (see the module docs).
+pub const GROUP: usize = 16;
+
+/// Length of one group block of the gather buffer for `m` samples: `m` lines of [`GROUP`]
+/// values (the last group's lines partly unused) plus one line of padding, so that a sample's
+/// lines in consecutive blocks fall in different cache sets.
+fn block_len(m: usize) -> usize {
+    (m + 1) * GROUP
+}
+
+/// The feature-map taps of the visible points of one view. Kept in the accumulator and refilled
+/// per view (no per-view allocation once the buffers have grown).
+#[derive(Debug, Default, Clone)]
 struct Samples {
-    /// `(M,)` the point of each sample.
+    /// `(M,)` the point of each sample, ascending.
     points: Vec<usize>,
-    /// Taps per sample: 1 (nearest) or 4 (bilinear).
-    taps: usize,
-    /// `(M, taps)` flat feature-pixel indices.
-    index: Vec<usize>,
-    /// `(M, taps)` tap weights (bilinear weight × view weight).
-    weight: Vec<f32>,
-    /// The samples sorted by their first tap's pixel (ties by sample).
-    order: Vec<usize>,
-    /// Nearest sampling only: `(pixel, sample, weight)` in `order`, compact (u32) so the gather
-    /// streams 12 bytes per sample instead of chasing `order` → `index`/`weight`. Empty when the
-    /// values do not fit `u32` (the generic path is used then).
-    nearest: Vec<(u32, u32, f32)>,
+    /// `(M,)` the view weight of each sample (all 1 without weighting).
+    view_weights: Vec<f32>,
+    /// Nearest sampling: `(pixel, sample, weight)` sorted by pixel (ties by sample).
+    nearest: Vec<(usize, usize, f32)>,
+    /// Bilinear sampling: `(taps, sample, tap weights)` sorted by the first tap's pixel.
+    bilinear: Vec<([usize; 4], usize, [f32; 4])>,
 }
 
 /// Per-point running sums of features over views, and of the views that saw each point.
@@ -77,8 +91,10 @@ pub struct FusionAccumulator {
     /// `(N,)` number of views that saw each point.
     counts: Vec<u32>,
     views: usize,
-    /// The per-view `C × M` gather buffer, kept between views (fresh pages cost more than the
-    /// gather itself).
+    /// The current view's samples, reused.
+    samples: Samples,
+    /// The per-view group-major gather buffer, kept between views (fresh pages cost more than
+    /// the gather itself).
     scratch: Vec<f32>,
 }
 
@@ -103,10 +119,11 @@ impl FusionAccumulator {
         Ok(Self {
             num_points,
             channels,
-            sums: vec![0.0; len],
+            sums: memory::zeroed(len),
             weights: vec![0.0; num_points],
             counts: vec![0; num_points],
             views: 0,
+            samples: Samples::default(),
             scratch: Vec::new(),
         })
     }
@@ -143,8 +160,9 @@ impl FusionAccumulator {
     /// * `features`: the view's `(C, h, w)` teacher features covering the same field of view
     ///   (`h/H` and `w/W` may differ from 1, e.g. LSeg's 240×320 maps on 480×640 depth, but must
     ///   agree within 2%: a different aspect ratio means the map does not cover the image).
-    /// * `weights`: optional `(N,)` non-negative per-point weight of this view (e.g. by viewing
-    ///   angle or distance); `None` is the paper's plain average.
+    /// * `weights`: optional `(N,)` non-negative per-point weight of this view (e.g.
+    ///   a weighting by viewing angle or distance); `None` is the paper's plain average. A point with weight 0 counts as
+    ///   not seen by this view.
     ///
     /// Errors (including a non-finite feature at a sampled pixel; unsampled pixels are not
     /// read) leave the accumulator unchanged.
@@ -228,24 +246,26 @@ impl FusionAccumulator {
                 ),
             ));
         }
-        let samples = samples(pixels, [sy, sx], [h, w], sampling, weights);
-        let needed = samples.points.len() * self.channels;
+        let mut samples = std::mem::take(&mut self.samples);
+        samples.fill(pixels, [sy, sx], [h, w], sampling, weights);
+        let needed = self.channels.div_ceil(GROUP) * block_len(samples.points.len());
         if self.scratch.len() < needed {
-            self.scratch.resize(needed, 0.0);
+            // Grow with headroom (later views may see a few more points), without copying.
+            self.scratch = memory::zeroed(needed + needed / 4);
         }
         let mut gathered = std::mem::take(&mut self.scratch);
         let result = gather(&samples, features, &mut gathered[..needed]);
         if result.is_ok() {
-            self.scatter(&samples, &gathered[..needed]);
+            self.scatter(&samples.points, &gathered[..needed]);
+            for (&p, &wt) in samples.points.iter().zip(&samples.view_weights) {
+                self.counts[p] += 1;
+                self.weights[p] += wt;
+            }
+            self.views += 1;
         }
         self.scratch = gathered;
-        result?;
-        for &p in &samples.points {
-            self.counts[p] += 1;
-            self.weights[p] += weights.map_or(1.0, |wts| wts[p]);
-        }
-        self.views += 1;
-        Ok(())
+        self.samples = samples;
+        result
     }
 
     /// The mean feature (weighted sum / weight sum) of every point seen at least once (with
@@ -278,7 +298,7 @@ impl FusionAccumulator {
         let c = self.channels;
         let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
         let seen: Vec<usize> = (0..self.num_points).filter(|&i| mask[i]).collect();
-        let mut features = vec![T::default(); seen.len() * c];
+        let mut features = memory::zeroed(seen.len() * c);
         parallel::install(|| {
             features
                 .par_chunks_mut(c)
@@ -294,16 +314,16 @@ impl FusionAccumulator {
         Ok((features, mask))
     }
 
-    /// Adds the `C × M` gathered samples into the point-major sums (pass 2).
-    fn scatter(&mut self, samples: &Samples, gathered: &[f32]) {
+    /// Adds the group-major gathered samples into the point-major sums (pass 2).
+    fn scatter(&mut self, points: &[usize], gathered: &[f32]) {
         // Points per parallel task; fixed, so the split never depends on the thread count.
         const POINTS: usize = 1024;
         let c = self.channels;
-        let m = samples.points.len();
+        let m = points.len();
         if m == 0 {
             return;
         }
-        let points = &samples.points;
+        let block = block_len(m);
         parallel::install(|| {
             self.sums
                 .par_chunks_mut(POINTS * c)
@@ -312,12 +332,13 @@ impl FusionAccumulator {
                     let first = chunk * POINTS;
                     let lo = points.partition_point(|&p| p < first);
                     let hi = points.partition_point(|&p| p < first + POINTS);
-                    // Row by row (contiguous adds); the C lines of `gathered` that a block of
-                    // samples reads stay in L1 across the block.
-                    for k in lo..hi {
-                        let row = &mut rows[(points[k] - first) * c..(points[k] - first + 1) * c];
-                        for (ch, sum) in row.iter_mut().enumerate() {
-                            *sum += gathered[ch * m + k];
+                    for (k, &p) in points.iter().enumerate().take(hi).skip(lo) {
+                        let row = &mut rows[(p - first) * c..(p - first + 1) * c];
+                        for (g, sums) in row.chunks_mut(GROUP).enumerate() {
+                            let line = &gathered[g * block + k * GROUP..][..sums.len()];
+                            for (sum, value) in sums.iter_mut().zip(line) {
+                                *sum += value;
+                            }
                         }
                     }
                 });
@@ -327,79 +348,75 @@ impl FusionAccumulator {
 
 /// IEEE 754 binary16 bits of `x`, rounding to nearest with ties to even (overflow gives ±inf,
 /// NaN stays a quiet NaN).
+///
+/// Branch-free except for NaN/inf/overflow (so it vectorises), after F. Giesen's
+/// `float_to_half_fast3_rtne`: normal halves round the f32 bits in integer arithmetic;
+/// subnormal halves are produced exactly by an f32 addition that aligns the significand (the FPU
+/// rounds ties to even).
 #[must_use]
 pub fn f32_to_f16_bits(x: f32) -> u16 {
+    const F32_INFTY: u32 = 255 << 23;
+    // Largest f32 that rounds below the half infinity: (2 - 2^-11)·2^15 … as bits, 143 << 23.
+    const F16_MAX: u32 = (127 + 16) << 23;
+    // 0.5 as an f32: adding it to |x| < 2^-14 leaves the half subnormal's bits in the low
+    // mantissa bits, rounded to nearest even.
+    const DENORM_MAGIC: u32 = ((127 - 15) + (23 - 10) + 1) << 23;
+    const SUBNORMAL_LIMIT: u32 = 113 << 23; // 2^-14, the smallest normal half
     let bits = x.to_bits();
     let sign = ((bits >> 16) & 0x8000) as u16;
-    let exponent = ((bits >> 23) & 0xff) as i32;
-    let mantissa = bits & 0x007f_ffff;
-    if exponent == 0xff {
-        let nan = if mantissa == 0 {
-            0
+    let abs = bits & 0x7fff_ffff;
+    let h = if abs >= F16_MAX {
+        if abs > F32_INFTY {
+            0x7e00 | ((abs >> 13) & 0x03ff) as u16
         } else {
-            0x0200 | (mantissa >> 13) as u16
-        };
-        return sign | 0x7c00 | nan;
-    }
-    let e = exponent - 127 + 15;
-    if e >= 0x1f {
-        return sign | 0x7c00;
-    }
-    let (value, shift) = if e <= 0 {
-        if e < -10 {
-            return sign;
+            0x7c00
         }
-        // Subnormal half: value = h · 2^-24, from the 24-bit significand.
-        (mantissa | 0x0080_0000, (14 - e) as u32)
+    } else if abs < SUBNORMAL_LIMIT {
+        let magic = f32::from_bits(DENORM_MAGIC);
+        let shifted = (f32::from_bits(abs) + magic).to_bits();
+        (shifted - DENORM_MAGIC) as u16
     } else {
-        ((e as u32) << 23 | mantissa, 13)
+        let odd = (abs >> 13) & 1;
+        // Rebias the exponent (−112 << 23) and add the rounding bias 0xfff + odd.
+        let rounded = abs
+            .wrapping_add((15_u32.wrapping_sub(127) << 23).wrapping_add(0x0fff))
+            .wrapping_add(odd);
+        (rounded >> 13) as u16
     };
-    let mut h = value >> shift;
-    let rest = value & ((1 << shift) - 1);
-    let half = 1 << (shift - 1);
-    // A carry out of the mantissa correctly bumps the exponent (up to inf).
-    if rest > half || (rest == half && h & 1 == 1) {
-        h += 1;
-    }
-    sign | h as u16
+    sign | h
 }
 
-/// Pass 1: the `C × M` samples of every channel, or the first channel with a non-finite sample.
+/// Pass 1: the group-major `M × C` samples, or the first channel with a non-finite sample.
 fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) -> Result<()> {
     let m = samples.points.len();
     let plane = features.height * features.width;
     if m == 0 {
         return Ok(());
     }
-    let taps = samples.taps;
     let bad_channel = parallel::install(|| {
         gathered
-            .par_chunks_mut(m)
+            .par_chunks_mut(block_len(m))
             .enumerate()
-            .filter_map(|(c, out)| {
-                let feature = &features.data[c * plane..(c + 1) * plane];
-                let mut finite = true;
-                // Visit samples in pixel order (`order`): the plane is then read forwards, which
-                // the hardware prefetcher follows; the writes land in a row of M values that
-                // stays in cache.
-                if samples.nearest.len() == m {
-                    for &(i, k, w) in &samples.nearest {
-                        let value = w * feature[i as usize];
-                        finite &= value.is_finite();
-                        out[k as usize] = value;
-                    }
+            .filter_map(|(g, out)| {
+                let width = GROUP.min(features.channels - g * GROUP);
+                let first = g * GROUP * plane;
+                let maps = &features.data[first..first + width * plane];
+                let finite = if width == GROUP {
+                    gather_group::<GROUP>(samples, maps, plane, out)
                 } else {
-                    for &k in &samples.order {
-                        let value: f32 = (0..taps)
-                            .map(|t| {
-                                samples.weight[k * taps + t] * feature[samples.index[k * taps + t]]
-                            })
-                            .sum();
-                        finite &= value.is_finite();
-                        out[k] = value;
-                    }
-                }
-                (!finite).then_some(c)
+                    gather_group::<0>(samples, maps, plane, out)
+                };
+                // The first bad channel of the group, for the message.
+                (!finite).then(|| {
+                    let bad = (0..width)
+                        .find(|&t| {
+                            out[..m * GROUP]
+                                .chunks_exact(GROUP)
+                                .any(|row| !row[t].is_finite())
+                        })
+                        .unwrap_or(0);
+                    g * GROUP + bad
+                })
             })
             .min()
     });
@@ -412,73 +429,110 @@ fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) ->
     }
 }
 
-/// The feature-map taps of the visible points of one view, in point order.
-fn samples(
-    pixels: &[i64],
-    scale: [f64; 2],
-    size: [usize; 2],
-    sampling: Sampling,
-    weights: Option<&[f32]>,
-) -> Samples {
-    let n = pixels.len() / 2;
-    let [h, w] = size;
-    // Continuous feature coordinate of a pixel centre, clamped to the map's centres.
-    let coord =
-        |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
-    let taps = match sampling {
-        Sampling::Nearest => 1,
-        Sampling::Bilinear => 4,
+/// The samples of one channel group (`maps`: its `width` planes, `out`: `M` lines of
+/// [`GROUP`] values, of which the first `width` are written, plus padding), visiting
+/// the samples in pixel order. `WIDTH` is the group width when known at compile time (the
+/// common full group, unrolled), 0 for the narrower last group. Whether all samples are finite.
+fn gather_group<const WIDTH: usize>(
+    samples: &Samples,
+    maps: &[f32],
+    plane: usize,
+    out: &mut [f32],
+) -> bool {
+    let width = if WIDTH == 0 {
+        maps.len() / plane
+    } else {
+        WIDTH
     };
-    let mut out = Samples {
-        taps,
-        ..Samples::default()
-    };
-    for i in 0..n {
-        let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-        if r < 0 || c < 0 {
-            continue;
-        }
-        let wt = weights.map_or(1.0, |wts| wts[i]);
-        if wt == 0.0 {
-            continue;
-        }
-        let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
-        out.points.push(i);
-        match sampling {
-            Sampling::Nearest => {
-                // The nearest centre, halves going up: floor(x_f + 0.5) = floor((x + 0.5)·s)
-                // inside the map.
-                let (fy, fx) = ((y + 0.5).floor() as usize, (x + 0.5).floor() as usize);
-                out.index.push(fy.min(h - 1) * w + fx.min(w - 1));
-                out.weight.push(wt);
+    let mut finite = true;
+    if samples.bilinear.is_empty() {
+        for &(i, k, wt) in &samples.nearest {
+            let row = &mut out[k * GROUP..k * GROUP + width];
+            for (t, o) in row.iter_mut().enumerate() {
+                let value = wt * maps[t * plane + i];
+                finite &= value.is_finite();
+                *o = value;
             }
-            Sampling::Bilinear => {
-                let (y0, x0) = (y.floor() as usize, x.floor() as usize);
-                let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
-                let (ty, tx) = ((y - y0 as f64) as f32, (x - x0 as f64) as f32);
-                out.index
-                    .extend([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1]);
-                out.weight.extend([
-                    wt * (1.0 - ty) * (1.0 - tx),
-                    wt * (1.0 - ty) * tx,
-                    wt * ty * (1.0 - tx),
-                    wt * ty * tx,
-                ]);
+        }
+    } else {
+        for &(taps, k, tw) in &samples.bilinear {
+            let row = &mut out[k * GROUP..k * GROUP + width];
+            for (t, o) in row.iter_mut().enumerate() {
+                let map = &maps[t * plane..(t + 1) * plane];
+                let value = tw[0] * map[taps[0]]
+                    + tw[1] * map[taps[1]]
+                    + tw[2] * map[taps[2]]
+                    + tw[3] * map[taps[3]];
+                finite &= value.is_finite();
+                *o = value;
             }
         }
     }
-    out.order = (0..out.points.len()).collect();
-    let first_tap = |k: &usize| out.index[k * taps];
-    out.order.sort_by_key(first_tap);
-    let fits = |v: usize| u32::try_from(v).is_ok();
-    if taps == 1 && fits(h * w) && fits(out.points.len()) {
-        out.nearest = out
-            .order
-            .iter()
-            .map(|&k| (out.index[k] as u32, k as u32, out.weight[k]))
-            .collect();
+    finite
+}
+
+impl Samples {
+    /// Refills with the feature-map taps of the visible points of one view.
+    fn fill(
+        &mut self,
+        pixels: &[i64],
+        scale: [f64; 2],
+        size: [usize; 2],
+        sampling: Sampling,
+        weights: Option<&[f32]>,
+    ) {
+        let n = pixels.len() / 2;
+        let [h, w] = size;
+        // Continuous feature coordinate of a pixel centre, clamped to the map's centres.
+        let coord =
+            |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
+        self.points.clear();
+        self.view_weights.clear();
+        self.nearest.clear();
+        self.bilinear.clear();
+        for i in 0..n {
+            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+            if r < 0 || c < 0 {
+                continue;
+            }
+            let wt = weights.map_or(1.0, |wts| wts[i]);
+            if wt == 0.0 {
+                continue;
+            }
+            let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
+            let k = self.points.len();
+            self.points.push(i);
+            self.view_weights.push(wt);
+            match sampling {
+                Sampling::Nearest => {
+                    // The nearest centre, halves going up: floor(x_f + 0.5) = floor((x + 0.5)·s)
+                    // inside the map.
+                    let (fy, fx) = ((y + 0.5).floor() as usize, (x + 0.5).floor() as usize);
+                    self.nearest
+                        .push((fy.min(h - 1) * w + fx.min(w - 1), k, wt));
+                }
+                Sampling::Bilinear => {
+                    let (y0, x0) = (y.floor() as usize, x.floor() as usize);
+                    let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
+                    let (ty, tx) = ((y - y0 as f64) as f32, (x - x0 as f64) as f32);
+                    self.bilinear.push((
+                        [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1],
+                        k,
+                        [
+                            wt * (1.0 - ty) * (1.0 - tx),
+                            wt * (1.0 - ty) * tx,
+                            wt * ty * (1.0 - tx),
+                            wt * ty * tx,
+                        ],
+                    ));
+                }
+            }
+        }
+        // Keys are unique (sample ids), so the unstable sort is deterministic.
+        self.nearest.sort_unstable_by_key(|&(i, k, _)| (i, k));
+        self.bilinear
+            .sort_unstable_by_key(|&(taps, k, _)| (taps[0], k));
     }
-    out
 }
 
 #[cfg(test)]
@@ -549,6 +603,58 @@ mod tests {
         assert!(err.to_string().contains("channel 1"), "{err}");
         assert_eq!(acc.num_views(), 1);
         assert_eq!(acc.finish().unwrap().features, vec![0.0, 0.0]);
+    }
+
+    /// The previous, branchy rounding (itself checked against NumPy below): an oracle.
+    fn reference_f16_bits(x: f32) -> u16 {
+        let bits = x.to_bits();
+        let sign = ((bits >> 16) & 0x8000) as u16;
+        let exponent = ((bits >> 23) & 0xff) as i32;
+        let mantissa = bits & 0x007f_ffff;
+        if exponent == 0xff {
+            let nan = if mantissa == 0 {
+                0
+            } else {
+                0x0200 | (mantissa >> 13) as u16
+            };
+            return sign | 0x7c00 | nan;
+        }
+        let e = exponent - 127 + 15;
+        if e >= 0x1f {
+            return sign | 0x7c00;
+        }
+        let (value, shift) = if e <= 0 {
+            if e < -10 {
+                return sign;
+            }
+            // Subnormal half: value = h · 2^-24, from the 24-bit significand.
+            (mantissa | 0x0080_0000, (14 - e) as u32)
+        } else {
+            ((e as u32) << 23 | mantissa, 13)
+        };
+        let mut h = value >> shift;
+        let rest = value & ((1 << shift) - 1);
+        let half = 1 << (shift - 1);
+        // A carry out of the mantissa correctly bumps the exponent (up to inf).
+        if rest > half || (rest == half && h & 1 == 1) {
+            h += 1;
+        }
+        sign | h as u16
+    }
+
+    #[test]
+    fn half_precision_matches_the_reference_on_a_sweep_of_all_bit_patterns() {
+        // Every 61st f32 bit pattern (70M values, both signs, all exponents, NaNs), plus every
+        // pattern near the half overflow, normal/subnormal and zero boundaries.
+        let near = [0x477f_e000_u32, 0x3880_0000, 0x3300_0000, 0x7f80_0000, 0];
+        let dense = near
+            .iter()
+            .flat_map(|&b| b.saturating_sub(1 << 14)..b.saturating_add(1 << 14))
+            .flat_map(|b| [b, b | 0x8000_0000]);
+        for bits in (0..=u32::MAX).step_by(61).chain(dense) {
+            let x = f32::from_bits(bits);
+            assert_eq!(f32_to_f16_bits(x), reference_f16_bits(x), "{bits:#x}");
+        }
     }
 
     #[test]

@@ -16,6 +16,7 @@
 pub mod error;
 pub mod hash;
 pub mod kernel_map;
+mod memory;
 pub mod parallel;
 pub mod types;
 pub mod voxel;

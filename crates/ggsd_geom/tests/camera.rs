@@ -100,13 +100,15 @@ proptest! {
     #[test]
     fn fusion_matches_naive_mean(
         views in prop::collection::vec(
-            (prop::collection::vec(-1i64..12, 40), prop::collection::vec(-5.0f32..5.0, 3 * 6 * 8)),
+            (prop::collection::vec(-1i64..12, 40), prop::collection::vec(-5.0f32..5.0, 37 * 6 * 8)),
             1..5,
         ),
         bilinear in any::<bool>(),
+        c in prop::sample::select(vec![3usize, 16, 37]),
     ) {
-        // 20 points, 12×16 image, 3-channel 6×8 feature maps (scale 0.5).
-        let (n, c, size) = (20usize, 3usize, [12usize, 16usize]);
+        // 20 points, 12×16 image, c-channel 6×8 feature maps (scale 0.5); 3, 16 and 37 channels
+        // cover a partial, a full, and full + partial groups of the gather.
+        let (n, size) = (20usize, [12usize, 16usize]);
         let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
         let mut acc = FusionAccumulator::new(n, c).unwrap();
         let mut sums = vec![0.0f64; n * c];
@@ -117,6 +119,7 @@ proptest! {
                 .chunks(2)
                 .flat_map(|rc| if rc[0] < 0 { [-1, -1] } else { [rc[0], (rc[1] + 4).min(15)] })
                 .collect();
+            let data = &data[..c * 48];
             let map = FeatureMap { data, channels: c, height: 6, width: 8 };
             acc.add_view(&pixels, size, &map, sampling, None).unwrap();
             for i in 0..n {
