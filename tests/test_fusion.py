@@ -76,6 +76,25 @@ def naive_fuse(points, views, border=0, bilinear=False, weighting=None):
     return sums[mask] / weight_sums[mask, None], mask, counts
 
 
+def naive_view_weights(points, normals, view, visible, weighting):
+    """Per point, in float64: |cos| of normal vs viewing ray and/or 1 / distance; 0 if unseen."""
+    pose = np.asarray(view.world_to_camera, np.float64)
+    centre = -np.linalg.inv(pose[:3, :3]) @ pose[:3, 3]
+    weights = np.zeros(len(points))
+    for i in np.flatnonzero(visible):
+        ray = points[i] - centre
+        distance = np.linalg.norm(ray)
+        weight = 1.0
+        if weighting != "inverse_distance":
+            length = np.linalg.norm(normals[i])
+            if length > 0:
+                weight *= abs(np.dot(normals[i], ray)) / (length * distance)
+        if weighting != "viewing_angle":
+            weight /= max(distance, 1e-3)
+        weights[i] = weight
+    return weights
+
+
 @pytest.fixture
 def scene(rng):
     points = rng.uniform(-1.5, 1.5, size=(3000, 3))
@@ -162,6 +181,70 @@ class TestFuse:
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
         plain = fusion.fuse(points, views, dtype=np.float32)
         assert not np.allclose(plain.features, got.features)
+
+    @pytest.mark.parametrize(
+        "weighting", ["viewing_angle", "inverse_distance", "viewing_angle_over_distance"]
+    )
+    def test_builtin_weighting_is_the_naive_weighted_mean(self, scene, rng, weighting):
+        points, views = scene
+        # Unnormalised, randomly signed normals; a few zero normals (no orientation: weight 1).
+        normals = rng.normal(size=points.shape) * rng.uniform(0.1, 3.0, size=(len(points), 1))
+        normals[:50] = 0.0
+        got = fusion.fuse(
+            points, views, dtype=np.float32, border=2, weighting=weighting, normals=normals
+        )
+
+        def want(p, view):
+            return naive_view_weights(points, normals, view, p.visible, weighting)
+
+        mean, mask, counts = naive_fuse(points, views, border=2, weighting=want)
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.counts, counts)
+        np.testing.assert_allclose(got.features, mean, rtol=1e-4, atol=1e-5)
+        plain = fusion.fuse(points, views, dtype=np.float32, border=2)
+        np.testing.assert_array_equal(plain.mask, mask)
+        assert not np.allclose(plain.features, got.features)
+
+    def test_view_weights_match_numpy(self, scene, rng):
+        points, views = scene
+        normals = rng.normal(size=points.shape)
+        view = views[0]
+        p = geom.project_points(points, K, view.world_to_camera, SIZE, depth=view.depth)
+        for weighting in geom.VIEW_WEIGHTINGS:
+            got = geom.view_weights(
+                points,
+                K,
+                view.world_to_camera,
+                SIZE,
+                p.visible,
+                weighting=weighting,
+                normals=normals,
+            )
+            assert got.dtype == np.float32 and got.shape == (len(points),)
+            want = naive_view_weights(points, normals, view, p.visible, weighting)
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+            assert (got[~p.visible] == 0).all() and (got[p.visible] > 0).all()
+
+    def test_weighting_bad_inputs(self, scene):
+        points, views = scene
+        with pytest.raises(GeomError, match="weighting must be one of"):
+            fusion.fuse(points, views, weighting="cosine")
+        with pytest.raises(GeomError, match="needs normals"):
+            fusion.fuse(points, views, weighting="viewing_angle")
+        with pytest.raises(ShapeError, match="normals"):
+            fusion.fuse(points, views, weighting="viewing_angle", normals=np.ones((3, 3)))
+        bad = np.ones(points.shape)
+        bad[7] = np.nan
+        with pytest.raises(GeomError, match="normals must be finite"):
+            fusion.fuse(points, views, weighting="viewing_angle", normals=bad)
+        with pytest.raises(TypeError, match="weighting"):
+            fusion.fuse(points, views, weighting=3)
+        with pytest.raises(GeomError, match="weighting must be"):
+            geom.view_weights(points, K, np.eye(4), SIZE, np.ones(len(points), bool), weighting="x")
+        with pytest.raises(ShapeError, match="visible"):
+            geom.view_weights(
+                points, K, np.eye(4), SIZE, np.ones(3, bool), weighting="inverse_distance"
+            )
 
     def test_torch_float16_features(self, scene):
         points, views = scene

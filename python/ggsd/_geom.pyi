@@ -30,6 +30,16 @@ def project_points(
     absolute_depth_tolerance: float = 0.0,
     border: int = 0,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float32]]: ...
+def view_weights(
+    points: npt.NDArray[np.float64],
+    intrinsics: npt.NDArray[np.float64],
+    world_to_camera: npt.NDArray[np.float64],
+    image_size: tuple[int, int],
+    visible: npt.NDArray[np.bool_],
+    *,
+    weighting: str,
+    normals: Optional[npt.NDArray[np.float32]] = None,
+) -> npt.NDArray[np.float32]: ...
 
 @typing.final
 class FusionAccumulator:

@@ -46,7 +46,14 @@ import numpy as np
 from ggsd import _geom
 from ggsd._validate import check_shape, float_array, int_array, positive_int, to_numpy
 from ggsd.errors import DataError, GeomError, ShapeError
-from ggsd.geom.camera import Projection, invert_pose, is_valid_pose, project_points
+from ggsd.geom.camera import (
+    VIEW_WEIGHTINGS,
+    Projection,
+    invert_pose,
+    is_valid_pose,
+    project_points,
+    view_weights,
+)
 
 #: Frame step of OpenScene's ScanNet fusion (every 20th frame).
 SCANNET_FRAME_STEP = 20
@@ -113,7 +120,7 @@ class FusedFeatures:
         return out
 
 
-#: Optional per-view point weighting: (projection, view) → (N,) non-negative weights.
+#: Optional custom per-view point weighting: (projection, view) → (N,) non-negative weights.
 Weighting = Callable[[Projection, View], Any]
 
 
@@ -218,7 +225,8 @@ def fuse(
     border: int = 0,
     sampling: str = "nearest",
     dtype: Any = np.float16,
-    weighting: Optional[Weighting] = None,
+    weighting: Union[str, Weighting, None] = None,
+    normals: Optional[Any] = None,
 ) -> FusedFeatures:
     """Averages per-pixel features over the views that see each point (streaming).
 
@@ -238,9 +246,17 @@ def fuse(
         sampling: ``"nearest"`` (OpenScene; the feature pixel whose centre is nearest) or
             ``"bilinear"`` (between the four nearest centres, edges clamped).
         dtype: float16 (OpenScene's files) or float32 output.
-        weighting: optional extra, off by default: a function ``(projection, view) → (N,)``
-            non-negative weights giving a weighted mean, e.g. ``lambda p, v: 1 / np.maximum(
-            p.depth, 0.1)`` to favour near views.
+        weighting: optional extra, off by default (``None``: the paper's plain mean). With
+            per-view point weights ``w`` the result is the weighted mean ``Σ w·f / Σ w`` (a
+            weight of 0 counts as not seen). Either a built-in weighting, one of
+            :data:`ggsd.geom.VIEW_WEIGHTINGS` (see :func:`ggsd.geom.view_weights`):
+            ``"viewing_angle"`` (``|cos|`` of the angle between the normal and the viewing ray;
+            needs ``normals``), ``"inverse_distance"`` (1 / distance to the camera centre) or
+            ``"viewing_angle_over_distance"`` (their product); or a function
+            ``(projection, view) → (N,)`` of non-negative weights, e.g.
+            ``lambda p, v: 1 / np.maximum(p.depth, 0.1)``.
+        normals: (N, 3) float surface normals of the points (world frame, any length or
+            sign), for the viewing-angle weightings; e.g. :func:`ggsd.geom.estimate_normals`.
 
     Returns:
         The fused features of the seen points, the mask, and per-point view counts.
@@ -257,6 +273,17 @@ def fuse(
         raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
     if channels is not None:
         channels = positive_int("channels", channels)
+    if isinstance(weighting, str):
+        if weighting not in VIEW_WEIGHTINGS:
+            raise GeomError(f"weighting must be one of {list(VIEW_WEIGHTINGS)}, got {weighting!r}")
+        if weighting != "inverse_distance" and normals is None:
+            raise GeomError(f"weighting {weighting!r} needs normals, got None")
+    elif weighting is not None and not callable(weighting):
+        raise TypeError(
+            f"weighting must be None, a name or a function, got {type(weighting).__name__}"
+        )
+    if normals is not None:
+        normals = float_array("normals", normals, (array.shape[0], 3))
     accumulator: Optional[FusionAccumulator] = None
     for index, view in enumerate(views):
         features = _feature_map(view.features, channels)
@@ -279,7 +306,19 @@ def fuse(
             absolute_depth_tolerance=absolute_depth_tolerance,
             border=border,
         )
-        weights = None if weighting is None else weighting(projection, view)
+        weights = None
+        if isinstance(weighting, str):
+            weights = view_weights(
+                array,
+                view.intrinsics,
+                view.world_to_camera,
+                size,
+                projection.visible,
+                weighting=weighting,
+                normals=normals,
+            )
+        elif weighting is not None:
+            weights = weighting(projection, view)
         accumulator.add(projection, features, sampling=sampling, weights=weights)
     if accumulator is None:
         raise GeomError("views must contain at least one view, got none")
@@ -470,7 +509,8 @@ def fuse_scene(
     border: int = SCANNET_BORDER,
     sampling: str = "nearest",
     dtype: Any = np.float16,
-    weighting: Optional[Weighting] = None,
+    weighting: Union[str, Weighting, None] = None,
+    normals: Optional[Any] = None,
 ) -> FusedFeatures:
     """Fuses a scene's teacher features over its frames (OpenScene's ScanNet recipe by default).
 
@@ -494,7 +534,8 @@ def fuse_scene(
         border: pixels cut at each image edge (OpenScene's 10).
         sampling: ``"nearest"`` or ``"bilinear"`` feature sampling (see :func:`fuse`).
         dtype: float16 (the file format's) or float32 features in the result.
-        weighting: optional per-view point weights (see :func:`fuse`); off by default.
+        weighting: optional per-view point weighting (see :func:`fuse`); off by default.
+        normals: (N, 3) normals of the points, for the viewing-angle weightings.
 
     Returns:
         The fused features (also written to ``output`` when given).
@@ -532,6 +573,7 @@ def fuse_scene(
         sampling=sampling,
         dtype=dtype,
         weighting=weighting,
+        normals=normals,
     )
     fused = FusedFeatures(fused.features, fused.mask, fused.counts, fused.num_views, tuple(skipped))
     if output is not None:

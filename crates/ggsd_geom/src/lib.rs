@@ -29,7 +29,7 @@ pub mod camera;
 pub mod fusion;
 pub mod mesh;
 pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
-pub use fusion::{FeatureMap, Fused, FusionAccumulator, Sampling};
+pub use fusion::{view_weights, FeatureMap, Fused, FusionAccumulator, Sampling, ViewWeighting};
 pub use mesh::{DepthRender, MeshRaycaster};
 
 pub use error::{GeomError, Result};

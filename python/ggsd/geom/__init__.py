@@ -12,6 +12,7 @@ Conventions: ``points`` are (N, 3) metres; voxel coordinates are int32 ``[batch,
 
 from ggsd.geom.camera import (
     SCANNET_INTRINSICS_SIZE,
+    VIEW_WEIGHTINGS,
     DepthRender,
     MeshRaycaster,
     Projection,
@@ -22,6 +23,7 @@ from ggsd.geom.camera import (
     render_depth,
     resize_depth,
     scale_intrinsics,
+    view_weights,
 )
 from ggsd.geom.superpoints import (
     PlaneFit,
@@ -47,6 +49,7 @@ from ggsd.geom.voxel import (
 
 __all__ = [
     "SCANNET_INTRINSICS_SIZE",
+    "VIEW_WEIGHTINGS",
     "DepthRender",
     "KernelMap",
     "MeshRaycaster",
@@ -73,5 +76,6 @@ __all__ = [
     "supervoxels",
     "transposed_kernel_map",
     "vccs",
+    "view_weights",
     "voxelize",
 ]

@@ -255,6 +255,74 @@ def project_points(
     return Projection(pixels, visible, z, size)
 
 
+#: The built-in view weightings (:func:`view_weights`, ``ggsd.fusion.fuse(weighting=...)``).
+VIEW_WEIGHTINGS: tuple[str, ...] = (
+    "viewing_angle",
+    "inverse_distance",
+    "viewing_angle_over_distance",
+)
+
+
+def view_weights(
+    points: Any,
+    intrinsics: Any,
+    world_to_camera: Any,
+    image_size: Any,
+    visible: Any,
+    *,
+    weighting: str,
+    normals: Optional[Any] = None,
+) -> np.ndarray:
+    """Per-point weights of one view for a weighted fusion (an extra; the paper averages).
+
+    ``weighting`` is one of :data:`VIEW_WEIGHTINGS`:
+
+    * ``"viewing_angle"``: ``|cos θ|``, θ the angle between the point's normal and the ray from
+      the camera centre to the point (views facing the surface count more than grazing ones);
+      normals need not be unit length nor oriented; a zero normal gives weight 1.
+    * ``"inverse_distance"``: ``1 / max(d, 0.001)``, ``d`` the distance in metres from the camera
+      centre to the point (near views count more).
+    * ``"viewing_angle_over_distance"``: the product of both.
+
+    Args:
+        points: (N, 3) float world coordinates, metres.
+        intrinsics: (3, 3) K in pixels of ``image_size``, or ``(fx, fy, cx, cy)``.
+        world_to_camera: (4, 4) float affine world → camera matrix (metres).
+        image_size: ``(height, width)`` of the view.
+        visible: (N,) bool, the points the view sees (:attr:`Projection.visible`).
+        weighting: the weighting's name.
+        normals: (N, 3) float surface normals, world frame; required by the viewing-angle
+            weightings.
+
+    Returns:
+        (N,) float32 weights ≥ 0, 0 where not ``visible`` (and where a view is exactly edge-on,
+        which then counts as not seeing the point).
+
+    Raises:
+        GeomError: an unknown ``weighting``, missing or non-finite normals, non-finite points,
+            bad cameras. ShapeError: shapes that do not match ``points``.
+    """
+    if weighting not in VIEW_WEIGHTINGS:
+        raise GeomError(f"weighting must be one of {list(VIEW_WEIGHTINGS)}, got {weighting!r}")
+    array = float_array("points", points, (None, 3), np.float64)
+    n = array.shape[0]
+    seen = to_numpy(visible)
+    check_shape("visible", seen, (n,))
+    if seen.dtype != np.bool_:
+        raise TypeError(f"visible must be a bool array, got dtype {seen.dtype}")
+    if weighting != "inverse_distance" and normals is None:
+        raise GeomError(f"weighting {weighting!r} needs normals, got None")
+    return _geom.view_weights(
+        array,
+        _intrinsics(intrinsics),
+        _pose("world_to_camera", world_to_camera),
+        _image_size(image_size),
+        np.ascontiguousarray(seen),
+        weighting=weighting,
+        normals=None if normals is None else float_array("normals", normals, (n, 3)),
+    )
+
+
 @dataclass(frozen=True)
 class DepthRender:
     """A depth image rendered from a mesh.
@@ -338,6 +406,7 @@ def render_depth(
 
 __all__ = [
     "SCANNET_INTRINSICS_SIZE",
+    "VIEW_WEIGHTINGS",
     "DepthRender",
     "MeshRaycaster",
     "Projection",
@@ -348,4 +417,5 @@ __all__ = [
     "render_depth",
     "resize_depth",
     "scale_intrinsics",
+    "view_weights",
 ]

@@ -9,7 +9,10 @@ use numpy::{PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyAr
 use pyo3::prelude::*;
 
 use super::arrays::{detached, matrix, slice, vector};
-use crate::{Camera, Depth, DepthTest, FeatureMap, FusionAccumulator as CoreAccumulator, Sampling};
+use crate::{
+    Camera, Depth, DepthTest, FeatureMap, FusionAccumulator as CoreAccumulator, Sampling,
+    ViewWeighting,
+};
 
 type Array2<'py, T> = Bound<'py, PyArray2<T>>;
 type Array1<'py, T> = Bound<'py, PyArray1<T>>;
@@ -86,6 +89,43 @@ pub fn project_points<'py>(
         vector(py, out.visible),
         vector(py, out.depth),
     ))
+}
+
+/// `(N,)` float32 weights of one view (`ggsd.fusion.view_weights`): `weighting` is
+/// `"viewing_angle"`, `"inverse_distance"` or `"viewing_angle_over_distance"`.
+#[pyfunction]
+#[pyo3(signature = (points, intrinsics, world_to_camera, image_size, visible, *, weighting, normals=None))]
+#[allow(clippy::too_many_arguments)]
+pub fn view_weights<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    intrinsics: PyReadonlyArray2<'py, f64>,
+    world_to_camera: PyReadonlyArray2<'py, f64>,
+    image_size: (usize, usize),
+    visible: PyReadonlyArray1<'py, bool>,
+    weighting: &str,
+    normals: Option<PyReadonlyArray2<'py, f32>>,
+) -> PyResult<Array1<'py, f32>> {
+    let weighting = match weighting {
+        "viewing_angle" => ViewWeighting::ViewingAngle,
+        "inverse_distance" => ViewWeighting::InverseDistance,
+        "viewing_angle_over_distance" => ViewWeighting::ViewingAngleOverDistance,
+        other => {
+            return Err(super::errors::GeomError::new_err(format!(
+                "weighting must be 'viewing_angle', 'inverse_distance' or \
+                 'viewing_angle_over_distance', got {other:?}"
+            )))
+        }
+    };
+    let p = slice("points", &points, Some(3))?;
+    let cam = camera(&intrinsics, &world_to_camera, image_size)?;
+    let seen = slice("visible", &visible, None)?;
+    let n = normals
+        .as_ref()
+        .map(|a| slice("normals", a, Some(3)))
+        .transpose()?;
+    let weights = detached(py, || crate::view_weights(p, n, &cam, seen, weighting))?;
+    Ok(vector(py, weights))
 }
 
 /// Running per-point sums of teacher features over a stream of views (see
