@@ -90,8 +90,15 @@ def main() -> int:
     parser.add_argument("--triangles", type=int, default=100_000)
     # 4 × 157 MB: more than this machine's L3, so maps are read from memory as in real use.
     parser.add_argument("--feature-pool", type=int, default=4, help="distinct feature maps")
-    parser.add_argument("--repeats", type=int, default=2, help="timed runs (best is reported)")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=2,
+        help="timed runs of each implementation (best is reported)",
+    )
     args = parser.parse_args()
+    # The machine may be shared: say how busy it was (1-, 5-, 15-minute load averages).
+    print(f"cores: {os.cpu_count()}; load average before: {os.getloadavg()[0]:.2f}")
 
     t0 = time.perf_counter()
     vertices, faces = _scenes.room_mesh(args.triangles)
@@ -130,7 +137,8 @@ def main() -> int:
     os.environ["GGSD_NUM_THREADS"] = "1"
     _, t_single = timed(lambda: fusion.fuse(points, views, border=10), args.repeats)
     del os.environ["GGSD_NUM_THREADS"]
-    (ref_features, ref_mask), t_numpy = timed(lambda: numpy_fuse(points, views), 1)
+    # Timed like ggsd (best of the same number of runs): each run allocates its sums afresh.
+    (ref_features, ref_mask), t_numpy = timed(lambda: numpy_fuse(points, views), args.repeats)
     assert np.array_equal(ours.mask, ref_mask), "mask differs from the NumPy implementation"
     assert np.allclose(
         ours.features.astype(np.float32), ref_features.astype(np.float32), rtol=2e-3, atol=1e-3
@@ -159,6 +167,7 @@ def main() -> int:
             f"{name:<32}{t:>10.2f}{1e3 * t / len(views):>10.1f}{traffic / t / 1e9:>8.2f}"
             f"{t_numpy / t:>9.1f}×"
         )
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
     print(
         f"memory bandwidth (NumPy copy, read+write): {bandwidth / 1e9:.2f} GB/s; ggsd reaches "
         f"{100 * traffic / min(t_ours, t_single) / bandwidth:.0f}% of it at best "
