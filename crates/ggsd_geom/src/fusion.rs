@@ -206,7 +206,7 @@ pub struct FusionAccumulator {
     /// The current view's samples, reused.
     samples: Samples,
     /// The per-view group-major gather buffer, kept between views (fresh pages cost more than
-    /// the gather itself).
+    /// the gather itself); sized for `M = N`, of which only the largest view's part is touched.
     scratch: Vec<f32>,
 }
 
@@ -362,8 +362,10 @@ impl FusionAccumulator {
         samples.fill(pixels, [sy, sx], [h, w], sampling, weights);
         let needed = self.channels.div_ceil(GROUP) * block_len(samples.points.len());
         if self.scratch.len() < needed {
-            // Grow with headroom (later views may see a few more points), without copying.
-            self.scratch = memory::zeroed(needed + needed / 4);
+            // Reserved once for the most samples a view can have (M = N): a zeroed allocation is
+            // only address space until touched, so memory use stays that of the largest view
+            // so far, and no view ever pays for growing it (fresh pages are slow to touch).
+            self.scratch = memory::zeroed(self.channels.div_ceil(GROUP) * block_len(n));
         }
         let mut gathered = std::mem::take(&mut self.scratch);
         let result = gather(&samples, features, &mut gathered[..needed]);
