@@ -72,6 +72,16 @@ def memory_bandwidth(nbytes=512 * 2**20, repeats=3):
     return 2 * nbytes / best
 
 
+def first_touch_rate(nbytes=256 * 2**20):
+    """Bytes/s of writing freshly allocated memory (``np.ones``): the kernel zeroes each new page
+    on first touch. Both implementations allocate their (N, C) sums fresh for every scene."""
+    t0 = time.perf_counter()
+    array = np.ones(nbytes // 4, np.float32)
+    elapsed = time.perf_counter() - t0
+    del array
+    return nbytes / elapsed
+
+
 def timed(fn, repeats):
     times = []
     result = None
@@ -150,6 +160,7 @@ def main() -> int:
     # written, the output written once.
     traffic = feature_bytes + 8 * visible * args.channels + ours.features.nbytes
     bandwidth = memory_bandwidth()
+    fresh = first_touch_rate()
 
     print(
         f"seen points: {int(ours.mask.sum()):,} / {len(points):,}; "
@@ -172,6 +183,11 @@ def main() -> int:
         f"memory bandwidth (NumPy copy, read+write): {bandwidth / 1e9:.2f} GB/s; ggsd reaches "
         f"{100 * traffic / min(t_ours, t_single) / bandwidth:.0f}% of it at best "
         f"(traffic {traffic / 1e9:.2f} GB: feature maps once, sums of visible points read+written)"
+    )
+    sums_bytes = 4 * len(points) * args.channels
+    print(
+        f"first touch of fresh memory (np.ones): {fresh / 1e9:.2f} GB/s; the {sums_bytes / 1e9:.2f} GB "
+        f"of sums alone cost {1e3 * sums_bytes / fresh / len(views):.1f} ms/view at that rate"
     )
     print()
 
