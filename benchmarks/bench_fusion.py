@@ -184,10 +184,10 @@ def main() -> int:
         f"{100 * traffic / min(t_ours, t_single) / bandwidth:.0f}% of it at best "
         f"(traffic {traffic / 1e9:.2f} GB: feature maps once, sums of visible points read+written)"
     )
-    sums_bytes = 4 * len(points) * args.channels
     print(
-        f"first touch of fresh memory (np.ones): {fresh / 1e9:.2f} GB/s; the {sums_bytes / 1e9:.2f} GB "
-        f"of sums alone cost {1e3 * sums_bytes / fresh / len(views):.1f} ms/view at that rate"
+        f"first touch of fresh memory (np.ones, 256 MiB, after the runs): {fresh / 1e9:.2f} GB/s; "
+        f"both implementations allocate their {4 * len(points) * args.channels / 1e9:.2f} GB of "
+        "sums fresh per run (on a VM this rate varies with the host's page state)"
     )
     print()
 
