@@ -72,6 +72,16 @@ def memory_bandwidth(nbytes=512 * 2**20, repeats=3):
     return 2 * nbytes / best
 
 
+def first_touch_rate(nbytes=256 * 2**20):
+    """Bytes/s of writing freshly allocated memory (``np.ones``): the kernel zeroes each new page
+    on first touch. Both implementations allocate their (N, C) sums fresh for every scene."""
+    t0 = time.perf_counter()
+    array = np.ones(nbytes // 4, np.float32)
+    elapsed = time.perf_counter() - t0
+    del array
+    return nbytes / elapsed
+
+
 def timed(fn, repeats):
     times = []
     result = None
@@ -90,8 +100,15 @@ def main() -> int:
     parser.add_argument("--triangles", type=int, default=100_000)
     # 4 × 157 MB: more than this machine's L3, so maps are read from memory as in real use.
     parser.add_argument("--feature-pool", type=int, default=4, help="distinct feature maps")
-    parser.add_argument("--repeats", type=int, default=2, help="timed runs (best is reported)")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=2,
+        help="timed runs of each implementation (best is reported)",
+    )
     args = parser.parse_args()
+    # The machine may be shared: say how busy it was (1-, 5-, 15-minute load averages).
+    print(f"cores: {os.cpu_count()}; load average before: {os.getloadavg()[0]:.2f}")
 
     t0 = time.perf_counter()
     vertices, faces = _scenes.room_mesh(args.triangles)
@@ -130,7 +147,8 @@ def main() -> int:
     os.environ["GGSD_NUM_THREADS"] = "1"
     _, t_single = timed(lambda: fusion.fuse(points, views, border=10), args.repeats)
     del os.environ["GGSD_NUM_THREADS"]
-    (ref_features, ref_mask), t_numpy = timed(lambda: numpy_fuse(points, views), 1)
+    # Timed like ggsd (best of the same number of runs): each run allocates its sums afresh.
+    (ref_features, ref_mask), t_numpy = timed(lambda: numpy_fuse(points, views), args.repeats)
     assert np.array_equal(ours.mask, ref_mask), "mask differs from the NumPy implementation"
     assert np.allclose(
         ours.features.astype(np.float32), ref_features.astype(np.float32), rtol=2e-3, atol=1e-3
@@ -142,6 +160,7 @@ def main() -> int:
     # written, the output written once.
     traffic = feature_bytes + 8 * visible * args.channels + ours.features.nbytes
     bandwidth = memory_bandwidth()
+    fresh = first_touch_rate()
 
     print(
         f"seen points: {int(ours.mask.sum()):,} / {len(points):,}; "
@@ -159,10 +178,16 @@ def main() -> int:
             f"{name:<32}{t:>10.2f}{1e3 * t / len(views):>10.1f}{traffic / t / 1e9:>8.2f}"
             f"{t_numpy / t:>9.1f}×"
         )
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
     print(
         f"memory bandwidth (NumPy copy, read+write): {bandwidth / 1e9:.2f} GB/s; ggsd reaches "
         f"{100 * traffic / min(t_ours, t_single) / bandwidth:.0f}% of it at best "
         f"(traffic {traffic / 1e9:.2f} GB: feature maps once, sums of visible points read+written)"
+    )
+    print(
+        f"first touch of fresh memory (np.ones, 256 MiB, after the runs): {fresh / 1e9:.2f} GB/s; "
+        f"both implementations allocate their {4 * len(points) * args.channels / 1e9:.2f} GB of "
+        "sums fresh per run (on a VM this rate varies with the host's page state)"
     )
     print()
 

@@ -16,6 +16,7 @@
 pub mod error;
 pub mod hash;
 pub mod kernel_map;
+mod memory;
 pub mod parallel;
 pub mod types;
 pub mod voxel;
@@ -28,7 +29,7 @@ pub mod camera;
 pub mod fusion;
 pub mod mesh;
 pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
-pub use fusion::{FeatureMap, Fused, FusionAccumulator, Sampling};
+pub use fusion::{view_weights, FeatureMap, Fused, FusionAccumulator, Sampling, ViewWeighting};
 pub use mesh::{DepthRender, MeshRaycaster, RayHits};
 
 pub use error::{GeomError, Result};
