@@ -55,11 +55,27 @@ pub(crate) fn normals_with_grid(
     radius: f32,
     max_neighbors: usize,
 ) -> Vec<f32> {
-    let r2 = radius * radius;
     // Queries run in the grid's cell order (cache-friendly) and are scattered back by row.
-    let in_cell_order: Vec<[f32; 3]> = parallel::install(|| {
-        grid.order()
-            .par_iter()
+    let in_cell_order = normals_of_rows(points, grid, grid.order(), radius, max_neighbors);
+    let mut normals = vec![0f32; points.len()];
+    for (&row, n) in grid.order().iter().zip(in_cell_order) {
+        normals[3 * row as usize..3 * row as usize + 3].copy_from_slice(&n);
+    }
+    normals
+}
+
+/// The [`estimate_normals`] normal of each of `rows` of `points` (a grid built over `points`),
+/// in the order of `rows`.
+pub(crate) fn normals_of_rows(
+    points: &[f32],
+    grid: &Grid,
+    rows: &[u32],
+    radius: f32,
+    max_neighbors: usize,
+) -> Vec<[f32; 3]> {
+    let r2 = radius * radius;
+    parallel::install(|| {
+        rows.par_iter()
             .with_min_len(CHUNK / 8)
             .map_init(Vec::new, |near: &mut Vec<(f32, u32, [f32; 3])>, &row| {
                 let p = &points[3 * row as usize..3 * row as usize + 3];
@@ -81,12 +97,7 @@ pub(crate) fn normals_with_grid(
                 plane_normal(near.iter().map(|&(_, _, q)| q)).unwrap_or(FALLBACK)
             })
             .collect()
-    });
-    let mut normals = vec![0f32; points.len()];
-    for (&row, n) in grid.order().iter().zip(in_cell_order) {
-        normals[3 * row as usize..3 * row as usize + 3].copy_from_slice(&n);
-    }
-    normals
+    })
 }
 
 /// Squared distance in `f32` (neighbour selection: an `f32` cloud's own precision).
@@ -154,6 +165,62 @@ pub(crate) fn smallest_eigenvector(cov: &Matrix3<f64>) -> Option<Vector3<f64>> {
     (norm.is_finite() && norm > 0.0).then(|| v / norm)
 }
 
+/// The unit eigenvector of the smallest eigenvalue of a symmetric positive semi-definite 3×3
+/// matrix in closed form, as PCL's `eigen33` (and Eigen's `computeDirect`) computes it: the
+/// eigenvalues are the roots of the characteristic cubic (trigonometric solution, on the matrix
+/// shifted by its mean eigenvalue and scaled to entries in `[−1, 1]`), the eigenvector the
+/// largest cross product of two rows of `cov − λ_min·I`. About 10× faster than the iterative
+/// [`SymmetricEigen`]. `None` when that eigenvector is not defined to working precision: the two
+/// smallest eigenvalues closer than about `1e-6` of the matrix's scale (collinear or coincident
+/// points, an isotropic blob), or a non-finite matrix.
+pub(crate) fn smallest_eigenvector_direct(cov: &Matrix3<f64>) -> Option<Vector3<f64>> {
+    if !cov.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let shift = cov.trace() / 3.0;
+    let mut m = *cov - Matrix3::identity() * shift;
+    let scale = m.amax();
+    if scale <= 0.0 {
+        return None;
+    }
+    m /= scale;
+    // Characteristic polynomial x³ − c2·x² + c1·x − c0 of the shifted, scaled matrix.
+    let (a, b, c) = (m[(0, 0)], m[(1, 1)], m[(2, 2)]);
+    let (d, e, f) = (m[(1, 0)], m[(2, 0)], m[(2, 1)]);
+    let c0 = a * b * c + 2.0 * d * e * f - a * f * f - b * e * e - c * d * d;
+    let c1 = a * b - d * d + a * c - e * e + b * c - f * f;
+    let c2 = a + b + c;
+    let c2_over_3 = c2 / 3.0;
+    let a_over_3 = ((c2 * c2_over_3 - c1) / 3.0).max(0.0);
+    let half_b = 0.5 * (c0 + c2_over_3 * (2.0 * c2_over_3 * c2_over_3 - c1));
+    let q = (a_over_3 * a_over_3 * a_over_3 - half_b * half_b).max(0.0);
+    let rho = a_over_3.sqrt();
+    let theta = q.sqrt().atan2(half_b) / 3.0;
+    let (sin, cos) = theta.sin_cos();
+    let smallest = c2_over_3 - rho * (cos + 3f64.sqrt() * sin);
+    let k = m - Matrix3::identity() * smallest;
+    let rows = [
+        k.row(0).transpose(),
+        k.row(1).transpose(),
+        k.row(2).transpose(),
+    ];
+    let crosses = [
+        rows[0].cross(&rows[1]),
+        rows[0].cross(&rows[2]),
+        rows[1].cross(&rows[2]),
+    ];
+    let mut best = crosses[0];
+    for candidate in &crosses[1..] {
+        if candidate.norm_squared() > best.norm_squared() {
+            best = *candidate;
+        }
+    }
+    // |cross| ≈ the product of the other two (scaled) eigenvalue gaps, the larger of which is
+    // ≥ 1: below 1e-12 the smallest eigenvalue is not separated from the next one.
+    let norm2 = best.norm_squared();
+    (norm2.is_finite() && norm2 > 1e-12).then(|| best / norm2.sqrt())
+}
+
 /// Flips `n` so that its largest-magnitude component is positive (ties: z, then y, then x).
 pub(crate) fn canonical(n: [f32; 3]) -> [f32; 3] {
     let mut axis = 2;
@@ -188,6 +255,60 @@ mod tests {
         let n = plane_normal(points.into_iter()).unwrap();
         let dot: f64 = (0..3).map(|a| f64::from(n[a]) * normal[a]).sum();
         assert!(dot.abs() > 0.9999, "{n:?}");
+    }
+
+    #[test]
+    fn direct_eigenvector_matches_the_iterative_solver() {
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut uniform = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for trial in 0..2000 {
+            // Flattened random clouds (plane-like, as voxel neighbourhoods are) and full ones,
+            // far from the origin and at centimetre scale.
+            let flat = if trial % 2 == 0 { 0.05 } else { 1.0 };
+            let points: Vec<[f32; 3]> = (0..12)
+                .map(|_| {
+                    let v = Vector3::new(uniform(), uniform(), uniform() * flat) * 0.04;
+                    [
+                        (v[0] + 3.0) as f32,
+                        (v[1] - 2.0) as f32,
+                        (v[2] + 1.0) as f32,
+                    ]
+                })
+                .collect();
+            let (_, cov) = centred_covariance(points.into_iter()).unwrap();
+            let reference = smallest_eigenvector(&cov).unwrap();
+            let eigen = SymmetricEigen::new(cov);
+            let mut values = [
+                eigen.eigenvalues[0],
+                eigen.eigenvalues[1],
+                eigen.eigenvalues[2],
+            ];
+            values.sort_by(f64::total_cmp);
+            let direct = smallest_eigenvector_direct(&cov).unwrap();
+            assert!((direct.norm() - 1.0).abs() < 1e-12);
+            // Eigenvector error ≈ rounding / eigenvalue gap.
+            let gap = (values[1] - values[0]) / values[2];
+            let tolerance = (1e-12 / (gap * gap)).max(1e-10);
+            assert!(
+                1.0 - direct.dot(&reference).abs() < tolerance,
+                "trial {trial}: {direct:?} vs {reference:?}, gap {gap}"
+            );
+        }
+        // Undefined normals: coincident, collinear points; an isotropic matrix.
+        let line = (0..5).map(|i| [i as f32 * 0.01, 2.0 * i as f32 * 0.01, 0.5]);
+        let (_, cov) = centred_covariance(line).unwrap();
+        assert_eq!(smallest_eigenvector_direct(&cov), None);
+        assert_eq!(smallest_eigenvector_direct(&Matrix3::zeros()), None);
+        assert_eq!(smallest_eigenvector_direct(&Matrix3::identity()), None);
+        assert_eq!(
+            smallest_eigenvector_direct(&(Matrix3::identity() * f64::NAN)),
+            None
+        );
     }
 
     #[test]
