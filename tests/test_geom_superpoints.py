@@ -226,6 +226,16 @@ class TestVccs:
         assert purity(ids, big_room.labels) >= 0.95
         assert sv.num_superpoints > 100
 
+    def test_normal_radius_estimates_on_centroids(self, small_room):
+        # normal_radius given: PCA over the centroids within it instead of the voxel 2-ring.
+        args = (small_room.points, small_room.colors)
+        ring = geom.supervoxels(*args, voxel_size=0.04)
+        radius = geom.supervoxels(*args, voxel_size=0.04, normal_radius=0.12)
+        assert radius.params["normal_radius"] == pytest.approx(0.12)
+        for sv in (ring, radius):
+            assert len(np.unique(sv.superpoint_ids)) == sv.num_superpoints
+            assert purity(sv.superpoint_ids, small_room.labels) > 0.9
+
     def test_superpoints_are_compact(self, big_room):
         ids = geom.vccs(big_room.points, big_room.colors, big_room.normals)
         points = big_room.points.astype(np.float64)

@@ -77,7 +77,8 @@ class SuperpointOptions:
         w_color: VCCS colour weight (paper: 0.2).
         w_spatial: VCCS spatial weight (paper: 0.4).
         w_normal: VCCS normal weight (paper: 1.0).
-        normal_radius: VCCS normal-estimation radius, metres (None: ``3 * voxel_size``).
+        normal_radius: VCCS normal-estimation radius, metres (None: PCA over each voxel's
+            2-ring of 26-neighbours, as PCL; see :func:`ggsd.geom.supervoxels`).
         adjacency_radius: VCCS centroid-link adjacency, metres (None: 26-neighbours).
         plane_threshold: outdoor RANSAC inlier distance, metres (supplement: 0.2).
         cluster_radius: outdoor Euclidean linking distance, metres (supplement: 0.2).

@@ -4,11 +4,19 @@
 //! Entry point: [`vccs`]. The steps, and where ggsd departs from PCL 1.13 (on purpose):
 //! 1. **Voxels.** The cloud is voxelized at `voxel_size` ([`crate::voxelize`]); a voxel carries
 //!    the mean position and colour of its points and a normal: the sign-aligned mean of the given
-//!    point normals, or (none given) the PCA normal of the voxel centroids within `normal_radius`
-//!    ([`crate::estimate_normals`]; PCL uses the voxel's 2-ring, about 3 voxels).
+//!    point normals, or, none given, one estimated on the voxel centroids as PCL does (not on
+//!    the raw points): the PCA normal (closed-form 3×3 eigenvector, as PCL's `eigen33`) of the
+//!    voxel's 2-ring in the 26-neighbour adjacency of step 2 — the voxel, its occupied
+//!    26-neighbours and theirs, counted with multiplicity as PCL's `computeVoxelData` collects
+//!    them — summed from per-voxel 1-ring moments, with no neighbour search. Voxels whose 2-ring
+//!    defines no plane (isolated voxels, fewer than 3 or collinear ones: common at 2 cm on
+//!    sparse scans) take the PCA normal of the centroids within `3 · voxel_size` (at most 30,
+//!    as [`crate::estimate_normals`] computes it). With an explicit `normal_radius`, every
+//!    voxel takes the PCA normal of the centroids within that radius instead.
 //! 2. **Adjacency.** 26-neighbourhood of the voxel grid (PCL), or, with `adjacency_radius`, the
-//!    voxels whose centroids are closer than that radius (bridges the gaps of sparse scans). PCL
-//!    deletes voxels without neighbours; ggsd keeps them (step 5).
+//!    voxels whose centroids are closer than that radius (bridges the gaps of sparse scans; the
+//!    normals still use the 26-neighbour 2-ring). PCL deletes voxels without neighbours; ggsd
+//!    keeps them (step 5).
 //! 3. **Seeds.** The voxel centroids are binned on a `seed_spacing` grid; per occupied cell the
 //!    voxel nearest the mean of the cell's centroids is a seed candidate, kept when more than
 //!    `0.05 · π (seed_spacing/2)² / voxel_size²` voxels lie within `seed_spacing / 2` of it (PCL's
@@ -34,18 +42,22 @@
 //!
 //! Ids are numbered `0..K-1` in the order of their first point.
 
-use parry3d::na::Vector3;
+use parry3d::na::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use crate::error::{check_finite, check_positive, rows_of, GeomError, Result};
 use crate::grid::Grid;
-use crate::hash::KeyMap;
-use crate::normals::{dist2, normals_with_grid, GRID_CELLS_PER_RADIUS};
+use crate::normals::{
+    canonical, dist2, normals_of_rows, normals_with_grid, smallest_eigenvector_direct,
+    GRID_CELLS_PER_RADIUS,
+};
 use crate::parallel::{self, CHUNK};
-use crate::voxel::pack;
 
 /// No supervoxel.
 const NONE: u32 = u32::MAX;
+/// Voxel columns per parallel chunk of the adjacency sweep (a few thousand voxels on a room
+/// scan; fixed, like [`CHUNK`]).
+const COLUMNS_PER_CHUNK: usize = 1024;
 /// Neighbours kept for the voxel normals (Open3D's default `max_nn`).
 const NORMAL_NEIGHBORS: usize = 30;
 
@@ -65,8 +77,10 @@ pub struct VccsParams {
     pub w_spatial: f32,
     /// Weight of the normal distance `1 − |n₁·n₂|`.
     pub w_normal: f32,
-    /// Radius (metres) of the voxel-normal estimation when no normals are given; `None` means
-    /// `3 · voxel_size`.
+    /// When no normals are given: `None` estimates voxel normals on the 2-ring of the
+    /// 26-neighbour adjacency (PCL; the centroids within `3 · voxel_size` where that 2-ring
+    /// defines no plane); `Some(r)` on the voxel centroids within `r` metres. Also the link
+    /// radius of step 5 (`None`: `3 · voxel_size`).
     pub normal_radius: Option<f32>,
     /// `None`: the 26-neighbourhood of the voxel grid (PCL). `Some(r)`: voxels whose centroids
     /// are closer than `r` metres are adjacent, which lets supervoxels grow across the gaps of
@@ -189,17 +203,31 @@ pub fn vccs(
     }
     check_params(params)?;
 
-    let voxels = VoxelData::new(points, colors, normals, params)?;
+    let mut voxels = VoxelData::new(points, colors, normals, params)?;
     let m = voxels.features.len();
-    let adjacency = match params.adjacency_radius {
-        None => Adjacency::new(&voxels.coords),
-        Some(radius) => Adjacency::within(&voxels.centroids, radius.into())?,
+    let link_radius = params.normal_radius.unwrap_or(3.0 * params.voxel_size);
+    let mut link_grid = LazyGrid::new(f64::from(link_radius));
+    // The 26-neighbour adjacency, when the normals or the expansion need it.
+    let mut grid_adjacency = None;
+    if normals.is_none() {
+        if let Some(radius) = params.normal_radius {
+            voxels.radius_normals(link_grid.get(&voxels.centroids)?, radius);
+        } else {
+            let adjacency = Adjacency::new(&voxels.coords);
+            voxels.ring_normals(&adjacency, &mut link_grid, link_radius)?;
+            grid_adjacency = Some(adjacency);
+        }
+    }
+    let adjacency = match (params.adjacency_radius, grid_adjacency) {
+        (Some(radius), _) => Adjacency::within(&voxels.centroids, radius.into())?,
+        (None, Some(adjacency)) => adjacency,
+        (None, None) => Adjacency::new(&voxels.coords),
     };
     let seeds = select_seeds(&voxels, params)?;
     let mut state = Expansion::new(&voxels.features, &seeds, params);
     let iterations = state.run(&adjacency);
-    let link_radius = params.normal_radius.unwrap_or(3.0 * params.voxel_size);
-    let num_attached = attach_unreached(&mut state, &voxels.centroids, link_radius)?;
+    let num_attached =
+        attach_unreached(&mut state, &voxels.centroids, &mut link_grid, link_radius)?;
     let labels = state.labels;
 
     // Compact ids in the order of the first point.
@@ -261,7 +289,7 @@ impl VoxelData {
             }
             s.count += 1;
         }
-        let mut features: Vec<Feature> = sums
+        let features: Vec<Feature> = sums
             .iter()
             .map(|s| {
                 let c = f64::from(s.count);
@@ -277,15 +305,6 @@ impl VoxelData {
             .iter()
             .flat_map(|f| [f.xyz[0], f.xyz[1], f.xyz[2]])
             .collect();
-        if normals.is_none() {
-            let radius = params.normal_radius.unwrap_or(3.0 * params.voxel_size);
-            let cell = GRID_CELLS_PER_RADIUS * f64::from(radius);
-            let grid = Grid::new("points", &centroids, cell)?;
-            let estimated = normals_with_grid(&centroids, &grid, radius, NORMAL_NEIGHBORS);
-            for (f, n) in features.iter_mut().zip(estimated.chunks_exact(3)) {
-                f.normal = Vector3::new(n[0], n[1], n[2]);
-            }
-        }
         let coords = v
             .batch_coords
             .chunks_exact(4)
@@ -298,6 +317,143 @@ impl VoxelData {
             centroids,
         })
     }
+
+    /// Step 1's voxel normals when no point normals are given and `normal_radius` is: the PCA
+    /// normal of the centroids within `radius` (at most [`NORMAL_NEIGHBORS`]; `grid` over the
+    /// centroids at that radius), for every voxel.
+    fn radius_normals(&mut self, grid: &Grid, radius: f32) {
+        let estimated = normals_with_grid(&self.centroids, grid, radius, NORMAL_NEIGHBORS);
+        for (f, n) in self.features.iter_mut().zip(estimated.chunks_exact(3)) {
+            f.normal = Vector3::new(n[0], n[1], n[2]);
+        }
+    }
+
+    /// Step 1's voxel normals when neither normals nor `normal_radius` are given: PCA over the
+    /// 2-ring of the 26-neighbour `adjacency` ([`ring_normals`], PCL's neighbourhood), and for
+    /// the voxels whose 2-ring defines no plane, over the centroids within `link_radius`.
+    fn ring_normals(
+        &mut self,
+        adjacency: &Adjacency,
+        link_grid: &mut LazyGrid,
+        link_radius: f32,
+    ) -> Result<()> {
+        let ring = ring_normals(&self.centroids, adjacency);
+        let mut undefined = Vec::new();
+        for (v, (f, n)) in self.features.iter_mut().zip(&ring).enumerate() {
+            match n {
+                Some(n) => f.normal = Vector3::new(n[0], n[1], n[2]),
+                None => undefined.push(v as u32),
+            }
+        }
+        if !undefined.is_empty() {
+            let grid = link_grid.get(&self.centroids)?;
+            let estimated = normals_of_rows(
+                &self.centroids,
+                grid,
+                &undefined,
+                link_radius,
+                NORMAL_NEIGHBORS,
+            );
+            for (&v, n) in undefined.iter().zip(estimated) {
+                self.features[v as usize].normal = Vector3::new(n[0], n[1], n[2]);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The neighbour grid over the voxel centroids at the link radius, built on first use (the
+/// normal fallback and step 5 share it; a dense cloud may need neither).
+struct LazyGrid {
+    radius: f64,
+    grid: Option<Grid>,
+}
+
+impl LazyGrid {
+    fn new(radius: f64) -> Self {
+        Self { radius, grid: None }
+    }
+
+    fn get(&mut self, centroids: &[f32]) -> Result<&Grid> {
+        if self.grid.is_none() {
+            self.grid = Some(Grid::new(
+                "points",
+                centroids,
+                GRID_CELLS_PER_RADIUS * self.radius,
+            )?);
+        }
+        Ok(self.grid.as_ref().unwrap_or_else(|| unreachable!()))
+    }
+}
+
+/// Second moments `[n, Σx, Σy, Σz, Σxx, Σxy, Σxz, Σyy, Σyz, Σzz]` of voxel centroids, relative
+/// to an anchor centroid (`f64`: the covariance is their difference, see [`plane_normal`]).
+type Moments = [f64; 10];
+
+#[inline]
+fn moments_of(p: &[f32], anchor: &[f64; 3]) -> Moments {
+    let x = f64::from(p[0]) - anchor[0];
+    let y = f64::from(p[1]) - anchor[1];
+    let z = f64::from(p[2]) - anchor[2];
+    [1.0, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z]
+}
+
+#[inline]
+fn add_moments(total: &mut Moments, other: &Moments) {
+    for (t, o) in total.iter_mut().zip(other) {
+        *t += o;
+    }
+}
+
+/// PCL's voxel normals: for every voxel, the PCA normal (canonical sign, closed-form
+/// eigenvector) of the multiset made of the voxel, its neighbours and their neighbours, counted
+/// with multiplicity as PCL's `SupervoxelClustering::computeVoxelData` collects them (so nearer
+/// voxels weigh more). The moments of each voxel's 1-ring are summed once and reused by every
+/// voxel that has it in its 2-ring: two passes over the adjacency instead of a radius search.
+/// `None` where the multiset defines no plane (fewer than 3 voxels, collinear ones).
+fn ring_normals(centroids: &[f32], adjacency: &Adjacency) -> Vec<Option<[f32; 3]>> {
+    let m = centroids.len() / 3;
+    if m == 0 {
+        return Vec::new();
+    }
+    let anchor = [0, 1, 2].map(|a| f64::from(centroids[a]));
+    let own = |v: usize| moments_of(&centroids[3 * v..3 * v + 3], &anchor);
+    let ring: Vec<Moments> = parallel::install(|| {
+        (0..m)
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .map(|v| {
+                let mut total = [0.0; 10];
+                for &u in adjacency.of(v) {
+                    add_moments(&mut total, &own(u as usize));
+                }
+                total
+            })
+            .collect()
+    });
+    parallel::install(|| {
+        (0..m)
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .map(|v| {
+                let mut t = own(v);
+                for &u in adjacency.of(v) {
+                    add_moments(&mut t, &own(u as usize));
+                    add_moments(&mut t, &ring[u as usize]);
+                }
+                let n = t[0];
+                let mean = Vector3::new(t[1], t[2], t[3]) / n;
+                let outer = Matrix3::new(
+                    t[4], t[5], t[6], //
+                    t[5], t[7], t[8], //
+                    t[6], t[8], t[9],
+                ) / n;
+                let cov = outer - mean * mean.transpose();
+                smallest_eigenvector_direct(&cov)
+                    .map(|e| canonical([e[0] as f32, e[1] as f32, e[2] as f32]))
+            })
+            .collect()
+    })
 }
 
 /// 26-neighbour voxel adjacency in CSR form.
@@ -308,60 +464,86 @@ struct Adjacency {
 
 impl Adjacency {
     /// `coords` are sorted lexicographically (as [`crate::voxelize`] returns them), so each
-    /// `(x, y)` column is a contiguous run sorted by z: 9 column lookups and short binary
-    /// searches replace 26 hash probes per voxel.
+    /// `(x, y)` column is a contiguous run sorted by z, the columns are sorted by `(x, y)`, and
+    /// the 3 columns `(x + dx, y − 1..=y + 1)` of a neighbour row `dx` are consecutive. A sweep
+    /// over the columns keeps, per `dx`, a cursor into the column list that only moves forward,
+    /// and per neighbour column a cursor into its voxels that only moves up in z: a merge, with
+    /// no hashing or searching per voxel. Neighbours come out sorted by row.
     fn new(coords: &[[i32; 3]]) -> Self {
-        let column = |x: i32, y: i32| pack(0, x.into(), y.into(), 0);
-        let mut column_keys = Vec::new();
-        let mut column_starts = Vec::new();
+        let mut columns: Vec<(i32, i32)> = Vec::new();
+        let mut column_starts: Vec<u32> = Vec::new();
         for (row, c) in coords.iter().enumerate() {
-            let key = column(c[0], c[1]).unwrap_or(u64::MAX);
-            if column_keys.last() != Some(&key) {
-                column_keys.push(key);
+            if columns.last() != Some(&(c[0], c[1])) {
+                columns.push((c[0], c[1]));
                 column_starts.push(row as u32);
             }
         }
         column_starts.push(coords.len() as u32);
-        let columns = KeyMap::from_keys(&column_keys);
-        // Chunks of rows, each one flat list plus per-row counts: no allocation per voxel.
+        let chunk_starts: Vec<usize> = (0..columns.len()).step_by(COLUMNS_PER_CHUNK).collect();
         let chunks: Vec<(Vec<u32>, Vec<u32>)> = parallel::install(|| {
-            coords
-                .par_chunks(CHUNK)
-                .enumerate()
-                .map(|(chunk, rows)| {
-                    let mut list = Vec::with_capacity(12 * rows.len());
-                    let mut counts = Vec::with_capacity(rows.len());
-                    for (k, c) in rows.iter().enumerate() {
-                        let row = chunk * CHUNK + k;
-                        let before = list.len();
-                        for dx in -1..=1 {
-                            for dy in -1..=1 {
-                                let Some(col) =
-                                    column(c[0] + dx, c[1] + dy).and_then(|k| columns.get(k))
-                                else {
-                                    continue;
-                                };
-                                let lo = column_starts[col as usize] as usize;
-                                let hi = column_starts[col as usize + 1] as usize;
-                                let run = &coords[lo..hi];
-                                let first = run.partition_point(|q| q[2] < c[2] - 1);
-                                for (j, q) in run[first..].iter().enumerate() {
-                                    if q[2] > c[2] + 1 {
-                                        break;
-                                    }
-                                    if lo + first + j != row {
-                                        list.push((lo + first + j) as u32);
-                                    }
-                                }
+            chunk_starts
+                .par_iter()
+                .map(|&first_column| {
+                    let last_column = (first_column + COLUMNS_PER_CHUNK).min(columns.len());
+                    let lo = column_starts[first_column] as usize;
+                    let hi = column_starts[last_column] as usize;
+                    let mut list = Vec::with_capacity(12 * (hi - lo));
+                    let mut counts = Vec::with_capacity(hi - lo);
+                    // Per dx: index of the first column >= (x + dx, y − 1).
+                    let (x0, y0) = columns[first_column];
+                    let mut cursor = [-1, 0, 1].map(|dx| {
+                        columns.partition_point(|&col| col < (x0 + dx, y0.saturating_sub(1)))
+                    });
+                    // Up to 9 neighbour columns: (first row, end row) of their not yet passed
+                    // voxels.
+                    let mut near: Vec<(usize, usize)> = Vec::with_capacity(9);
+                    for ci in first_column..last_column {
+                        let (x, y) = columns[ci];
+                        near.clear();
+                        for (k, dx) in [-1, 0, 1].into_iter().enumerate() {
+                            let lower = (x + dx, y.saturating_sub(1));
+                            while cursor[k] < columns.len() && columns[cursor[k]] < lower {
+                                cursor[k] += 1;
+                            }
+                            let mut j = cursor[k];
+                            while j < columns.len()
+                                && columns[j].0 == x + dx
+                                && columns[j].1 <= y.saturating_add(1)
+                            {
+                                let run = column_starts[j] as usize..column_starts[j + 1] as usize;
+                                near.push((run.start, run.end));
+                                j += 1;
                             }
                         }
-                        counts.push((list.len() - before) as u32);
+                        let rows = column_starts[ci] as usize..column_starts[ci + 1] as usize;
+                        for row in rows {
+                            let z = coords[row][2];
+                            let before = list.len();
+                            for (first, end) in &mut near {
+                                while *first < *end && coords[*first][2] < z.saturating_sub(1) {
+                                    *first += 1;
+                                }
+                                let mut q = *first;
+                                while q < *end && coords[q][2] <= z.saturating_add(1) {
+                                    if q != row {
+                                        list.push(q as u32);
+                                    }
+                                    q += 1;
+                                }
+                            }
+                            counts.push((list.len() - before) as u32);
+                        }
                     }
                     (list, counts)
                 })
                 .collect()
         });
-        let mut starts = Vec::with_capacity(coords.len() + 1);
+        Self::from_chunks(coords.len(), chunks)
+    }
+
+    /// Concatenates per-chunk neighbour lists and counts into CSR form.
+    fn from_chunks(m: usize, chunks: Vec<(Vec<u32>, Vec<u32>)>) -> Self {
+        let mut starts = Vec::with_capacity(m + 1);
         starts.push(0u32);
         let mut neighbors = Vec::with_capacity(chunks.iter().map(|c| c.0.len()).sum());
         for (list, counts) in chunks {
@@ -400,17 +582,7 @@ impl Adjacency {
                 })
                 .collect()
         });
-        let mut starts = Vec::with_capacity(m + 1);
-        starts.push(0u32);
-        let mut neighbors = Vec::with_capacity(chunks.iter().map(|c| c.0.len()).sum());
-        for (list, counts) in chunks {
-            neighbors.extend_from_slice(&list);
-            for count in counts {
-                let last = starts[starts.len() - 1];
-                starts.push(last + count);
-            }
-        }
-        Ok(Self { starts, neighbors })
+        Ok(Self::from_chunks(m, chunks))
     }
 
     #[inline]
@@ -655,6 +827,7 @@ impl<'a> Expansion<'a> {
 fn attach_unreached(
     state: &mut Expansion<'_>,
     centroids: &[f32],
+    link_grid: &mut LazyGrid,
     link_radius: f32,
 ) -> Result<usize> {
     let mut orphans: Vec<u32> = (0..state.labels.len() as u32)
@@ -664,9 +837,9 @@ fn attach_unreached(
     if unreached == 0 {
         return Ok(0);
     }
+    let grid = link_grid.get(centroids)?;
     let at = |v: u32| &centroids[3 * v as usize..3 * v as usize + 3];
     let radius = f64::from(link_radius);
-    let grid = Grid::new("points", centroids, GRID_CELLS_PER_RADIUS * radius)?;
     while !orphans.is_empty() {
         let this = &*state;
         let found: Vec<u32> = parallel::install(|| {
@@ -725,4 +898,141 @@ fn attach_unreached(
         state.labels[v as usize] = l;
     }
     Ok(unreached)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::normals::plane_normal;
+
+    struct Rng(u64);
+
+    impl Rng {
+        fn below(&mut self, n: u64) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0 % n
+        }
+    }
+
+    /// Sorted unique voxel coordinates: a few random slabs and scattered voxels, negative too.
+    fn random_coords(seed: u64, count: usize) -> Vec<[i32; 3]> {
+        let mut rng = Rng(seed);
+        let mut coords: Vec<[i32; 3]> = (0..count)
+            .map(|_| {
+                let mut c = [0, 1, 2].map(|_| rng.below(24) as i32 - 12);
+                // Most voxels on three planes, so that neighbourhoods look like surfaces.
+                match rng.below(4) {
+                    0 => c[2] = -3,
+                    1 => c[0] = 5,
+                    2 => c[1] = 2 + c[0] / 4,
+                    _ => {}
+                }
+                c
+            })
+            .collect();
+        coords.sort_unstable();
+        coords.dedup();
+        coords
+    }
+
+    fn brute_adjacency(coords: &[[i32; 3]]) -> Vec<Vec<u32>> {
+        coords
+            .iter()
+            .enumerate()
+            .map(|(v, c)| {
+                (0..coords.len())
+                    .filter(|&u| u != v && (0..3).all(|a| (coords[u][a] - c[a]).abs() <= 1))
+                    .map(|u| u as u32)
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn adjacency_matches_brute_force() {
+        for seed in 1..6 {
+            let coords = random_coords(seed, 3000);
+            let adjacency = Adjacency::new(&coords);
+            let brute = brute_adjacency(&coords);
+            for (v, expected) in brute.iter().enumerate() {
+                assert_eq!(adjacency.of(v), &expected[..], "seed {seed}, voxel {v}");
+            }
+        }
+        assert!(Adjacency::new(&[]).neighbors.is_empty());
+    }
+
+    #[test]
+    fn ring_normals_match_the_brute_force_multiset() {
+        let coords = random_coords(7, 4000);
+        let mut rng = Rng(99);
+        // Centroids: voxel centres at 2 cm, jittered within the voxel, far from the origin.
+        let centroids: Vec<f32> = coords
+            .iter()
+            .flat_map(|c| {
+                c.map(|x| {
+                    (f64::from(x) + 0.5) * 0.02 + 100.0 + (rng.below(1000) as f64 - 500.0) * 4e-6
+                })
+                .map(|x| x as f32)
+            })
+            .collect();
+        let adjacency = Adjacency::new(&coords);
+        let ring = ring_normals(&centroids, &adjacency);
+        let at = |v: u32| {
+            let i = 3 * v as usize;
+            [centroids[i], centroids[i + 1], centroids[i + 2]]
+        };
+        let mut defined = 0;
+        for (v, normal) in ring.iter().enumerate() {
+            // PCL's multiset: the voxel, each neighbour, and each neighbour's neighbours.
+            let mut members = vec![v as u32];
+            for &u in adjacency.of(v) {
+                members.push(u);
+                members.extend_from_slice(adjacency.of(u as usize));
+            }
+            let reference = plane_normal(members.iter().map(|&u| at(u)));
+            match (normal, reference) {
+                (Some(n), Some(r)) => {
+                    let dot: f32 = (0..3).map(|a| n[a] * r[a]).sum();
+                    assert!(dot > 1.0 - 1e-4, "voxel {v}: {n:?} vs {r:?}");
+                    defined += 1;
+                }
+                // Undefined: too few voxels, or (nearly) collinear ones.
+                (None, _) => {}
+                (Some(n), None) => panic!("voxel {v}: {n:?}, but the reference has no plane"),
+            }
+        }
+        assert!(defined > ring.len() * 9 / 10, "{defined} of {}", ring.len());
+        // An isolated voxel and a pair have no plane.
+        let lonely = Adjacency::new(&[[0, 0, 0], [0, 0, 1], [5, 5, 5]]);
+        let ring = ring_normals(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.02, 0.1, 0.1, 0.1], &lonely);
+        assert_eq!(ring, vec![None, None, None]);
+    }
+
+    #[test]
+    fn ring_normals_of_a_tilted_plane() {
+        // Voxels of the plane x + 2y + 2z = 0 (normal (1, 2, 2)/3), centroids on the plane.
+        let normal = Vector3::new(1.0f64, 2.0, 2.0) / 3.0;
+        let mut coords = Vec::new();
+        let mut centroids = Vec::new();
+        for x in -20..20 {
+            for y in -20..20 {
+                let z = (-(f64::from(x) + 2.0 * f64::from(y)) / 2.0).floor() as i32;
+                coords.push([x, y, z]);
+            }
+        }
+        coords.sort_unstable();
+        for c in &coords {
+            let (x, y) = (f64::from(c[0]) + 0.5, f64::from(c[1]) + 0.5);
+            let z = -(x + 2.0 * y) / 2.0;
+            centroids.extend([x, y, z].map(|v| (v * 0.02) as f32));
+        }
+        let ring = ring_normals(&centroids, &Adjacency::new(&coords));
+        for n in &ring {
+            let n = n.unwrap();
+            let dot: f64 = (0..3).map(|a| f64::from(n[a]) * normal[a]).sum();
+            assert!(dot > 0.9999, "{n:?}");
+        }
+    }
 }

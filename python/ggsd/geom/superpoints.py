@@ -163,21 +163,32 @@ def supervoxels(
     """VCCS supervoxels (Papon et al. 2013) as PCL's ``SupervoxelClustering``, every point labelled.
 
     Steps (details in the Rust module ``vccs.rs``): voxelize at ``voxel_size``; voxel normals from
-    ``normals`` (sign-aligned mean) or estimated on the voxel centroids within ``normal_radius``;
-    26-neighbour voxel adjacency (or centroid links within ``adjacency_radius``); one seed per
-    occupied ``seed_spacing`` cell (the voxel nearest the cell's mean), kept when more than
-    ``0.05·π(seed_spacing/2)²/voxel_size²`` voxels lie within ``seed_spacing/2`` (PCL's rule;
-    all candidates are kept when none passes); then at most
-    ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations (PCL's depth) of flow-constrained
-    expansion over the adjacency with centroid updates, by
+    ``normals`` (sign-aligned mean) or estimated (see below); 26-neighbour voxel adjacency (or
+    centroid links within ``adjacency_radius``); one seed per occupied ``seed_spacing`` cell (the
+    voxel nearest the cell's mean), kept when more than ``0.05·π(seed_spacing/2)²/voxel_size²``
+    voxels lie within ``seed_spacing/2`` (PCL's rule; all candidates are kept when none passes);
+    then at most ``⌊1.8·seed_spacing/voxel_size⌋ − 1`` iterations (PCL's depth) of
+    flow-constrained expansion over the adjacency with centroid updates, by
     PCL's distance ``D = w_normal·(1 − |n·n_c|) + w_color·‖rgb − rgb_c‖ + w_spatial·‖xyz −
     xyz_c‖/seed_spacing`` (rgb in [0, 1]; the supplement's formula lost its exponents; this is
     what the PCL code the paper's recipe ran computes), within ``search_radius`` of the centroid.
     All voxels decide together from the previous iteration's labels (deterministic, parallel).
     Unlike PCL, which drops voxels without neighbours (and points with z == 0), every voxel ends
     labelled: unreached voxels are attached in rings over centroid links within
-    ``normal_radius`` (each joins the adjacent supervoxel with the smallest ``D``); fragments no
-    link reaches join the supervoxel of the nearest labelled voxel.
+    ``normal_radius`` (default ``3 * voxel_size``; each joins the adjacent supervoxel with the
+    smallest ``D``); fragments no link reaches join the supervoxel of the nearest labelled voxel.
+
+    Normals, when ``normals`` is None, are estimated on the voxel centroids, not on the points,
+    the way PCL's ``SupervoxelClustering`` does: each voxel's normal is the PCA normal
+    (covariance eigenvector of the smallest eigenvalue, closed form, sign irrelevant) of its
+    2-ring in the 26-neighbour voxel adjacency, i.e. the voxel, its occupied 26-neighbours and
+    their 26-neighbours, counted with multiplicity as PCL collects them. This reuses the
+    adjacency and needs no neighbour search. Voxels whose 2-ring defines no plane (isolated, or
+    fewer than 3 or collinear voxels, common at 2 cm on sparse scans) take the PCA normal of
+    the centroids within ``3 * voxel_size`` (at most 30, as :func:`estimate_normals`). With
+    ``normal_radius`` given, every voxel takes the PCA normal of the centroids within it
+    instead (slower; smoother for large radii). :func:`estimate_normals` is the separate
+    per-point estimator and is not used here.
 
     Args:
         points: (N, 3) float point coordinates, metres (float32 precision: recentre
@@ -191,9 +202,10 @@ def supervoxels(
         w_color: colour weight (paper: 0.2).
         w_spatial: spatial weight (paper: 0.4).
         w_normal: normal weight (paper: 1.0).
-        normal_radius: radius of the voxel-normal estimation when ``normals`` is None, metres;
-            default ``3 * voxel_size`` (about PCL's 2-ring of voxels); also the link radius that
-            attaches voxels the expansion did not reach.
+        normal_radius: when ``normals`` is None: None (default) estimates voxel normals on the
+            2-ring of the voxel adjacency (PCL, see above); a radius in metres estimates them on
+            the voxel centroids within it. Also the link radius that attaches voxels the
+            expansion did not reach (None: ``3 * voxel_size``).
         adjacency_radius: None (default): voxels are adjacent when they are 26-neighbours on the
             voxel grid (PCL). A radius in metres: voxels whose centroids are closer than it are
             adjacent, so supervoxels grow across the gaps of sparse scans (at 2 cm most voxels
@@ -257,7 +269,9 @@ def vccs(
 ) -> np.ndarray:
     """VCCS superpoint id per point: ``supervoxels(...).superpoint_ids``.
 
-    Same arguments as :func:`supervoxels`.
+    Same arguments as :func:`supervoxels`. Without ``normals``, voxel normals are estimated by
+    PCA over each voxel's 2-ring in the 26-neighbour voxel adjacency, as PCL does (details
+    in :func:`supervoxels`).
 
     Returns:
         (N,) int64 superpoint ids ``0..K-1``, every point labelled.
