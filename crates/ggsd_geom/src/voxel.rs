@@ -68,7 +68,7 @@ pub(crate) fn pack_rows(name: &'static str, coords: &[i32]) -> Result<Vec<u64>> 
             })
             .collect()
     });
-    if let Some(row) = keys.par_iter().position_first(|&k| k == INVALID_KEY) {
+    if let Some(row) = keys.iter().position(|&k| k == INVALID_KEY) {
         let r = &coords[4 * row..4 * row + 4];
         return Err(GeomError::value(
             name,
@@ -170,7 +170,7 @@ pub fn voxelize(points: &[f64], voxel_size: f64, batch: Option<&[i64]>) -> Resul
             })
             .collect()
     });
-    if let Some(i) = keys.par_iter().position_first(|&k| k == INVALID_KEY) {
+    if let Some(i) = keys.iter().position(|&k| k == INVALID_KEY) {
         let p = &points[3 * i..3 * i + 3];
         return Err(GeomError::value(
             "points",
