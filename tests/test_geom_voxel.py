@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -77,6 +81,25 @@ class TestVoxelize:
         np.testing.assert_array_equal(
             geom.voxelize(tensor, 0.1).inverse, geom.voxelize(view, 0.1).inverse
         )
+
+    @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc")
+    def test_one_thread_means_one_thread(self):
+        # GGSD_NUM_THREADS=1: one pool thread, and no rayon global pool beside it (it would
+        # ignore the setting and the fork guard).
+        script = (
+            "import os, numpy as np; from ggsd import geom; "
+            "count = lambda: len(os.listdir('/proc/self/task')); before = count(); "
+            "points = np.random.default_rng(0).uniform(0, 2, (50_000, 3)); "
+            "geom.voxelize(points, 0.02); geom.vccs(points, np.full_like(points, 0.5)); "
+            "names = [open(f'/proc/self/task/{t}/comm').read().strip() "
+            "for t in os.listdir('/proc/self/task')]; "
+            "print(count() - before, sorted(n for n in names if n.startswith('ggsd')))"
+        )
+        env = dict(os.environ, GGSD_NUM_THREADS="1")
+        out = subprocess.run(
+            [sys.executable, "-c", script], check=True, env=env, capture_output=True, text=True
+        )
+        assert out.stdout.split(maxsplit=1) == ["1", "['ggsd-geom-0']\n"]
 
     def test_deterministic_across_thread_counts(self, rng, monkeypatch):
         points = rng.uniform(0, 3, size=(50_000, 3))

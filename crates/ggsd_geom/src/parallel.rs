@@ -3,7 +3,7 @@
 //! All data parallelism goes through [`install`], which runs a closure inside a rayon pool owned by
 //! this crate. Two lessons from `tokenizers`:
 //!
-//! * `GGSD_NUM_THREADS` sets the pool size (`1` runs everything on the calling thread; unset or `0`
+//! * `GGSD_NUM_THREADS` sets the pool size (`1` runs everything on one pool thread; unset or `0`
 //!   uses rayon's default, one thread per core).
 //! * A process forked after the pool started (PyTorch `DataLoader` workers) inherits the pool's
 //!   bookkeeping but not its threads; using it would deadlock. The pool records the pid that made
@@ -22,7 +22,8 @@ pub const CHUNK: usize = 4096;
 
 struct Pool {
     pid: u32,
-    pool: Arc<ThreadPool>,
+    threads: usize,
+    workers: Arc<ThreadPool>,
 }
 
 static POOL: Mutex<Option<Pool>> = Mutex::new(None);
@@ -38,36 +39,40 @@ pub fn requested_threads() -> usize {
 
 fn pool() -> Option<Arc<ThreadPool>> {
     let pid = std::process::id();
+    let threads = requested_threads();
     let mut guard = POOL.lock().unwrap_or_else(PoisonError::into_inner);
     if let Some(existing) = guard.as_ref() {
-        if existing.pid == pid {
-            return Some(Arc::clone(&existing.pool));
+        if existing.pid == pid && existing.threads == threads {
+            return Some(Arc::clone(&existing.workers));
         }
-        // Forked child: the parent's worker threads do not exist here. Never drop that pool
-        // (dropping signals threads that are gone); leak it and build our own.
-        if let Some(stale) = guard.take() {
-            std::mem::forget(stale);
+        if existing.pid != pid {
+            // Forked child: the parent's worker threads do not exist here. Never drop that
+            // pool (dropping signals threads that are gone); leak it and build our own.
+            if let Some(stale) = guard.take() {
+                std::mem::forget(stale);
+            }
         }
+        // Same process, `GGSD_NUM_THREADS` changed: the old pool is replaced below and
+        // dropped once the calls still running in it return.
     }
     let built = ThreadPoolBuilder::new()
-        .num_threads(requested_threads())
+        .num_threads(threads)
         .thread_name(|i| format!("ggsd-geom-{i}"))
         .build()
         .ok()?;
     let built = Arc::new(built);
     *guard = Some(Pool {
         pid,
-        pool: Arc::clone(&built),
+        threads,
+        workers: Arc::clone(&built),
     });
     Some(built)
 }
 
-/// Runs `work` inside the crate's thread pool (so its `par_iter`s use that pool). With
-/// `GGSD_NUM_THREADS=1`, or if no pool can be built, runs it on the calling thread.
+/// Runs `work` inside the crate's thread pool (so its `par_iter`s use that pool, never
+/// rayon's global one), sized by `GGSD_NUM_THREADS` as it is at this call. If no pool can be
+/// built, runs it on the calling thread.
 pub fn install<R: Send>(work: impl FnOnce() -> R + Send) -> R {
-    if requested_threads() == 1 {
-        return work();
-    }
     match pool() {
         Some(pool) => pool.install(work),
         None => work(),
