@@ -74,7 +74,7 @@ def test_parameter_count_matches_minkowski_config(name):
     config = CONFIGS[name]
     model = build_backbone(name, 3, 20)
     got = sum(p.numel() for p in model.parameters())
-    assert got == count_parameters(3, 20, config.layers, config.planes)
+    assert got == count_parameters(3, 20, config.layers, config.planes, init=config.init_dim)
 
 
 def test_minkunet18a_parameter_count_written_down():
