@@ -271,31 +271,14 @@ class TestCameraHelpers:
 
 
 def reference_render(vertices, faces, k, pose, size):
-    """Brute-force Möller–Trumbore over all triangles, float64."""
+    """Brute-force depth and triangle ids: one :func:`reference_cast` ray per pixel centre."""
     h, w = size
     inv = np.linalg.inv(pose)
     rows, cols = np.mgrid[0:h, 0:w]
     y = (rows.ravel() - k[1, 2]) / k[1, 1]
     x = (cols.ravel() - k[0, 2] - k[0, 1] * y) / k[0, 0]
     d = np.stack([x, y, np.ones_like(x)], 1) @ inv[:3, :3].T
-    o = inv[:3, 3]
-    v0, v1, v2 = (vertices[faces[:, i]].astype(np.float64) for i in range(3))
-    e1, e2 = v1 - v0, v2 - v0
-    best = np.full(len(d), np.inf)
-    ids = np.full(len(d), -1)
-    for f in range(len(faces)):
-        p = np.cross(d, e2[f])
-        det = p @ e1[f]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_det = 1.0 / det
-            s = o - v0[f]
-            a = (p @ s) * inv_det
-            q = np.cross(s, e1[f])
-            b = (d @ q) * inv_det
-            t = (q @ e2[f]) * inv_det
-        hit = (np.abs(det) > 1e-12) & (a >= 0) & (b >= 0) & (a + b <= 1) & (t > 0) & (t < best)
-        best[hit] = t[hit]
-        ids[hit] = f
+    best, ids = reference_cast(vertices, faces, np.broadcast_to(inv[:3, 3], d.shape), d)
     depth = np.where(np.isfinite(best), best, 0.0)
     return depth.reshape(h, w), ids.reshape(h, w)
 

@@ -204,18 +204,28 @@ fn oracle_ray(vertices: &[f32], faces: &[i64], o: [f64; 3], d: [f64; 3]) -> Opti
     best
 }
 
-#[test]
-fn render_matches_brute_force() {
-    // A deterministic pseudo-random soup of 30 triangles.
-    let mut state = 12_345_u64;
-    let mut next = || {
+/// A seeded linear congruential generator of uniform values in [-1, 1).
+fn lcg(seed: u64) -> impl FnMut() -> f64 {
+    let mut state = seed;
+    move || {
         state = state
             .wrapping_mul(6_364_136_223_846_793_005)
             .wrapping_add(1_442_695_040_888_963_407);
         ((state >> 33) as f64 / f64::from(1u32 << 31)) * 2.0 - 1.0
-    };
+    }
+}
+
+/// A deterministic pseudo-random soup of 30 triangles (flat index list, no shared vertices) in
+/// [-1.5, 1.5]³.
+fn triangle_soup(next: &mut impl FnMut() -> f64) -> (Vec<f32>, Vec<i64>) {
     let vertices: Vec<f32> = (0..270).map(|_| (next() * 1.5) as f32).collect();
-    let faces: Vec<i64> = (0..90_i64).collect();
+    (vertices, (0..90_i64).collect())
+}
+
+#[test]
+fn render_matches_brute_force() {
+    let mut next = lcg(12_345);
+    let (vertices, faces) = triangle_soup(&mut next);
     let mesh = MeshRaycaster::new(&vertices, &faces).unwrap();
     let k = [20.0, 0.0, 9.5, 0.0, 20.0, 7.5, 0.0, 0.0, 1.0];
     let m = pose(0.3, -0.2, 0.1, [0.1, 0.2, 4.0]);
@@ -255,16 +265,9 @@ fn render_matches_brute_force() {
 
 #[test]
 fn cast_rays_matches_brute_force() {
-    // The same kind of triangle soup, rays from scattered origins in random directions.
-    let mut state = 987_654_u64;
-    let mut next = || {
-        state = state
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        ((state >> 33) as f64 / f64::from(1u32 << 31)) * 2.0 - 1.0
-    };
-    let vertices: Vec<f32> = (0..270).map(|_| (next() * 1.5) as f32).collect();
-    let faces: Vec<i64> = (0..90_i64).collect();
+    // Rays from scattered origins in random directions.
+    let mut next = lcg(987_654);
+    let (vertices, faces) = triangle_soup(&mut next);
     let mesh = MeshRaycaster::new(&vertices, &faces).unwrap();
     let n = 3000; // more than one parallel chunk
     let mut origins = Vec::with_capacity(3 * n);

@@ -109,12 +109,8 @@ class ConfusionMatrix:
         keep = gt != self.ignore_index
         pred, gt = pred[keep], gt[keep]
         k = self.num_classes
-        for name, values in (("labels", gt), ("predictions", pred)):
-            if values.size and (values.min() < 0 or values.max() >= k):
-                raise ValueError(
-                    f"{name} must be in 0..{k - 1} (or {self.ignore_index} = ignore), "
-                    f"got {values.min()}..{values.max()}"
-                )
+        self._check_range("labels", gt)
+        self._check_range("predictions", pred)
         self.matrix += np.bincount(gt * k + pred, minlength=k * k).reshape(k, k)
 
     def update_missed(self, labels: Any) -> None:
@@ -125,13 +121,16 @@ class ConfusionMatrix:
         """
         gt = np.asarray(labels).reshape(-1).astype(np.int64)
         gt = gt[gt != self.ignore_index]
+        self._check_range("labels", gt)
+        self.missed += np.bincount(gt, minlength=self.num_classes)
+
+    def _check_range(self, name: str, values: np.ndarray) -> None:
         k = self.num_classes
-        if gt.size and (gt.min() < 0 or gt.max() >= k):
+        if values.size and (values.min() < 0 or values.max() >= k):
             raise ValueError(
-                f"labels must be in 0..{k - 1} (or {self.ignore_index} = ignore), "
-                f"got {gt.min()}..{gt.max()}"
+                f"{name} must be in 0..{k - 1} (or {self.ignore_index} = ignore), "
+                f"got {values.min()}..{values.max()}"
             )
-        self.missed += np.bincount(gt, minlength=k)
 
     def merge(self, other: ConfusionMatrix) -> None:
         """Adds another matrix of the same classes (e.g. from another process)."""
