@@ -82,3 +82,51 @@ def test_indoor_nyu40_label_space() -> None:
     assert (s.labels == ceiling).any()
     with pytest.raises(ConfigError):
         G.generate_indoor_scene(0, 10, label_set="coco")
+
+
+def test_visible_sampling_drops_hidden_surfaces() -> None:
+    # A unit cube resting on a 4 × 4 m floor, seen from one eye above a floor corner: the cube's
+    # bottom, the floor under it and the faces turned away from the eye are hidden.
+    cube = G._MeshBuilder()
+    cube.quad(np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]]), G.FLOOR, np.ones(3), 0)
+    cube.box((0, 0, 0), (1, 1, 1), G.CABINET, np.ones(3), 1)
+    vertices, faces, ids, _, _ = cube.build()
+    eye = np.array([[-1.9, -1.9, 2.5]])
+    rng = np.random.default_rng(0)
+    points, face, _ = G.sample_visible_surface(vertices, faces, 4000, eye, rng)
+    assert points.shape == (4000, 3)
+    on_cube = ids[face] == G.CABINET
+    # Independent oracle: only the cube faces x = 0, y = 0 and z = 1 face the eye (up to the
+    # test's 1 cm tolerance at their edges).
+    p = points[on_cube]
+    front = (p[:, 0] < 0.01) | (p[:, 1] < 0.01) | (p[:, 2] > 0.99)
+    assert front.all() and on_cube.sum() > 100
+
+    def under_cube(q: np.ndarray) -> np.ndarray:
+        inside = (q[:, 0] > 0.01) & (q[:, 0] < 0.99) & (q[:, 1] > 0.01) & (q[:, 1] < 0.99)
+        return inside & (q[:, 2] < 1e-6)
+
+    assert not under_cube(points).any()
+    # Without the visibility test, the floor under the cube and the cube's bottom are sampled.
+    everything = G.sample_surface(vertices, faces, 4000, np.random.default_rng(0))[0]
+    assert under_cube(everything).sum() > 50
+    # From inside the cube only its 6 m² of the 22 m² are in sight: one round of 2N candidates
+    # cannot give N visible points.
+    with pytest.raises(ConfigError, match="visible"):
+        G.sample_visible_surface(
+            vertices, faces, 1000, np.array([[0.5, 0.5, 0.5]]), rng, max_rounds=1
+        )
+
+
+def test_scanned_room_has_almost_no_hidden_object_bottoms() -> None:
+    def bottoms(scene: G.SyntheticScene) -> int:
+        # Points of objects (not floor) on the floor plane, facing down: never seen by a scan.
+        obj = scene.labels != SCANNET20.class_index("floor")
+        return int((obj & (scene.points[:, 2] < 1e-4) & (scene.normals[:, 2] < -0.9)).sum())
+
+    full = G.generate_indoor_scene(5, 20_000, scanned=False)
+    scanned = G.generate_indoor_scene(5, 20_000)
+    # What is left lies within the 1 cm line-of-sight tolerance of a visible edge.
+    assert bottoms(full) > 200
+    assert bottoms(scanned) < bottoms(full) / 10
+    np.testing.assert_array_equal(full.mesh_faces, scanned.mesh_faces)  # same room

@@ -21,6 +21,7 @@ from typing import Optional
 
 import numpy as np
 
+from ggsd import geom
 from ggsd.data.labels import IGNORE_INDEX, get_label_set
 from ggsd.data.scene import Scene
 from ggsd.errors import ConfigError
@@ -332,6 +333,7 @@ def generate_indoor_scene(
     color_noise: float = 0.03,
     clutter: int = 4,
     ceiling: bool = True,
+    scanned: bool = True,
 ) -> SyntheticScene:
     """A SYNTHETIC room, deterministic in ``seed``.
 
@@ -343,6 +345,9 @@ def generate_indoor_scene(
         color_noise: σ of per-point RGB noise.
         clutter: maximum number of small tail objects (boxes, lamps) on tables and cabinets.
         ceiling: include the ceiling (NYU40 class, ignored in ScanNet20).
+        scanned: keep only surfaces in line of sight of a hand-held scan through the room
+            (:func:`scanner_eyes`, :func:`sample_visible_surface`), as a real scan; ``False``
+            samples every face, hidden ones included (the bottom of a cabinet on the floor).
 
     Returns:
         The mesh and its surface points; room of 3.5–7.5 m × 3.5–7.5 m × 2.5–3.0 m, z up.
@@ -417,15 +422,95 @@ def generate_indoor_scene(
         inst += 1
     vertices, faces, ids, face_colors, face_inst = mb.build()
     table = _indoor_table(label_set)
+    sampled = None
+    if scanned:
+        eyes = scanner_eyes(room, np.random.default_rng([seed, 11]))
+        sampled = sample_visible_surface(vertices, faces, num_points, eyes, rng)
     return _finish(
         f"synthetic_indoor_{seed}", vertices, faces, ids, table[ids], face_colors, face_inst,
-        num_points, rng, color_noise, label_set,
+        num_points, rng, color_noise, label_set, sampled,
     )  # fmt: skip
 
 
 def _indoor_table(label_set: str) -> np.ndarray:
     ids = np.arange(41)
     return get_label_set(label_set).remap_dataset_ids(ids)
+
+
+def sample_visible_surface(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    num_points: int,
+    eyes: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    tolerance: float = 0.01,
+    max_rounds: int = 8,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-uniform points on the part of a mesh a scanner at ``eyes`` has in line of sight.
+
+    A real scan (a ScanNet mesh, a LiDAR sweep) only contains surfaces its sensor saw: no
+    cabinet bottom lying on the floor, no back of a picture against the wall, no wall behind a
+    bookshelf. Candidates from :func:`sample_surface` are kept when the ray from at least one
+    eye reaches them before any other surface (within ``tolerance`` metres); rounds of
+    candidates are drawn until ``num_points`` are visible, and exactly that many are kept.
+
+    Args:
+        vertices: (V, 3) mesh vertices, metres.
+        faces: (F, 3) triangle vertex indices.
+        num_points: N, points to return.
+        eyes: (E, 3) scanner positions, metres.
+        rng: the random generator (seeded by the caller).
+        tolerance: slack of the line-of-sight test, metres.
+        max_rounds: candidate rounds before giving up.
+
+    Returns:
+        As :func:`sample_surface`, for N visible points.
+
+    Raises:
+        ConfigError: fewer than ``num_points`` visible points after ``max_rounds`` rounds (the
+            eyes see almost nothing of the mesh).
+    """
+    caster = geom.MeshRaycaster(vertices, faces)
+    eyes = np.asarray(eyes, np.float64).reshape(-1, 3)
+    kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    total = 0
+    for _ in range(max_rounds):
+        points, face, normals = sample_surface(vertices, faces, 2 * num_points, rng)
+        seen = np.zeros(len(points), bool)
+        for eye in eyes:
+            todo = np.flatnonzero(~seen)
+            ray = points[todo] - eye
+            length = np.linalg.norm(ray, axis=1)
+            ok = length > tolerance
+            todo, ray, length = todo[ok], ray[ok], length[ok]
+            hits = caster.cast_rays(eye, ray / length[:, None])
+            seen[todo[hits.distances >= length - tolerance]] = True
+        kept.append((points[seen], face[seen], normals[seen]))
+        total += int(seen.sum())
+        if total >= num_points:
+            break
+    if total < num_points:
+        raise ConfigError(
+            f"only {total} of the requested {num_points} points are visible from the scanner"
+        )
+    points, face, normals = (np.concatenate(parts) for parts in zip(*kept))
+    pick = np.sort(rng.choice(len(points), size=num_points, replace=False))
+    return points[pick], face[pick], normals[pick]
+
+
+def scanner_eyes(
+    room: tuple[float, float], rng: np.random.Generator, count: int = 24
+) -> np.ndarray:
+    """(count, 3) seeded positions of a hand-held scan through a room of ``room`` (x, y) metres.
+
+    They lie over the central 60 % of the floor plan (where
+    :func:`ggsd.data.synthetic_teacher.render_frames` puts its cameras), from knee to head
+    height (0.5–1.8 m).
+    """
+    x = rng.uniform(0.2 * room[0], 0.8 * room[0], count)
+    y = rng.uniform(0.2 * room[1], 0.8 * room[1], count)
+    return np.stack([x, y, rng.uniform(0.5, 1.8, count)], axis=1)
 
 
 def _finish(

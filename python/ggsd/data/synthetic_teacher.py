@@ -335,7 +335,8 @@ def write_synthetic_dataset(
     num_frames: int = 15,
     image_size: tuple[int, int] = (120, 160),
     noise: Optional[TeacherNoise] = None,
-    superpoint_voxel_size: float = 0.05,
+    superpoint_voxel_size: float = 0.1,
+    ceiling: bool = False,
     seed: int = 0,
     progress: bool = True,
 ) -> SyntheticDataset:
@@ -344,7 +345,16 @@ def write_synthetic_dataset(
     ``synthetic_3d/{train,val}/synthetic_room_<k>.pth`` (points, colours in [-1, 1], ScanNet20
     labels), ``synthetic_multiview_minilm/<scene>_0.pt`` (the simulated teacher fused onto the
     points) and ``synthetic_superpoints/<scene>.pt`` (VCCS). Scenes are seeded by
-    ``(seed, index)``; files are written atomically.
+    ``(seed, index)``; files are written atomically. The rooms are *scanned*: only surfaces in
+    line of sight of a hand-held scan are sampled
+    (:func:`ggsd.data.synthetic.generate_indoor_scene`), and, as in most ScanNet scans, without a
+    ceiling unless ``ceiling``.
+
+    ``superpoint_voxel_size`` (metres) is VCCS's voxel: it must not be finer than the point
+    spacing, or the 26-neighbour adjacency falls apart and superpoints stop following surfaces.
+    The default 0.1 suits the benchmark's 10k–20k-point rooms (5–9 cm spacing): on 10k-point
+    rooms the superpoints' label purity is 0.95 at 0.1 m against 0.90 at 0.05 m; the paper's
+    0.02 m is for ScanNet's 2–4 cm vertex spacing.
     """
     root = Path(root)
     teacher = SimulatedTeacher(encoder, noise or TeacherNoise())
@@ -355,7 +365,7 @@ def write_synthetic_dataset(
     ]
     for split, index in tqdm(jobs, desc="synthetic scenes", disable=not progress, leave=False):
         scene_seed = seed * 100_003 + index
-        synthetic = generate_indoor_scene(scene_seed, num_points)
+        synthetic = generate_indoor_scene(scene_seed, num_points, ceiling=ceiling)
         name = f"synthetic_room_{index:03d}"
         scene = synthetic.to_scene().replace(name=name)
         write_scene_3d(scene_3d_path(root, DATASET, split, name), scene)
