@@ -340,6 +340,8 @@ pub fn project_points(
     let (rows, cols) = (height as i64, width as i64);
     let b = border as i64;
     let inside = |x: f64, len: i64| x >= b as f64 && x < (len - b) as f64;
+    // Points per inner block of a chunk (a divisor of `CHUNK`; 6 KiB of rounded coordinates).
+    const BLOCK: usize = 256;
     let mut pixels = vec![-1_i64; 2 * n];
     let mut visible = vec![false; n];
     let mut z_out = vec![0.0_f32; n];
@@ -351,36 +353,52 @@ pub fn project_points(
             .enumerate()
             .for_each(|(chunk, ((pix, vis), zs))| {
                 let first = chunk * CHUNK;
-                for (j, (v, z_slot)) in vis.iter_mut().zip(zs.iter_mut()).enumerate() {
-                    let i = first + j;
-                    let p = [points[3 * i], points[3 * i + 1], points[3 * i + 2]];
-                    let c = camera.to_camera(p);
-                    *z_slot = c[2] as f32;
-                    // NaN (an overflowing point) counts as not in front.
-                    if c[2].is_nan() || c[2] <= 0.0 {
-                        continue;
+                // Two loops per block: the arithmetic (no branches, so it vectorises and the
+                // divisions pipeline), then the tests and the depth look-ups.
+                let mut rounded = [[0.0_f64; 3]; BLOCK];
+                for (block, ((pix, vis), zs)) in pix
+                    .chunks_mut(2 * BLOCK)
+                    .zip(vis.chunks_mut(BLOCK))
+                    .zip(zs.chunks_mut(BLOCK))
+                    .enumerate()
+                {
+                    let start = first + block * BLOCK;
+                    let coords = &points[3 * start..3 * (start + zs.len())];
+                    for ((out, z_slot), p) in
+                        rounded.iter_mut().zip(zs.iter_mut()).zip(coords.chunks_exact(3))
+                    {
+                        let c = camera.to_camera([p[0], p[1], p[2]]);
+                        *z_slot = c[2] as f32;
+                        // Garbage (inf, NaN) where z <= 0; such points are dropped below.
+                        let [u, v] = camera.to_pixel(c);
+                        *out = [c[2], round_half_even(u), round_half_even(v)];
                     }
-                    let [u, w] = camera.to_pixel(c);
-                    let (col, row) = (u.round_ties_even(), w.round_ties_even());
-                    // Compare in f64 first: a far-off point may round to a value outside i64.
-                    if !inside(col, cols) || !inside(row, rows) {
-                        continue;
-                    }
-                    let (row, col) = (row as i64, col as i64);
-                    if let Some(test) = depth {
-                        let at = row as usize * width + col as usize;
-                        let Some(d) = test.depth.at(at) else {
-                            continue;
-                        };
-                        let difference = (c[2] - d).abs();
-                        let tolerance = test.relative_tolerance * d + test.absolute_tolerance;
-                        if difference.is_nan() || difference > tolerance {
+                    for (j, (v, &[z, col, row])) in vis.iter_mut().zip(&rounded).enumerate() {
+                        // NaN (an overflowing point) counts as not in front.
+                        if z.is_nan() || z <= 0.0 {
                             continue;
                         }
+                        // Compare in f64 first: a far-off point may round to a value outside
+                        // i64.
+                        if !inside(col, cols) || !inside(row, rows) {
+                            continue;
+                        }
+                        let (row, col) = (row as i64, col as i64);
+                        if let Some(test) = depth {
+                            let at = row as usize * width + col as usize;
+                            let Some(d) = test.depth.at(at) else {
+                                continue;
+                            };
+                            let difference = (z - d).abs();
+                            let tolerance = test.relative_tolerance * d + test.absolute_tolerance;
+                            if difference.is_nan() || difference > tolerance {
+                                continue;
+                            }
+                        }
+                        *v = true;
+                        pix[2 * j] = row;
+                        pix[2 * j + 1] = col;
                     }
-                    *v = true;
-                    pix[2 * j] = row;
-                    pix[2 * j + 1] = col;
                 }
             });
     });
@@ -391,6 +409,25 @@ pub fn project_points(
     })
 }
 
+/// `x` rounded to the nearest integer, halves to even (`f64::round_ties_even`, NumPy's
+/// `np.round`), without a library call: the baseline x86-64 target has no rounding instruction
+/// (SSE4.1), and `rint` was 15% of the projection's time.
+///
+/// Exact: for `|x| < 2⁵²`, `|x| + 2⁵²` lies in `[2⁵², 2⁵³)` where the `f64` spacing is 1, so the
+/// addition rounds `|x|` to an integer in the current (default, nearest-even) rounding mode, and
+/// subtracting `2⁵²` is exact (Sterbenz). `|x| ≥ 2⁵²`, infinities and NaN are returned as they
+/// are (already integers, or not numbers). The sign is put back with `copysign` (−0.3 → −0.0).
+#[inline]
+fn round_half_even(x: f64) -> f64 {
+    const TWO_52: f64 = 4_503_599_627_370_496.0;
+    let magnitude = x.abs();
+    if magnitude < TWO_52 {
+        ((magnitude + TWO_52) - TWO_52).copysign(x)
+    } else {
+        x
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -399,6 +436,41 @@ mod tests {
     const EYE: [f64; 16] = [
         1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
     ];
+
+    #[test]
+    fn rounding_matches_the_standard_library() {
+        let mut cases = vec![
+            0.0,
+            -0.0,
+            0.5,
+            1.5,
+            2.5,
+            -0.5,
+            -1.5,
+            -2.5,
+            0.49999999999999994,
+            4_503_599_627_370_495.5,
+            4_503_599_627_370_496.0,
+            9e15 + 0.5,
+            1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MIN_POSITIVE,
+        ];
+        // Halves and their neighbours over a range of magnitudes, both signs.
+        let mut x = 0.25_f64;
+        while x < 1e17 {
+            for y in [x, x + 0.5, f64::from_bits((x + 0.5).to_bits() + 1)] {
+                cases.extend([y, -y, f64::from_bits(y.to_bits() - 1)]);
+            }
+            x *= 1.37;
+        }
+        for x in cases {
+            let (got, want) = (round_half_even(x), x.round_ties_even());
+            assert_eq!(got.to_bits(), want.to_bits(), "{x:e}");
+        }
+        assert!(round_half_even(f64::NAN).is_nan());
+    }
 
     #[test]
     fn rejects_bad_cameras() {
