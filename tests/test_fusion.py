@@ -113,6 +113,30 @@ class TestFuse:
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
         assert 0.1 < mask.mean() < 1.0 and counts.max() >= 2 and got.num_views == 6
 
+    def test_nearest_is_bitwise_the_float32_sum_in_view_order(self, rng):
+        # 37 channels: two full 16-channel groups and a narrow one. The reference adds each
+        # view's float32 samples to float32 sums in view order (the documented order), then
+        # divides by the count in float32: any change of the order of additions shows up here.
+        points = rng.uniform(-1.5, 1.5, size=(4000, 3))
+        views = random_views(rng, 7, channels=37, feature_size=(18, 24))
+        got = fusion.fuse(points, views, dtype=np.float32, border=1)
+        sums = np.zeros((len(points), 37), np.float32)
+        counts = np.zeros(len(points), np.int64)
+        for view in views:
+            p = geom.project_points(
+                points, K, view.world_to_camera, SIZE, depth=view.depth, border=1
+            )
+            idx = np.flatnonzero(p.visible)
+            rows = np.minimum(((p.pixels[idx, 0] + 0.5) * 18 / SIZE[0]).astype(np.int64), 17)
+            cols = np.minimum(((p.pixels[idx, 1] + 0.5) * 24 / SIZE[1]).astype(np.int64), 23)
+            sums[idx] += view.features[:, rows, cols].T
+            counts[idx] += 1
+        mask = counts > 0
+        want = sums[mask] / counts[mask, None].astype(np.float32)
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.view(np.uint32))
+        assert counts.max() >= 3
+
     def test_float16_within_rounding(self, scene):
         points, views = scene
         half = fusion.fuse(points, views)

@@ -231,7 +231,7 @@ impl FusionAccumulator {
         Ok(Self {
             num_points,
             channels,
-            sums: memory::zeroed(len),
+            sums: memory::zeroed_resident(len),
             weights: vec![0.0; num_points],
             counts: vec![0; num_points],
             views: 0,
@@ -370,7 +370,7 @@ impl FusionAccumulator {
         let mut gathered = std::mem::take(&mut self.scratch);
         let result = gather(&samples, features, &mut gathered[..needed]);
         if result.is_ok() {
-            self.scatter(&samples.points, &gathered[..needed]);
+            self.scatter(&samples, &gathered[..needed]);
             for (&p, &wt) in samples.points.iter().zip(&samples.view_weights) {
                 self.counts[p] += 1;
                 self.weights[p] += wt;
@@ -428,34 +428,46 @@ impl FusionAccumulator {
         Ok((features, mask))
     }
 
-    /// Adds the group-major gathered samples into the point-major sums (pass 2).
-    fn scatter(&mut self, points: &[usize], gathered: &[f32]) {
-        // Points per parallel task; fixed, so the split never depends on the thread count.
-        const POINTS: usize = 1024;
+    /// Adds the group-major gathered samples (in pixel order) into the point-major sums (pass
+    /// 2), visiting the samples in the same pixel order: the buffer is read as `C / 16`
+    /// sequential streams, and each sample's sums row is one contiguous `4·C`-byte run.
+    fn scatter(&mut self, samples: &Samples, gathered: &[f32]) {
+        // Samples per parallel task; fixed, so the split never depends on the thread count (it
+        // could not change the result anyway: every row receives exactly one sample).
+        const SAMPLES: usize = 256;
         let c = self.channels;
-        let m = points.len();
+        let m = samples.points.len();
         if m == 0 {
             return;
         }
         let block = block_len(m);
+        // The sums rows of the visible points, split off in point order, then listed in pixel
+        // order (the order of the gathered lines).
+        let mut by_sample: Vec<Option<&mut [f32]>> = Vec::with_capacity(m);
+        let mut rest = &mut self.sums[..];
+        let mut next = 0;
+        for &p in &samples.points {
+            let (row, tail) = rest[(p - next) * c..].split_at_mut(c);
+            by_sample.push(Some(row));
+            rest = tail;
+            next = p + 1;
+        }
+        let mut rows: Vec<(usize, &mut [f32])> = samples
+            .pixel_order()
+            .enumerate()
+            .filter_map(|(j, k)| by_sample[k].take().map(|row| (j, row)))
+            .collect();
         parallel::install(|| {
-            self.sums
-                .par_chunks_mut(POINTS * c)
-                .enumerate()
-                .for_each(|(chunk, rows)| {
-                    let first = chunk * POINTS;
-                    let lo = points.partition_point(|&p| p < first);
-                    let hi = points.partition_point(|&p| p < first + POINTS);
-                    for (k, &p) in points.iter().enumerate().take(hi).skip(lo) {
-                        let row = &mut rows[(p - first) * c..(p - first + 1) * c];
-                        for (g, sums) in row.chunks_mut(GROUP).enumerate() {
-                            let line = &gathered[g * block + k * GROUP..][..sums.len()];
-                            for (sum, value) in sums.iter_mut().zip(line) {
-                                *sum += value;
-                            }
+            rows.par_chunks_mut(SAMPLES).for_each(|rows| {
+                for (j, row) in rows.iter_mut() {
+                    for (g, sums) in row.chunks_mut(GROUP).enumerate() {
+                        let line = &gathered[g * block + *j * GROUP..][..sums.len()];
+                        for (sum, value) in sums.iter_mut().zip(line) {
+                            *sum += value;
                         }
                     }
-                });
+                }
+            });
         });
     }
 }
@@ -559,19 +571,19 @@ fn gather_group<const WIDTH: usize>(
         WIDTH
     };
     let mut finite = true;
+    // Line `j` of `out` is the `j`-th sample in pixel order: written sequentially.
+    let lines = out.chunks_exact_mut(GROUP);
     if samples.bilinear.is_empty() {
-        for &(i, k, wt) in &samples.nearest {
-            let row = &mut out[k * GROUP..k * GROUP + width];
-            for (t, o) in row.iter_mut().enumerate() {
+        for (&(i, _, wt), line) in samples.nearest.iter().zip(lines) {
+            for (t, o) in line[..width].iter_mut().enumerate() {
                 let value = wt * maps[t * plane + i];
                 finite &= value.is_finite();
                 *o = value;
             }
         }
     } else {
-        for &(taps, k, tw) in &samples.bilinear {
-            let row = &mut out[k * GROUP..k * GROUP + width];
-            for (t, o) in row.iter_mut().enumerate() {
+        for (&(taps, _, tw), line) in samples.bilinear.iter().zip(lines) {
+            for (t, o) in line[..width].iter_mut().enumerate() {
                 let map = &maps[t * plane..(t + 1) * plane];
                 let value = tw[0] * map[taps[0]]
                     + tw[1] * map[taps[1]]
@@ -586,6 +598,13 @@ fn gather_group<const WIDTH: usize>(
 }
 
 impl Samples {
+    /// The sample index (into `points`) of each sample, in pixel order.
+    fn pixel_order(&self) -> impl Iterator<Item = usize> + '_ {
+        let nearest = self.nearest.iter().map(|&(_, k, _)| k);
+        let bilinear = self.bilinear.iter().map(|&(_, k, _)| k);
+        nearest.chain(bilinear)
+    }
+
     /// Refills with the feature-map taps of the visible points of one view.
     fn fill(
         &mut self,

@@ -18,6 +18,25 @@ pub(crate) fn zeroed<T: Default + Clone>(len: usize) -> Vec<T> {
     buffer
 }
 
+/// [`zeroed`], with every page faulted in now, in address order (in parallel, fixed chunks).
+///
+/// For buffers that are first written in random order (the fusion sums, row by row in pixel
+/// order): measured on this project's 2-core VM for 410 MB with huge pages, faulting the pages in
+/// random order took 490 ms, in address order 66 ms (the random writes that follow then cost
+/// 80 ms, as in an already resident buffer).
+pub(crate) fn zeroed_resident<T: Default + Clone + Send + Sync>(len: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    // 2 MiB of f32: one huge page per task.
+    const CHUNK: usize = 1 << 19;
+    let mut buffer = zeroed(len);
+    crate::parallel::install(|| {
+        buffer
+            .par_chunks_mut(CHUNK)
+            .for_each(|chunk| chunk.fill(T::default()));
+    });
+    buffer
+}
+
 #[cfg(target_os = "linux")]
 #[allow(unsafe_code)]
 fn advise_huge_pages<T>(buffer: &[T]) {
@@ -57,6 +76,9 @@ mod tests {
             let buffer: Vec<f32> = super::zeroed(len);
             assert_eq!(buffer.len(), len);
             assert!(buffer.iter().all(|&x| x == 0.0));
+            let resident: Vec<f32> = super::zeroed_resident(len);
+            assert_eq!(resident.len(), len);
+            assert!(resident.iter().all(|&x| x == 0.0));
         }
     }
 }
