@@ -474,6 +474,69 @@ class TestFusionAccumulator:
         np.testing.assert_array_equal(got.mask, want.mask)
         np.testing.assert_array_equal(got.counts, want.counts)
 
+    @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
+    def test_add_from_camera_is_bitwise_add_of_the_projection(self, scene, sampling):
+        points, views = scene
+        one_call = fusion.FusionAccumulator(len(points), 5)
+        two_steps = fusion.FusionAccumulator(len(points), 5)
+        options = {"depth_scale": 1200.0, "relative_depth_tolerance": 0.3, "border": 3}
+        for index, view in enumerate(views):
+            depth = view.depth if index % 2 else None  # with and without the occlusion test
+            one_call.add_from_camera(
+                points.tolist() if index == 0 else points,  # coerced like project_points
+                view.intrinsics,
+                view.world_to_camera,
+                SIZE,
+                torch.from_numpy(view.features),
+                depth=depth,
+                sampling=sampling,
+                **options,
+            )
+            p = geom.project_points(
+                points, view.intrinsics, view.world_to_camera, SIZE, depth=depth, **options
+            )
+            two_steps.add(p, view.features, sampling=sampling)
+        got, want = one_call.result(np.float32), two_steps.result(np.float32)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
+        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.counts, want.counts)
+
+    def test_add_from_camera_bad_inputs_leave_it_unchanged(self, scene):
+        points, views = scene
+        view = views[0]
+        acc = fusion.FusionAccumulator(len(points), 5)
+        acc.add_from_camera(points, K, view.world_to_camera, SIZE, view.features)
+        before = acc.result(np.float32)
+        bad_points = points.copy()
+        bad_points[7, 1] = np.nan
+        cases = [
+            (GeomError, "finite", {"features": np.full_like(view.features, np.inf)}),
+            (GeomError, "points", {"points": bad_points}),
+            (ShapeError, "points", {"points": points[:-1]}),
+            (ShapeError, "features", {"features": view.features[:4]}),
+            (ShapeError, "depth", {"depth": view.depth[:-1]}),
+            (GeomError, "depth_scale", {"depth": view.depth, "depth_scale": 0.0}),
+            (GeomError, "focal", {"intrinsics": np.diag([0.0, 1.0, 1.0])}),
+        ]
+        for error, match, change in cases:
+            arguments = {
+                "points": points,
+                "intrinsics": K,
+                "world_to_camera": view.world_to_camera,
+                "image_size": SIZE,
+                "features": view.features,
+            }
+            options = {k: change.pop(k) for k in ("depth", "depth_scale") if k in change}
+            arguments.update(change)
+            with pytest.raises(error, match=match):
+                acc.add_from_camera(**arguments, **options)
+        with pytest.raises(ValueError, match="sampling"):
+            acc.add_from_camera(points, K, view.world_to_camera, SIZE, view.features, sampling="x")
+        after = acc.result(np.float32)
+        assert acc.num_views == 1
+        np.testing.assert_array_equal(after.features, before.features)
+        np.testing.assert_array_equal(after.counts, before.counts)
+
     def test_pickles_its_result_not_itself(self, scene):
         import pickle
 

@@ -59,6 +59,21 @@ class FusionAccumulator:
         bilinear: bool = False,
         weights: Optional[npt.NDArray[np.float32]] = None,
     ) -> None: ...
+    def add_view_from_camera(
+        self,
+        points: npt.NDArray[np.float64],
+        intrinsics: npt.NDArray[np.float64],
+        world_to_camera: npt.NDArray[np.float64],
+        image_size: tuple[int, int],
+        features: npt.NDArray[np.float32],
+        *,
+        depth: Optional[typing.Union[npt.NDArray[np.uint16], npt.NDArray[np.float32]]] = None,
+        depth_scale: float = 1000.0,
+        relative_depth_tolerance: float = 0.25,
+        absolute_depth_tolerance: float = 0.0,
+        border: int = 0,
+        bilinear: bool = False,
+    ) -> None: ...
     def finish(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
     def finish_half(self) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.bool_]]: ...
     def counts(self) -> npt.NDArray[np.int64]: ...

@@ -49,6 +49,7 @@ from ggsd.errors import DataError, GeomError, ShapeError
 from ggsd.geom.camera import (
     VIEW_WEIGHTINGS,
     Projection,
+    _projection_arguments,
     invert_pose,
     is_valid_pose,
     project_points,
@@ -204,6 +205,70 @@ class FusionAccumulator:
             weights=w,
         )
 
+    def add_from_camera(
+        self,
+        points: Any,
+        intrinsics: Any,
+        world_to_camera: Any,
+        image_size: Any,
+        features: Any,
+        *,
+        depth: Optional[Any] = None,
+        depth_scale: float = 1000.0,
+        relative_depth_tolerance: float = 0.25,
+        absolute_depth_tolerance: float = 0.0,
+        border: int = 0,
+        sampling: str = "nearest",
+    ) -> None:
+        """Projects and adds one view in one native call (the GIL is released while it runs).
+
+        The same result as :meth:`add` of :func:`ggsd.geom.project_points`'s projection with
+        these arguments, without the (N, 2) pixels in between; no weights (the paper's mean).
+        :func:`fuse` uses it when there is no ``weighting``.
+
+        Args:
+            points: (N, 3) float world coordinates of the accumulator's N points, metres.
+            intrinsics: (3, 3) K in pixels of ``image_size``, or ``(fx, fy, cx, cy)``.
+            world_to_camera: (4, 4) float affine world → camera matrix, metres.
+            image_size: ``(height, width)`` of the projection, pixels.
+            features: (C, h, w) float features of the view, covering ``image_size``'s field of
+                view (same aspect ratio within 2%).
+            depth: optional (height, width) depth image for the occlusion test (see
+                :func:`ggsd.geom.project_points`, as the tolerances and ``border``).
+            depth_scale: raw depth units per metre.
+            relative_depth_tolerance: occlusion tolerance as a fraction of the image depth.
+            absolute_depth_tolerance: occlusion tolerance in metres.
+            border: pixels cut at each image edge.
+            sampling: ``"nearest"`` or ``"bilinear"`` (see :func:`fuse`).
+
+        Raises:
+            ShapeError: wrong shapes, channels or aspect ratio.
+            GeomError: bad camera or depth arguments, non-finite points, a non-finite feature
+                at a sampled pixel. The accumulator is unchanged after an error.
+        """
+        if sampling not in ("nearest", "bilinear"):
+            raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
+        n = int(self._native.num_points)
+        # Finiteness is checked in Rust (once, with the projection).
+        array = float_array("points", points, (n, 3), np.float64, finite=False)
+        camera = _projection_arguments(
+            intrinsics,
+            world_to_camera,
+            image_size,
+            depth,
+            depth_scale,
+            relative_depth_tolerance,
+            absolute_depth_tolerance,
+            border,
+        )
+        self._native.add_view_from_camera(
+            array,
+            *camera.positional,
+            _feature_map(features, int(self._native.channels)),
+            bilinear=sampling == "bilinear",
+            **camera.options,
+        )
+
     def result(self, dtype: Any = np.float16) -> FusedFeatures:
         """The mean features of the points seen so far (float16 or float32) and their mask.
 
@@ -301,6 +366,22 @@ def fuse(
             if view.depth is None:
                 raise GeomError(f"view {index} has neither depth nor image_size")
             size = tuple(to_numpy(view.depth).shape)
+        if weighting is None:
+            # The paper's plain mean: projection and accumulation in one native call.
+            accumulator.add_from_camera(
+                array,
+                view.intrinsics,
+                view.world_to_camera,
+                size,
+                features,
+                depth=view.depth,
+                depth_scale=depth_scale,
+                relative_depth_tolerance=relative_depth_tolerance,
+                absolute_depth_tolerance=absolute_depth_tolerance,
+                border=border,
+                sampling=sampling,
+            )
+            continue
         projection = project_points(
             array,
             view.intrinsics,

@@ -310,6 +310,70 @@ pub fn project_points(
     depth: Option<&DepthTest<'_>>,
     border: usize,
 ) -> Result<Projection> {
+    let n = check_projection(points, camera, depth)?;
+    let mut pixels = vec![-1_i64; 2 * n];
+    let mut visible = vec![false; n];
+    let mut z_out = vec![0.0_f32; n];
+    parallel::install(|| {
+        pixels
+            .par_chunks_mut(2 * CHUNK)
+            .zip(visible.par_chunks_mut(CHUNK))
+            .zip(z_out.par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each(|(chunk, ((pix, vis), zs))| {
+                let first = chunk * CHUNK;
+                let coords = &points[3 * first..3 * (first + zs.len())];
+                project_chunk(coords, camera, depth, border, |j, z, pixel| {
+                    zs[j] = z as f32;
+                    if let Some([row, col]) = pixel {
+                        vis[j] = true;
+                        pix[2 * j] = row as i64;
+                        pix[2 * j + 1] = col as i64;
+                    }
+                });
+            });
+    });
+    Ok(Projection {
+        pixels,
+        visible,
+        depth: z_out,
+    })
+}
+
+/// The visible points of [`project_points`] only, as `(point, [row, col])` in ascending point
+/// order, without the `(N, 2)` pixels and `(N,)` masks (the fusion's fast path).
+pub(crate) fn visible_pixels(
+    points: &[f64],
+    camera: &Camera,
+    depth: Option<&DepthTest<'_>>,
+    border: usize,
+) -> Result<Vec<(usize, [usize; 2])>> {
+    check_projection(points, camera, depth)?;
+    let chunks: Vec<Vec<(usize, [usize; 2])>> = parallel::install(|| {
+        points
+            .par_chunks(3 * CHUNK)
+            .enumerate()
+            .map(|(chunk, coords)| {
+                let first = chunk * CHUNK;
+                let mut seen = Vec::new();
+                project_chunk(coords, camera, depth, border, |j, _, pixel| {
+                    if let Some(pixel) = pixel {
+                        seen.push((first + j, pixel));
+                    }
+                });
+                seen
+            })
+            .collect()
+    });
+    Ok(chunks.concat())
+}
+
+/// The checks of [`project_points`]; the number of points.
+fn check_projection(
+    points: &[f64],
+    camera: &Camera,
+    depth: Option<&DepthTest<'_>>,
+) -> Result<usize> {
     let n = rows_of("points", points.len(), 3)?;
     check_finite("points", points)?;
     let [height, width] = camera.image_size;
@@ -336,77 +400,51 @@ pub fn project_points(
             }
         }
     }
-    // Bounds as f64 half-open ranges on the rounded pixel.
-    let (rows, cols) = (height as i64, width as i64);
-    let b = border as i64;
-    let inside = |x: f64, len: i64| x >= b as f64 && x < (len - b) as f64;
-    // Points per inner block of a chunk (a divisor of `CHUNK`; 6 KiB of rounded coordinates).
+    Ok(n)
+}
+
+/// Projects the points `coords` (`(n, 3)`, checked), calling `visit(j, z, pixel)` for each in
+/// order with its camera `z` and, if visible, its `[row, col]`.
+fn project_chunk(
+    coords: &[f64],
+    camera: &Camera,
+    depth: Option<&DepthTest<'_>>,
+    border: usize,
+    mut visit: impl FnMut(usize, f64, Option<[usize; 2]>),
+) {
+    // Points per inner block (6 KiB of rounded coordinates).
     const BLOCK: usize = 256;
-    let mut pixels = vec![-1_i64; 2 * n];
-    let mut visible = vec![false; n];
-    let mut z_out = vec![0.0_f32; n];
-    parallel::install(|| {
-        pixels
-            .par_chunks_mut(2 * CHUNK)
-            .zip(visible.par_chunks_mut(CHUNK))
-            .zip(z_out.par_chunks_mut(CHUNK))
-            .enumerate()
-            .for_each(|(chunk, ((pix, vis), zs))| {
-                let first = chunk * CHUNK;
-                // Two loops per block: the arithmetic (no branches, so it vectorises and the
-                // divisions pipeline), then the tests and the depth look-ups.
-                let mut rounded = [[0.0_f64; 3]; BLOCK];
-                for (block, ((pix, vis), zs)) in pix
-                    .chunks_mut(2 * BLOCK)
-                    .zip(vis.chunks_mut(BLOCK))
-                    .zip(zs.chunks_mut(BLOCK))
-                    .enumerate()
-                {
-                    let start = first + block * BLOCK;
-                    let coords = &points[3 * start..3 * (start + zs.len())];
-                    for ((out, z_slot), p) in
-                        rounded.iter_mut().zip(zs.iter_mut()).zip(coords.chunks_exact(3))
-                    {
-                        let c = camera.to_camera([p[0], p[1], p[2]]);
-                        *z_slot = c[2] as f32;
-                        // Garbage (inf, NaN) where z <= 0; such points are dropped below.
-                        let [u, v] = camera.to_pixel(c);
-                        *out = [c[2], round_half_even(u), round_half_even(v)];
-                    }
-                    for (j, (v, &[z, col, row])) in vis.iter_mut().zip(&rounded).enumerate() {
-                        // NaN (an overflowing point) counts as not in front.
-                        if z.is_nan() || z <= 0.0 {
-                            continue;
-                        }
-                        // Compare in f64 first: a far-off point may round to a value outside
-                        // i64.
-                        if !inside(col, cols) || !inside(row, rows) {
-                            continue;
-                        }
-                        let (row, col) = (row as i64, col as i64);
-                        if let Some(test) = depth {
-                            let at = row as usize * width + col as usize;
-                            let Some(d) = test.depth.at(at) else {
-                                continue;
-                            };
-                            let difference = (z - d).abs();
-                            let tolerance = test.relative_tolerance * d + test.absolute_tolerance;
-                            if difference.is_nan() || difference > tolerance {
-                                continue;
-                            }
-                        }
-                        *v = true;
-                        pix[2 * j] = row;
-                        pix[2 * j + 1] = col;
-                    }
+    let [height, width] = camera.image_size;
+    // Bounds as f64 half-open ranges on the rounded pixel.
+    let b = border as f64;
+    let inside = |x: f64, len: usize| x >= b && x < len as f64 - b;
+    // Two loops per block: the arithmetic (no branches, so it vectorises and the divisions
+    // pipeline), then the tests and the depth look-ups.
+    let mut rounded = [[0.0_f64; 3]; BLOCK];
+    for (block, coords) in coords.chunks(3 * BLOCK).enumerate() {
+        for (out, p) in rounded.iter_mut().zip(coords.chunks_exact(3)) {
+            let c = camera.to_camera([p[0], p[1], p[2]]);
+            // Garbage (inf, NaN) where z <= 0; such points are dropped below.
+            let [u, v] = camera.to_pixel(c);
+            *out = [c[2], round_half_even(u), round_half_even(v)];
+        }
+        for (j, &[z, col, row]) in rounded[..coords.len() / 3].iter().enumerate() {
+            // NaN (an overflowing point) counts as not in front. Compare the pixel in f64
+            // first: a far-off point may round to a value outside the integers.
+            let mut pixel = (z > 0.0 && inside(col, width) && inside(row, height))
+                .then_some([row as usize, col as usize]);
+            if let (Some([r, c]), Some(test)) = (pixel, depth) {
+                let passes = test.depth.at(r * width + c).is_some_and(|d| {
+                    let difference = (z - d).abs();
+                    difference <= test.relative_tolerance * d + test.absolute_tolerance
+                });
+                if !passes {
+                    pixel = None;
                 }
-            });
-    });
-    Ok(Projection {
-        pixels,
-        visible,
-        depth: z_out,
-    })
+            }
+            visit(block * BLOCK + j, z, pixel);
+        }
+    }
 }
 
 /// `x` rounded to the nearest integer, halves to even (`f64::round_ties_even`, NumPy's
@@ -448,7 +486,7 @@ mod tests {
             -0.5,
             -1.5,
             -2.5,
-            0.49999999999999994,
+            0.499_999_999_999_999_94,
             4_503_599_627_370_495.5,
             4_503_599_627_370_496.0,
             9e15 + 0.5,

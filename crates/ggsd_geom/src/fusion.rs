@@ -32,7 +32,7 @@
 
 use rayon::prelude::*;
 
-use crate::camera::Camera;
+use crate::camera::{visible_pixels, Camera, DepthTest};
 use crate::error::{check_finite, rows_of, GeomError, Result};
 use crate::parallel::CHUNK;
 use crate::{memory, parallel};
@@ -294,6 +294,82 @@ impl FusionAccumulator {
                 format!("{} values", pixels.len()),
             ));
         }
+        let scale = self.check_features(features, image_size)?;
+        let [big_h, big_w] = image_size;
+        if let Some(wts) = weights {
+            if wts.len() != n {
+                return Err(GeomError::shape(
+                    "weights",
+                    format!("({n},)"),
+                    format!("({},)", wts.len()),
+                ));
+            }
+            check_finite("weights", wts)?;
+            if let Some(i) = wts.iter().position(|&v| v < 0.0) {
+                return Err(GeomError::value(
+                    "weights",
+                    format!("must be >= 0, got {} at index {i}", wts[i]),
+                ));
+            }
+        }
+        if let Some(i) = (0..n).find(|&i| {
+            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+            r >= 0 && c >= 0 && (r as usize >= big_h || c as usize >= big_w)
+        }) {
+            return Err(GeomError::value(
+                "pixels",
+                format!(
+                    "row {i} = ({}, {}) is outside image_size {image_size:?}",
+                    pixels[2 * i],
+                    pixels[2 * i + 1]
+                ),
+            ));
+        }
+        let seen = (0..n).filter_map(|i| {
+            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+            let wt = weights.map_or(1.0, |wts| wts[i]);
+            (r >= 0 && c >= 0 && wt != 0.0).then_some((i, [r as usize, c as usize], wt))
+        });
+        self.add_samples(seen, scale, features, sampling)
+    }
+
+    /// [`Self::add_view`] of the points `points` (`(N, 3)` world metres) seen by `camera`, with
+    /// the occlusion test `depth` and the `border` of [`crate::project_points`], and without
+    /// weights: the same result as projecting first and adding the pixels, without the `(N, 2)`
+    /// pixels in between. `features` cover `camera.image_size`.
+    ///
+    /// Errors: those of [`crate::project_points`] and of [`Self::add_view`]; they leave the
+    /// accumulator unchanged.
+    pub fn add_view_from_camera(
+        &mut self,
+        points: &[f64],
+        camera: &Camera,
+        depth: Option<&DepthTest<'_>>,
+        border: usize,
+        features: &FeatureMap<'_>,
+        sampling: Sampling,
+    ) -> Result<()> {
+        let n = self.num_points;
+        if points.len() != 3 * n {
+            return Err(GeomError::shape(
+                "points",
+                format!("({n}, 3) (the accumulator's points)"),
+                format!("{} values", points.len()),
+            ));
+        }
+        let scale = self.check_features(features, camera.image_size)?;
+        let seen = visible_pixels(points, camera, depth, border)?;
+        let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
+        self.add_samples(samples, scale, features, sampling)
+    }
+
+    /// Checks `features` against the accumulator and the projection's `image_size`; the map's
+    /// `(h/H, w/W)` scale.
+    fn check_features(
+        &self,
+        features: &FeatureMap<'_>,
+        image_size: [usize; 2],
+    ) -> Result<[f64; 2]> {
         let FeatureMap {
             data,
             channels,
@@ -329,42 +405,26 @@ impl FusionAccumulator {
                 format!("({channels}, {h}, {w})"),
             ));
         }
-        if let Some(wts) = weights {
-            if wts.len() != n {
-                return Err(GeomError::shape(
-                    "weights",
-                    format!("({n},)"),
-                    format!("({},)", wts.len()),
-                ));
-            }
-            check_finite("weights", wts)?;
-            if let Some(i) = wts.iter().position(|&v| v < 0.0) {
-                return Err(GeomError::value(
-                    "weights",
-                    format!("must be >= 0, got {} at index {i}", wts[i]),
-                ));
-            }
-        }
-        if let Some(i) = (0..n).find(|&i| {
-            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-            r >= 0 && c >= 0 && (r as usize >= big_h || c as usize >= big_w)
-        }) {
-            return Err(GeomError::value(
-                "pixels",
-                format!(
-                    "row {i} = ({}, {}) is outside image_size {image_size:?}",
-                    pixels[2 * i],
-                    pixels[2 * i + 1]
-                ),
-            ));
-        }
+        Ok([sy, sx])
+    }
+
+    /// Adds the samples `seen` — `(point, [row, col] at the projection resolution, weight > 0)`
+    /// in ascending point order, checked — of one view: the two passes of the module docs.
+    fn add_samples(
+        &mut self,
+        seen: impl Iterator<Item = (usize, [usize; 2], f32)>,
+        scale: [f64; 2],
+        features: &FeatureMap<'_>,
+        sampling: Sampling,
+    ) -> Result<()> {
         let mut samples = std::mem::take(&mut self.samples);
-        samples.fill(pixels, [sy, sx], [h, w], sampling, weights);
+        samples.fill(seen, scale, [features.height, features.width], sampling);
         let needed = self.channels.div_ceil(GROUP) * block_len(samples.points.len());
         if self.scratch.len() < needed {
             // Reserved once for the most samples a view can have (M = N): a zeroed allocation is
             // only address space until touched, so memory use stays that of the largest view
             // so far, and no view ever pays for growing it (fresh pages are slow to touch).
+            let n = self.num_points;
             self.scratch = memory::zeroed(self.channels.div_ceil(GROUP) * block_len(n));
         }
         let mut gathered = std::mem::take(&mut self.scratch);
@@ -419,10 +479,12 @@ impl FusionAccumulator {
                 .zip(seen.par_iter())
                 .with_min_len(64)
                 .for_each(|(out, &p)| {
-                    let total = self.weights[p];
-                    for (o, s) in out.iter_mut().zip(&self.sums[p * c..(p + 1) * c]) {
-                        *o = convert(s / total);
-                    }
+                    convert_row(
+                        out,
+                        &self.sums[p * c..(p + 1) * c],
+                        self.weights[p],
+                        &convert,
+                    );
                 });
         });
         Ok((features, mask))
@@ -472,6 +534,41 @@ impl FusionAccumulator {
     }
 }
 
+/// `out[i] = convert(sums[i] / total)`: one row of [`FusionAccumulator::finish`]'s means.
+///
+/// The baseline x86-64 target (SSE2) cannot vectorise the half conversion (it lacks blends and
+/// 32-bit vector multiplies), which then costs more than reading the sums; with AVX2 detected at
+/// run time the same code is compiled for it (same operations, so bitwise the same results).
+fn convert_row<T>(out: &mut [T], sums: &[f32], total: f32, convert: &impl Fn(f32) -> T) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: calling a `#[target_feature(enable = "avx2")]` function is sound exactly when
+        // the CPU supports AVX2, which was checked just above; the function has no other
+        // requirement (it is the safe loop below, compiled with AVX2 enabled).
+        #[allow(unsafe_code)]
+        unsafe {
+            convert_row_avx2(out, sums, total, convert);
+        }
+        return;
+    }
+    convert_row_portable(out, sums, total, convert);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn convert_row_avx2<T>(out: &mut [T], sums: &[f32], total: f32, convert: &impl Fn(f32) -> T) {
+    convert_row_portable(out, sums, total, convert);
+}
+
+// Always inlined, so that in `convert_row_avx2` the loop is compiled with AVX2.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn convert_row_portable<T>(out: &mut [T], sums: &[f32], total: f32, convert: &impl Fn(f32) -> T) {
+    for (o, &s) in out.iter_mut().zip(sums) {
+        *o = convert(s / total);
+    }
+}
+
 /// IEEE 754 binary16 bits of `x`, rounding to nearest with ties to even (overflow gives ±inf,
 /// NaN stays a quiet NaN).
 ///
@@ -480,6 +577,7 @@ impl FusionAccumulator {
 /// subnormal halves are produced exactly by an f32 addition that aligns the significand (the FPU
 /// rounds ties to even).
 #[must_use]
+#[inline]
 pub fn f32_to_f16_bits(x: f32) -> u16 {
     const F32_INFTY: u32 = 255 << 23;
     // Largest f32 that rounds below the half infinity: (2 - 2^-11)·2^15 … as bits, 143 << 23.
@@ -605,33 +703,25 @@ impl Samples {
         nearest.chain(bilinear)
     }
 
-    /// Refills with the feature-map taps of the visible points of one view.
+    /// Refills with the feature-map taps of the samples `seen` of one view (see
+    /// [`FusionAccumulator::add_samples`]).
     fn fill(
         &mut self,
-        pixels: &[i64],
+        seen: impl Iterator<Item = (usize, [usize; 2], f32)>,
         scale: [f64; 2],
         size: [usize; 2],
         sampling: Sampling,
-        weights: Option<&[f32]>,
     ) {
-        let n = pixels.len() / 2;
         let [h, w] = size;
         // Continuous feature coordinate of a pixel centre, clamped to the map's centres.
-        let coord =
-            |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
+        let coord = |x: usize, s: f64, len: usize| {
+            ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64)
+        };
         self.points.clear();
         self.view_weights.clear();
         self.nearest.clear();
         self.bilinear.clear();
-        for i in 0..n {
-            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-            if r < 0 || c < 0 {
-                continue;
-            }
-            let wt = weights.map_or(1.0, |wts| wts[i]);
-            if wt == 0.0 {
-                continue;
-            }
+        for (i, [r, c], wt) in seen {
             let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
             let k = self.points.len();
             self.points.push(i);

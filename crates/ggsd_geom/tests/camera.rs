@@ -98,6 +98,53 @@ proptest! {
     }
 
     #[test]
+    fn fusion_from_camera_is_bitwise_fusion_of_projected_pixels(
+        poses in prop::collection::vec(
+            (prop::array::uniform3(-3.2f64..3.2), prop::array::uniform3(-1.0f64..1.0)), 1..4,
+        ),
+        coords in prop::collection::vec(-3.0f64..3.0, 600..1500),
+        bilinear in any::<bool>(),
+        with_depth in any::<bool>(),
+        border in 0usize..4,
+    ) {
+        let n = coords.len() / 3;
+        let points = &coords[..3 * n];
+        let (c, size) = (21usize, [24usize, 32usize]);
+        let k = [40.0, 0.3, 15.5, 0.0, 41.0, 11.5, 0.0, 0.0, 1.0];
+        let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
+        let depth: Vec<u16> = (0..size[0] * size[1]).map(|i| (500 + i * 7 % 3500) as u16).collect();
+        let test = DepthTest {
+            depth: Depth::Raw { values: &depth, scale: 1000.0 },
+            relative_tolerance: 0.25,
+            absolute_tolerance: 0.0,
+        };
+        let test = with_depth.then_some(&test);
+        let data: Vec<f32> = (0..c * 12 * 16).map(|i| ((i * 37 % 101) as f32).sin()).collect();
+        let map = FeatureMap { data: &data, channels: c, height: 12, width: 16 };
+        let mut direct = FusionAccumulator::new(n, c).unwrap();
+        let mut projected = FusionAccumulator::new(n, c).unwrap();
+        for (angles, t) in &poses {
+            let m = pose(angles[0], angles[1], angles[2], [t[0], t[1], t[2] + 2.0]);
+            let cam = Camera::new(&k, &m, size).unwrap();
+            direct.add_view_from_camera(points, &cam, test, border, &map, sampling).unwrap();
+            let p = project_points(points, &cam, test, border).unwrap();
+            projected.add_view(&p.pixels, size, &map, sampling, None).unwrap();
+        }
+        prop_assert_eq!(direct.counts(), projected.counts());
+        prop_assert_eq!(direct.finish().unwrap(), projected.finish().unwrap());
+        // A non-finite feature at a sampled pixel: an error, nothing changes.
+        let cam = Camera::new(&k, &EYE, size).unwrap();
+        let bad = vec![f32::NAN; data.len()];
+        let bad = FeatureMap { data: &bad, ..map };
+        let before = direct.clone();
+        if project_points(points, &cam, test, border).unwrap().visible.contains(&true) {
+            prop_assert!(direct.add_view_from_camera(points, &cam, test, border, &bad, sampling).is_err());
+            prop_assert_eq!(direct.counts(), before.counts());
+            prop_assert_eq!(direct.finish().unwrap(), before.finish().unwrap());
+        }
+    }
+
+    #[test]
     fn fusion_matches_naive_mean(
         views in prop::collection::vec(
             (prop::collection::vec(-1i64..12, 40), prop::collection::vec(-5.0f32..5.0, 37 * 6 * 8)),

@@ -236,23 +236,59 @@ def project_points(
         TypeError: non-numeric dtypes.
     """
     array = float_array("points", points, (None, 3), np.float64)
-    k = _intrinsics(intrinsics)
-    pose = _pose("world_to_camera", world_to_camera)
-    size = _image_size(image_size)
-    cut = positive_int("border", border, minimum=0)
-    depth_array = None if depth is None else _depth(depth, size)
-    pixels, visible, z = _geom.project_points(
-        array,
-        k,
-        pose,
-        size,
-        depth=depth_array,
-        depth_scale=positive("depth_scale", depth_scale),
-        relative_depth_tolerance=float(relative_depth_tolerance),
-        absolute_depth_tolerance=float(absolute_depth_tolerance),
-        border=cut,
+    camera = _projection_arguments(
+        intrinsics,
+        world_to_camera,
+        image_size,
+        depth,
+        depth_scale,
+        relative_depth_tolerance,
+        absolute_depth_tolerance,
+        border,
     )
-    return Projection(pixels, visible, z, size)
+    pixels, visible, z = _geom.project_points(array, *camera.positional, **camera.options)
+    return Projection(pixels, visible, z, camera.image_size)
+
+
+@dataclass(frozen=True)
+class _ProjectionArguments:
+    """The checked camera arguments of the native projections.
+
+    For ``_geom.project_points`` and ``FusionAccumulator.add_view_from_camera``:
+    ``(intrinsics, world_to_camera, image_size)`` positional, the rest keyword-only.
+    """
+
+    positional: tuple[np.ndarray, np.ndarray, tuple[int, int]]
+    options: dict[str, Any]
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """``(height, width)``."""
+        return self.positional[2]
+
+
+def _projection_arguments(
+    intrinsics: Any,
+    world_to_camera: Any,
+    image_size: Any,
+    depth: Optional[Any],
+    depth_scale: float,
+    relative_depth_tolerance: float,
+    absolute_depth_tolerance: float,
+    border: int,
+) -> _ProjectionArguments:
+    """Checks and coerces :func:`project_points`'s camera arguments."""
+    size = _image_size(image_size)
+    return _ProjectionArguments(
+        (_intrinsics(intrinsics), _pose("world_to_camera", world_to_camera), size),
+        {
+            "depth": None if depth is None else _depth(depth, size),
+            "depth_scale": positive("depth_scale", depth_scale),
+            "relative_depth_tolerance": float(relative_depth_tolerance),
+            "absolute_depth_tolerance": float(absolute_depth_tolerance),
+            "border": positive_int("border", border, minimum=0),
+        },
+    )
 
 
 #: The built-in view weightings (:func:`view_weights`, ``ggsd.fusion.fuse(weighting=...)``).

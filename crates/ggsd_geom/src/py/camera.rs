@@ -37,6 +37,59 @@ fn camera(
     Camera::new(k, m, [image_size.0, image_size.1]).map_err(super::errors::to_py)
 }
 
+/// The occlusion test with `depth` (which must be `image_size`), or none without depth.
+fn depth_test<'a>(
+    depth: Option<&'a DepthArg<'_>>,
+    image_size: (usize, usize),
+    depth_scale: f64,
+    relative_tolerance: f64,
+    absolute_tolerance: f64,
+) -> PyResult<Option<DepthTest<'a>>> {
+    let Some(arg) = depth else {
+        return Ok(None);
+    };
+    let shape = match arg {
+        DepthArg::Raw(a) => a.shape().to_vec(),
+        DepthArg::Metres(a) => a.shape().to_vec(),
+    };
+    if shape != [image_size.0, image_size.1] {
+        return Err(super::errors::ShapeError::new_err(format!(
+            "depth must have shape image_size = {image_size:?}, got {shape:?}"
+        )));
+    }
+    let depth = match arg {
+        DepthArg::Raw(a) => Depth::Raw {
+            values: slice("depth", a, None)?,
+            scale: depth_scale,
+        },
+        DepthArg::Metres(a) => Depth::Metres(slice("depth", a, None)?),
+    };
+    Ok(Some(DepthTest {
+        depth,
+        relative_tolerance,
+        absolute_tolerance,
+    }))
+}
+
+/// A `(C, h, w)` float32 feature map.
+fn feature_map<'a>(features: &'a PyReadonlyArray3<'_, f32>) -> PyResult<FeatureMap<'a>> {
+    let shape = features.shape().to_vec();
+    Ok(FeatureMap {
+        data: slice("features", features, None)?,
+        channels: shape[0],
+        height: shape[1],
+        width: shape[2],
+    })
+}
+
+fn sampling(bilinear: bool) -> Sampling {
+    if bilinear {
+        Sampling::Bilinear
+    } else {
+        Sampling::Nearest
+    }
+}
+
 /// `(pixels (N, 2) int64 (row, col) or -1, visible (N,) bool, depth (N,) float32 camera z)`.
 #[pyfunction]
 #[pyo3(signature = (
@@ -58,32 +111,13 @@ pub fn project_points<'py>(
 ) -> PyResult<(Array2<'py, i64>, Array1<'py, bool>, Array1<'py, f32>)> {
     let p = slice("points", &points, Some(3))?;
     let cam = camera(&intrinsics, &world_to_camera, image_size)?;
-    let depth_image = match &depth {
-        None => None,
-        Some(arg) => {
-            let shape = match arg {
-                DepthArg::Raw(a) => a.shape().to_vec(),
-                DepthArg::Metres(a) => a.shape().to_vec(),
-            };
-            if shape != [image_size.0, image_size.1] {
-                return Err(super::errors::ShapeError::new_err(format!(
-                    "depth must have shape image_size = {image_size:?}, got {shape:?}"
-                )));
-            }
-            Some(match arg {
-                DepthArg::Raw(a) => Depth::Raw {
-                    values: slice("depth", a, None)?,
-                    scale: depth_scale,
-                },
-                DepthArg::Metres(a) => Depth::Metres(slice("depth", a, None)?),
-            })
-        }
-    };
-    let test = depth_image.map(|d| DepthTest {
-        depth: d,
-        relative_tolerance: relative_depth_tolerance,
-        absolute_tolerance: absolute_depth_tolerance,
-    });
+    let test = depth_test(
+        depth.as_ref(),
+        image_size,
+        depth_scale,
+        relative_depth_tolerance,
+        absolute_depth_tolerance,
+    )?;
     let out = detached(py, || crate::project_points(p, &cam, test.as_ref(), border))?;
     Ok((
         matrix(py, out.pixels, 2)?,
@@ -174,26 +208,55 @@ impl FusionAccumulator {
         weights: Option<PyReadonlyArray1<'_, f32>>,
     ) -> PyResult<()> {
         let pix = slice("pixels", &pixels, Some(2))?;
-        let shape = features.shape().to_vec();
-        let data = slice("features", &features, None)?;
+        let map = feature_map(&features)?;
         let w = weights
             .as_ref()
             .map(|w| slice("weights", w, None))
             .transpose()?;
-        let map = FeatureMap {
-            data,
-            channels: shape[0],
-            height: shape[1],
-            width: shape[2],
-        };
-        let sampling = if bilinear {
-            Sampling::Bilinear
-        } else {
-            Sampling::Nearest
-        };
+        let sampling = sampling(bilinear);
         let inner = &mut self.inner;
         detached(py, || {
             inner.add_view(pix, [image_size.0, image_size.1], &map, sampling, w)
+        })
+    }
+
+    /// Adds the view of `points` (N, 3) float64 seen by a camera, with `project_points`'s
+    /// occlusion test and border, without weights: `features` (C, h, w) float32.
+    #[pyo3(signature = (
+        points, intrinsics, world_to_camera, image_size, features, *, depth=None,
+        depth_scale=1000.0, relative_depth_tolerance=0.25, absolute_depth_tolerance=0.0,
+        border=0, bilinear=false
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn add_view_from_camera(
+        &mut self,
+        py: Python<'_>,
+        points: PyReadonlyArray2<'_, f64>,
+        intrinsics: PyReadonlyArray2<'_, f64>,
+        world_to_camera: PyReadonlyArray2<'_, f64>,
+        image_size: (usize, usize),
+        features: PyReadonlyArray3<'_, f32>,
+        depth: Option<DepthArg<'_>>,
+        depth_scale: f64,
+        relative_depth_tolerance: f64,
+        absolute_depth_tolerance: f64,
+        border: usize,
+        bilinear: bool,
+    ) -> PyResult<()> {
+        let p = slice("points", &points, Some(3))?;
+        let cam = camera(&intrinsics, &world_to_camera, image_size)?;
+        let test = depth_test(
+            depth.as_ref(),
+            image_size,
+            depth_scale,
+            relative_depth_tolerance,
+            absolute_depth_tolerance,
+        )?;
+        let map = feature_map(&features)?;
+        let sampling = sampling(bilinear);
+        let inner = &mut self.inner;
+        detached(py, || {
+            inner.add_view_from_camera(p, &cam, test.as_ref(), border, &map, sampling)
         })
     }
 
