@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -136,6 +138,57 @@ class TestFuse:
         np.testing.assert_array_equal(got.mask, mask)
         np.testing.assert_array_equal(got.features.view(np.uint32), want.view(np.uint32))
         assert counts.max() >= 3
+
+    @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
+    def test_channels_last_maps_are_bitwise_the_same(self, rng, sampling):
+        points = rng.uniform(-1.5, 1.5, size=(3000, 3))
+        views = random_views(rng, 5, channels=37, feature_size=(18, 24))
+        want = fusion.fuse(points, views, dtype=np.float32, sampling=sampling)
+        last = []
+        for index, view in enumerate(views):
+            hwc = np.ascontiguousarray(view.features.transpose(1, 2, 0))
+            features = hwc.transpose(2, 0, 1)  # (C, h, w) with channels-last strides
+            if index % 2:
+                # [0] of a (1, C, h, w) model output in torch.channels_last memory format.
+                batch = torch.from_numpy(view.features)[None]
+                features = batch.contiguous(memory_format=torch.channels_last)[0]
+            last.append(dataclasses.replace(view, features=features))
+        got = fusion.fuse(points, last, dtype=np.float32, sampling=sampling)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
+        np.testing.assert_array_equal(got.counts, want.counts)
+        # The two-step path (with weights) takes channels-last maps too.
+        weighted = fusion.fuse(
+            points,
+            last,
+            dtype=np.float32,
+            sampling=sampling,
+            weighting=lambda p, v: p.visible * 1.0,
+        )
+        np.testing.assert_array_equal(weighted.features, want.features)
+
+    def test_channels_last_non_finite_sample_leaves_the_accumulator_unchanged(self, scene):
+        points, views = scene
+        acc = fusion.FusionAccumulator(len(points), 5)
+        p = geom.project_points(points, K, views[0].world_to_camera, SIZE, depth=views[0].depth)
+        acc.add(p, views[0].features)
+        before = acc.result(np.float32)
+        hwc = np.ascontiguousarray(views[0].features.transpose(1, 2, 0))
+        hwc[..., 3] = np.nan
+        with pytest.raises(GeomError, match="channel 3"):
+            acc.add(p, hwc.transpose(2, 0, 1))
+        with pytest.raises(GeomError, match="channel 3"):
+            acc.add_from_camera(
+                points,
+                K,
+                views[0].world_to_camera,
+                SIZE,
+                hwc.transpose(2, 0, 1),
+                depth=views[0].depth,
+            )
+        after = acc.result(np.float32)
+        assert acc.num_views == 1
+        np.testing.assert_array_equal(after.features, before.features)
+        np.testing.assert_array_equal(after.counts, before.counts)
 
     def test_float16_within_rounding(self, scene):
         points, views = scene

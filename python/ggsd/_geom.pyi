@@ -58,6 +58,7 @@ class FusionAccumulator:
         *,
         bilinear: bool = False,
         weights: Optional[npt.NDArray[np.float32]] = None,
+        channels_last: bool = False,
     ) -> None: ...
     def add_view_from_camera(
         self,
@@ -73,6 +74,7 @@ class FusionAccumulator:
         absolute_depth_tolerance: float = 0.0,
         border: int = 0,
         bilinear: bool = False,
+        channels_last: bool = False,
     ) -> None: ...
     def finish(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
     def finish_half(self) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.bool_]]: ...

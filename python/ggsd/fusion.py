@@ -69,7 +69,10 @@ class View:
     Attributes:
         features: (C, h, w) float per-pixel teacher features (NumPy or torch), covering the same
             field of view as ``image_size`` (``h, w`` may differ from it, e.g. LSeg's 240×320 on
-            480×640 depth; pixels are mapped by their centres).
+            480×640 depth; pixels are mapped by their centres). A float32 map in channels-last
+            memory (``output[0]`` of a model output in ``torch.channels_last`` format, or
+            ``hwc.transpose(2, 0, 1)`` of an (h, w, C) array) is used without a copy and fuses
+            faster: only its sampled pixels are read.
         intrinsics: (3, 3) K in pixels of ``image_size``, or ``(fx, fy, cx, cy)``.
         world_to_camera: (4, 4) affine world → camera matrix, metres.
         depth: optional (H, W) depth image (uint16 raw with ``depth_scale``, or float metres) for
@@ -136,9 +139,21 @@ def _feature_map(value: Any, channels: Optional[int]) -> np.ndarray:
     check_shape("features", array, (channels, None, None))
     if array.shape[1] == 0 or array.shape[2] == 0:
         raise ShapeError(f"features must be a non-empty (C, h, w) map, got {array.shape}")
+    if array.dtype == np.float32 and array.transpose(1, 2, 0).flags.c_contiguous:
+        # Channels-last memory ((h, w, C) row-major, torch.channels_last): kept as it is, no
+        # copy; the fusion reads only the sampled pixels' values.
+        return array
     # Finiteness is checked in Rust at the sampled pixels only (scanning every map here would
     # cost as much as the fusion itself; unsampled pixels do not affect the result).
     return float_array("features", array, array.shape, np.float32, finite=False)
+
+
+def _native_map(features: np.ndarray) -> tuple[np.ndarray, dict[str, bool]]:
+    """A :func:`_feature_map` result as the native methods take it: the C-contiguous (C, h, w)
+    map, or the (h, w, C) array of a channels-last one with ``channels_last=True``."""
+    if features.flags.c_contiguous:
+        return features, {}
+    return features.transpose(1, 2, 0), {"channels_last": True}
 
 
 def _out_dtype(dtype: Any) -> np.dtype:
@@ -197,12 +212,14 @@ class FusionAccumulator:
         n = int(self._native.num_points)
         pixels = int_array("pixels", projection.pixels, (n, 2))
         w = None if weights is None else float_array("weights", weights, (n,))
+        native, layout = _native_map(_feature_map(features, int(self._native.channels)))
         self._native.add_view(
             pixels,
             projection.image_size,
-            _feature_map(features, int(self._native.channels)),
+            native,
             bilinear=sampling == "bilinear",
             weights=w,
+            **layout,
         )
 
     def add_from_camera(
@@ -261,12 +278,14 @@ class FusionAccumulator:
             absolute_depth_tolerance,
             border,
         )
+        native, layout = _native_map(_feature_map(features, int(self._native.channels)))
         self._native.add_view_from_camera(
             array,
             *camera.positional,
-            _feature_map(features, int(self._native.channels)),
+            native,
             bilinear=sampling == "bilinear",
             **camera.options,
+            **layout,
         )
 
     def result(self, dtype: Any = np.float16) -> FusedFeatures:

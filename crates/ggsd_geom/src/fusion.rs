@@ -154,10 +154,10 @@ pub fn view_weights(
     Ok(weights)
 }
 
-/// A `(channels, height, width)` row-major feature map.
+/// A `(channels, height, width)` feature map.
 #[derive(Debug, Clone, Copy)]
 pub struct FeatureMap<'a> {
-    /// `channels × height × width` values.
+    /// `channels × height × width` values, in `layout` order.
     pub data: &'a [f32],
     /// C.
     pub channels: usize,
@@ -165,6 +165,18 @@ pub struct FeatureMap<'a> {
     pub height: usize,
     /// w, columns.
     pub width: usize,
+    /// How `data` is laid out in memory.
+    pub layout: Layout,
+}
+
+/// The memory order of a [`FeatureMap`]'s values (the map is `(C, h, w)` either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// `(C, h, w)` row-major: channel planes (PyTorch's default, the teachers' output).
+    ChannelsFirst,
+    /// `(h, w, C)` row-major: each pixel's channels contiguous (a `(C, h, w)` tensor in
+    /// `torch.channels_last` memory format). A view then reads only its sampled pixels' values.
+    ChannelsLast,
 }
 
 /// Channels per gather task: one 64-byte cache line of `f32` per point (see the module docs).
@@ -375,6 +387,7 @@ impl FusionAccumulator {
             channels,
             height: h,
             width: w,
+            ..
         } = *features;
         if channels != self.channels {
             return Err(GeomError::shape(
@@ -419,6 +432,29 @@ impl FusionAccumulator {
     ) -> Result<()> {
         let mut samples = std::mem::take(&mut self.samples);
         samples.fill(seen, scale, [features.height, features.width], sampling);
+        let result = match features.layout {
+            Layout::ChannelsFirst => self.add_channels_first(&samples, features),
+            Layout::ChannelsLast => {
+                let result = check_channels_last(&samples, features);
+                if result.is_ok() {
+                    self.scatter_channels_last(&samples, features);
+                }
+                result
+            }
+        };
+        if result.is_ok() {
+            for (&p, &wt) in samples.points.iter().zip(&samples.view_weights) {
+                self.counts[p] += 1;
+                self.weights[p] += wt;
+            }
+            self.views += 1;
+        }
+        self.samples = samples;
+        result
+    }
+
+    /// Gather and scatter of a channels-first view (the module docs' two passes).
+    fn add_channels_first(&mut self, samples: &Samples, features: &FeatureMap<'_>) -> Result<()> {
         let needed = self.channels.div_ceil(GROUP) * block_len(samples.points.len());
         if self.scratch.len() < needed {
             // Reserved once for the most samples a view can have (M = N): a zeroed allocation is
@@ -428,18 +464,30 @@ impl FusionAccumulator {
             self.scratch = memory::zeroed(self.channels.div_ceil(GROUP) * block_len(n));
         }
         let mut gathered = std::mem::take(&mut self.scratch);
-        let result = gather(&samples, features, &mut gathered[..needed]);
+        let result = gather(samples, features, &mut gathered[..needed]);
         if result.is_ok() {
-            self.scatter(&samples, &gathered[..needed]);
-            for (&p, &wt) in samples.points.iter().zip(&samples.view_weights) {
-                self.counts[p] += 1;
-                self.weights[p] += wt;
-            }
-            self.views += 1;
+            self.scatter(samples, &gathered[..needed]);
         }
         self.scratch = gathered;
-        self.samples = samples;
         result
+    }
+
+    /// Adds each sample of a channels-last view (checked by [`check_channels_last`]) straight
+    /// from the map: its `C` values are contiguous there as in its sums row.
+    fn scatter_channels_last(&mut self, samples: &Samples, features: &FeatureMap<'_>) {
+        let c = self.channels;
+        let mut rows = rows_in_pixel_order(&mut self.sums, c, samples);
+        parallel::install(|| {
+            rows.par_chunks_mut(SCATTER_SAMPLES).for_each(|rows| {
+                let mut values = vec![0.0; c];
+                for (j, row) in rows.iter_mut() {
+                    samples.values_channels_last(*j, features, &mut values);
+                    for (sum, value) in row.iter_mut().zip(&values) {
+                        *sum += value;
+                    }
+                }
+            });
+        });
     }
 
     /// The mean feature (weighted sum / weight sum) of every point seen at least once (with
@@ -494,33 +542,15 @@ impl FusionAccumulator {
     /// 2), visiting the samples in the same pixel order: the buffer is read as `C / 16`
     /// sequential streams, and each sample's sums row is one contiguous `4·C`-byte run.
     fn scatter(&mut self, samples: &Samples, gathered: &[f32]) {
-        // Samples per parallel task; fixed, so the split never depends on the thread count (it
-        // could not change the result anyway: every row receives exactly one sample).
-        const SAMPLES: usize = 256;
         let c = self.channels;
         let m = samples.points.len();
         if m == 0 {
             return;
         }
         let block = block_len(m);
-        // The sums rows of the visible points, split off in point order, then listed in pixel
-        // order (the order of the gathered lines).
-        let mut by_sample: Vec<Option<&mut [f32]>> = Vec::with_capacity(m);
-        let mut rest = &mut self.sums[..];
-        let mut next = 0;
-        for &p in &samples.points {
-            let (row, tail) = rest[(p - next) * c..].split_at_mut(c);
-            by_sample.push(Some(row));
-            rest = tail;
-            next = p + 1;
-        }
-        let mut rows: Vec<(usize, &mut [f32])> = samples
-            .pixel_order()
-            .enumerate()
-            .filter_map(|(j, k)| by_sample[k].take().map(|row| (j, row)))
-            .collect();
+        let mut rows = rows_in_pixel_order(&mut self.sums, c, samples);
         parallel::install(|| {
-            rows.par_chunks_mut(SAMPLES).for_each(|rows| {
+            rows.par_chunks_mut(SCATTER_SAMPLES).for_each(|rows| {
                 for (j, row) in rows.iter_mut() {
                     for (g, sums) in row.chunks_mut(GROUP).enumerate() {
                         let line = &gathered[g * block + *j * GROUP..][..sums.len()];
@@ -532,6 +562,71 @@ impl FusionAccumulator {
             });
         });
     }
+}
+
+/// Samples per parallel scatter task; fixed, so the split never depends on the thread count (it
+/// could not change the result anyway: every sums row receives exactly one sample per view).
+const SCATTER_SAMPLES: usize = 256;
+
+/// The `C`-value rows of `sums` (point-major) of the visible points, as `(j, row)` in pixel
+/// order: `j` indexes the samples in pixel order ([`Samples::pixel_order`]). The rows are split
+/// off in point order, then listed in pixel order.
+fn rows_in_pixel_order<'a>(
+    sums: &'a mut [f32],
+    c: usize,
+    samples: &Samples,
+) -> Vec<(usize, &'a mut [f32])> {
+    let mut by_sample: Vec<Option<&mut [f32]>> = Vec::with_capacity(samples.points.len());
+    let mut rest = sums;
+    let mut next = 0;
+    for &p in &samples.points {
+        let (row, tail) = rest[(p - next) * c..].split_at_mut(c);
+        by_sample.push(Some(row));
+        rest = tail;
+        next = p + 1;
+    }
+    samples
+        .pixel_order()
+        .enumerate()
+        .filter_map(|(j, k)| by_sample[k].take().map(|row| (j, row)))
+        .collect()
+}
+
+/// The first channel with a non-finite sample of a channels-last view, as an error.
+fn check_channels_last(samples: &Samples, features: &FeatureMap<'_>) -> Result<()> {
+    let c = features.channels;
+    let count = samples.nearest.len() + samples.bilinear.len();
+    let bad_channel = parallel::install(|| {
+        (0..count)
+            .into_par_iter()
+            .with_min_len(SCATTER_SAMPLES)
+            .fold(
+                || (vec![0.0; c], None::<usize>),
+                |(mut values, bad), j| {
+                    samples.values_channels_last(j, features, &mut values);
+                    let here = values.iter().position(|v| !v.is_finite());
+                    let bad = match (bad, here) {
+                        (Some(a), Some(b)) => Some(a.min(b)),
+                        (a, b) => a.or(b),
+                    };
+                    (values, bad)
+                },
+            )
+            .filter_map(|(_, bad)| bad)
+            .min()
+    });
+    match bad_channel {
+        None => Ok(()),
+        Some(channel) => Err(non_finite_feature(channel)),
+    }
+}
+
+/// The error for a non-finite sample in `channel`.
+fn non_finite_feature(channel: usize) -> GeomError {
+    GeomError::value(
+        "features",
+        format!("must be finite, found a non-finite value at a sampled pixel of channel {channel}"),
+    )
 }
 
 /// `out[i] = convert(sums[i] / total)`: one row of [`FusionAccumulator::finish`]'s means.
@@ -646,10 +741,7 @@ fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) ->
     });
     match bad_channel {
         None => Ok(()),
-        Some(c) => Err(GeomError::value(
-            "features",
-            format!("must be finite, found a non-finite value at a sampled pixel of channel {c}"),
-        )),
+        Some(channel) => Err(non_finite_feature(channel)),
     }
 }
 
@@ -696,6 +788,26 @@ fn gather_group<const WIDTH: usize>(
 }
 
 impl Samples {
+    /// The `C` weighted values of the `j`-th sample in pixel order from a channels-last map:
+    /// the same operations, in the same order, as the channels-first gather (so the two layouts
+    /// give bitwise the same sums).
+    fn values_channels_last(&self, j: usize, features: &FeatureMap<'_>, out: &mut [f32]) {
+        let c = features.channels;
+        let map = features.data;
+        if self.bilinear.is_empty() {
+            let (i, _, wt) = self.nearest[j];
+            for (o, &x) in out.iter_mut().zip(&map[i * c..(i + 1) * c]) {
+                *o = wt * x;
+            }
+        } else {
+            let (taps, _, tw) = self.bilinear[j];
+            let [a, b, cc, d] = taps.map(|i| &map[i * c..(i + 1) * c]);
+            for (t, o) in out.iter_mut().enumerate() {
+                *o = tw[0] * a[t] + tw[1] * b[t] + tw[2] * cc[t] + tw[3] * d[t];
+            }
+        }
+    }
+
     /// The sample index (into `points`) of each sample, in pixel order.
     fn pixel_order(&self) -> impl Iterator<Item = usize> + '_ {
         let nearest = self.nearest.iter().map(|&(_, k, _)| k);
@@ -768,6 +880,7 @@ mod tests {
             channels: 2,
             height: 2,
             width: 2,
+            layout: Layout::ChannelsFirst,
         }
     }
 
@@ -914,6 +1027,7 @@ mod tests {
             channels: 2,
             height: 2,
             width: 2,
+            layout: Layout::ChannelsFirst,
         };
         assert!(acc
             .add_view(&[0, 0], [4, 8], &map, Sampling::Nearest, None)

@@ -29,6 +29,7 @@ pub mod camera;
 pub mod fusion;
 pub mod mesh;
 pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
+pub use fusion::Layout;
 pub use fusion::{view_weights, FeatureMap, Fused, FusionAccumulator, Sampling, ViewWeighting};
 pub use mesh::{DepthRender, MeshRaycaster, RayHits};
 

@@ -1,7 +1,7 @@
 //! Integration tests of projection, fusion and mesh rendering against brute-force oracles.
 
 use ggsd_geom::{
-    project_points, Camera, Depth, DepthTest, FeatureMap, FusionAccumulator, MeshRaycaster,
+    project_points, Camera, Depth, DepthTest, FeatureMap, FusionAccumulator, Layout, MeshRaycaster,
     Sampling,
 };
 use proptest::prelude::*;
@@ -120,7 +120,7 @@ proptest! {
         };
         let test = with_depth.then_some(&test);
         let data: Vec<f32> = (0..c * 12 * 16).map(|i| ((i * 37 % 101) as f32).sin()).collect();
-        let map = FeatureMap { data: &data, channels: c, height: 12, width: 16 };
+        let map = FeatureMap { data: &data, channels: c, height: 12, width: 16, layout: Layout::ChannelsFirst };
         let mut direct = FusionAccumulator::new(n, c).unwrap();
         let mut projected = FusionAccumulator::new(n, c).unwrap();
         for (angles, t) in &poses {
@@ -158,6 +158,7 @@ proptest! {
         let (n, size) = (20usize, [12usize, 16usize]);
         let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
         let mut acc = FusionAccumulator::new(n, c).unwrap();
+        let mut acc_last = FusionAccumulator::new(n, c).unwrap();
         let mut sums = vec![0.0f64; n * c];
         let mut counts = vec![0u32; n];
         for (raw, data) in &views {
@@ -167,8 +168,13 @@ proptest! {
                 .flat_map(|rc| if rc[0] < 0 { [-1, -1] } else { [rc[0], (rc[1] + 4).min(15)] })
                 .collect();
             let data = &data[..c * 48];
-            let map = FeatureMap { data, channels: c, height: 6, width: 8 };
+            let map = FeatureMap { data, channels: c, height: 6, width: 8, layout: Layout::ChannelsFirst };
             acc.add_view(&pixels, size, &map, sampling, None).unwrap();
+            // The same map in (h, w, C) memory order: bitwise the same sums.
+            let last: Vec<f32> =
+                (0..48).flat_map(|px| (0..c).map(move |ch| data[ch * 48 + px])).collect();
+            let last = FeatureMap { data: &last, layout: Layout::ChannelsLast, ..map };
+            acc_last.add_view(&pixels, size, &last, sampling, None).unwrap();
             for i in 0..n {
                 let (r, col) = (pixels[2 * i], pixels[2 * i + 1]);
                 if r < 0 {
@@ -196,6 +202,7 @@ proptest! {
         }
         let fused = acc.finish().unwrap();
         prop_assert_eq!(acc.counts(), &counts[..]);
+        prop_assert_eq!(&acc_last.finish().unwrap(), &fused);
         let mut row = 0;
         for i in 0..n {
             prop_assert_eq!(fused.mask[i], counts[i] > 0);

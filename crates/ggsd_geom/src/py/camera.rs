@@ -11,7 +11,7 @@ use pyo3::prelude::*;
 
 use super::arrays::{detached, matrix, slice, vector};
 use crate::{
-    Camera, Depth, DepthTest, FeatureMap, FusionAccumulator as CoreAccumulator, Sampling,
+    Camera, Depth, DepthTest, FeatureMap, FusionAccumulator as CoreAccumulator, Layout, Sampling,
     ViewWeighting,
 };
 
@@ -71,14 +71,29 @@ fn depth_test<'a>(
     }))
 }
 
-/// A `(C, h, w)` float32 feature map.
-fn feature_map<'a>(features: &'a PyReadonlyArray3<'_, f32>) -> PyResult<FeatureMap<'a>> {
+/// A float32 feature map: `features` is `(C, h, w)`, or `(h, w, C)` when `channels_last`.
+fn feature_map<'a>(
+    features: &'a PyReadonlyArray3<'_, f32>,
+    channels_last: bool,
+) -> PyResult<FeatureMap<'a>> {
     let shape = features.shape().to_vec();
-    Ok(FeatureMap {
-        data: slice("features", features, None)?,
-        channels: shape[0],
-        height: shape[1],
-        width: shape[2],
+    let data = slice("features", features, None)?;
+    Ok(if channels_last {
+        FeatureMap {
+            data,
+            channels: shape[2],
+            height: shape[0],
+            width: shape[1],
+            layout: Layout::ChannelsLast,
+        }
+    } else {
+        FeatureMap {
+            data,
+            channels: shape[0],
+            height: shape[1],
+            width: shape[2],
+            layout: Layout::ChannelsFirst,
+        }
     })
 }
 
@@ -196,8 +211,12 @@ impl FusionAccumulator {
         self.inner.num_views()
     }
 
-    /// Adds one view: `pixels` (N, 2) int64 at `image_size`, `features` (C, h, w) float32.
-    #[pyo3(signature = (pixels, image_size, features, *, bilinear=false, weights=None))]
+    /// Adds one view: `pixels` (N, 2) int64 at `image_size`, `features` (C, h, w) float32
+    /// ((h, w, C) with `channels_last`).
+    #[pyo3(signature = (
+        pixels, image_size, features, *, bilinear=false, weights=None, channels_last=false
+    ))]
+    #[allow(clippy::too_many_arguments)]
     fn add_view(
         &mut self,
         py: Python<'_>,
@@ -206,9 +225,10 @@ impl FusionAccumulator {
         features: PyReadonlyArray3<'_, f32>,
         bilinear: bool,
         weights: Option<PyReadonlyArray1<'_, f32>>,
+        channels_last: bool,
     ) -> PyResult<()> {
         let pix = slice("pixels", &pixels, Some(2))?;
-        let map = feature_map(&features)?;
+        let map = feature_map(&features, channels_last)?;
         let w = weights
             .as_ref()
             .map(|w| slice("weights", w, None))
@@ -221,11 +241,12 @@ impl FusionAccumulator {
     }
 
     /// Adds the view of `points` (N, 3) float64 seen by a camera, with `project_points`'s
-    /// occlusion test and border, without weights: `features` (C, h, w) float32.
+    /// occlusion test and border, without weights: `features` (C, h, w) float32 ((h, w, C)
+    /// with `channels_last`).
     #[pyo3(signature = (
         points, intrinsics, world_to_camera, image_size, features, *, depth=None,
         depth_scale=1000.0, relative_depth_tolerance=0.25, absolute_depth_tolerance=0.0,
-        border=0, bilinear=false
+        border=0, bilinear=false, channels_last=false
     ))]
     #[allow(clippy::too_many_arguments)]
     fn add_view_from_camera(
@@ -242,6 +263,7 @@ impl FusionAccumulator {
         absolute_depth_tolerance: f64,
         border: usize,
         bilinear: bool,
+        channels_last: bool,
     ) -> PyResult<()> {
         let p = slice("points", &points, Some(3))?;
         let cam = camera(&intrinsics, &world_to_camera, image_size)?;
@@ -252,7 +274,7 @@ impl FusionAccumulator {
             relative_depth_tolerance,
             absolute_depth_tolerance,
         )?;
-        let map = feature_map(&features)?;
+        let map = feature_map(&features, channels_last)?;
         let sampling = sampling(bilinear);
         let inner = &mut self.inner;
         detached(py, || {
