@@ -8,11 +8,22 @@ points sampled on it, cameras inside it; depth rendered from the mesh with ggsd 
 uint16 mm at 240×320, ScanNet intrinsics scaled); 240×320 feature maps (a pool of distinct random
 maps cycled over the views, to keep memory bounded). Both implementations use OpenScene's ScanNet
 settings (0.25·D occlusion test, 10-pixel border, nearest sampling) and must agree.
+
+The headline table uses (C, h, w) maps in their default memory order (channel planes, what the
+teachers return). ggsd projects and samples in one pass (``FusionAccumulator.add_from_camera``),
+gathers the sampled pixels plane by plane in pixel order and adds them to point-major sums; the
+floor of that layout is reading the map (at 10k visible points of 76,800 pixels most of its cache
+lines hold a sample), so the table also prints the measured memory bandwidth. An extra table,
+clearly not the headline, fuses the same maps in channels-last memory ((C, h, w) arrays with
+(h, w, C) strides, as a ``torch.channels_last`` model output), where both implementations read
+only the sampled pixels' rows; it is compared with NumPy on the same layout and with the
+headline NumPy.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -53,8 +64,13 @@ def numpy_fuse(points, views, border=10, rel=0.25, scale=1000.0):
         fh, fw = view.features.shape[1:]
         fr = np.minimum(((rows + 0.5) * fh / h).astype(np.int64), fh - 1)
         fc = np.minimum(((cols + 0.5) * fw / w).astype(np.int64), fw - 1)
-        flat = view.features.reshape(channels, -1)
-        sums[idx] += np.take(flat, fr * fw + fc, axis=1).T
+        if view.features.flags.c_contiguous:
+            flat = view.features.reshape(channels, -1)
+            sums[idx] += np.take(flat, fr * fw + fc, axis=1).T
+        else:
+            # Channels-last memory: (h·w, C) rows, a view (no copy); a row gather.
+            flat = view.features.transpose(1, 2, 0).reshape(-1, channels)
+            sums[idx] += np.take(flat, fr * fw + fc, axis=0)
         counts[idx] += 1
     mask = counts > 0
     return (sums[mask] / counts[mask, None]).astype(np.float16), mask
@@ -189,6 +205,46 @@ def main() -> int:
         f"both implementations allocate their {4 * len(points) * args.channels / 1e9:.2f} GB of "
         "sums fresh per run (on a VM this rate varies with the host's page state)"
     )
+    print()
+
+    # Extra, not the headline: the same maps in channels-last memory ((h, w, C) row-major, as a
+    # torch.channels_last model output), still (C, h, w) arrays; converted once, outside the
+    # timings. Both implementations then read only the sampled pixels' rows.
+    last_pool = [np.ascontiguousarray(m.transpose(1, 2, 0)).transpose(2, 0, 1) for m in pool]
+    last_views = [
+        dataclasses.replace(view, features=last_pool[i % len(pool)]) for i, view in enumerate(views)
+    ]
+    del last_pool
+    last, t_last = timed(lambda: fusion.fuse(points, last_views, border=10), args.repeats)
+    os.environ["GGSD_NUM_THREADS"] = "1"
+    _, t_last_single = timed(lambda: fusion.fuse(points, last_views, border=10), args.repeats)
+    del os.environ["GGSD_NUM_THREADS"]
+    (last_features, last_mask), t_numpy_last = timed(
+        lambda: numpy_fuse(points, last_views), args.repeats
+    )
+    assert np.array_equal(last.features, ours.features), "channels-last features differ"
+    assert np.array_equal(last_mask, ref_mask) and np.array_equal(last_features, ref_features)
+    # Minimum traffic: the sampled pixels' rows once, the sums as above, the output.
+    last_traffic = 12 * visible * args.channels + ours.features.nbytes
+    print(
+        "extra: the same maps in channels-last memory ((C, h, w) arrays with (h, w, C) strides, "
+        "e.g. torch.channels_last)"
+    )
+    print(
+        f"{'project + fuse, channels-last':<32}{'time (s)':>10}{'ms/view':>10}{'GB/s':>8}"
+        f"{'vs NumPy':>10}{'vs NumPy (C,h,w)':>18}"
+    )
+    rows = (
+        ("NumPy (vectorised, 1 thread)", t_numpy_last),
+        (f"ggsd (Rust, {threads} threads)", t_last),
+        ("ggsd (Rust, 1 thread)", t_last_single),
+    )
+    for name, t in rows:
+        print(
+            f"{name:<32}{t:>10.2f}{1e3 * t / len(views):>10.1f}{last_traffic / t / 1e9:>8.2f}"
+            f"{t_numpy_last / t:>9.1f}×{t_numpy / t:>17.1f}×"
+        )
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
     print()
 
     big = geom.scale_intrinsics(k, SIZE, (480, 640))

@@ -148,12 +148,15 @@ def _feature_map(value: Any, channels: Optional[int]) -> np.ndarray:
     return float_array("features", array, array.shape, np.float32, finite=False)
 
 
-def _native_map(features: np.ndarray) -> tuple[np.ndarray, dict[str, bool]]:
-    """A :func:`_feature_map` result as the native methods take it: the C-contiguous (C, h, w)
-    map, or the (h, w, C) array of a channels-last one with ``channels_last=True``."""
+def _native_map(features: np.ndarray) -> tuple[np.ndarray, bool]:
+    """A :func:`_feature_map` result as the native methods take it.
+
+    The C-contiguous (C, h, w) map, or the (h, w, C) array of a channels-last one, and whether
+    it is channels-last.
+    """
     if features.flags.c_contiguous:
-        return features, {}
-    return features.transpose(1, 2, 0), {"channels_last": True}
+        return features, False
+    return features.transpose(1, 2, 0), True
 
 
 def _out_dtype(dtype: Any) -> np.dtype:
@@ -212,14 +215,14 @@ class FusionAccumulator:
         n = int(self._native.num_points)
         pixels = int_array("pixels", projection.pixels, (n, 2))
         w = None if weights is None else float_array("weights", weights, (n,))
-        native, layout = _native_map(_feature_map(features, int(self._native.channels)))
+        native, channels_last = _native_map(_feature_map(features, int(self._native.channels)))
         self._native.add_view(
             pixels,
             projection.image_size,
             native,
             bilinear=sampling == "bilinear",
             weights=w,
-            **layout,
+            channels_last=channels_last,
         )
 
     def add_from_camera(
@@ -278,14 +281,14 @@ class FusionAccumulator:
             absolute_depth_tolerance,
             border,
         )
-        native, layout = _native_map(_feature_map(features, int(self._native.channels)))
+        native, channels_last = _native_map(_feature_map(features, int(self._native.channels)))
         self._native.add_view_from_camera(
             array,
             *camera.positional,
             native,
             bilinear=sampling == "bilinear",
+            channels_last=channels_last,
             **camera.options,
-            **layout,
         )
 
     def result(self, dtype: Any = np.float16) -> FusedFeatures:

@@ -1,34 +1,52 @@
 //! Streaming multi-view feature fusion: the mean of a 2D teacher's per-pixel features over the
 //! views that see each point (OpenScene's fused features, GGSD paper §3.1).
 //!
-//! Entry point: [`FusionAccumulator`] — [`FusionAccumulator::add_view`] once per view (any
+//! Entry point: [`FusionAccumulator`] — [`FusionAccumulator::add_view`] (pixels from
+//! [`crate::project_points`]) or [`FusionAccumulator::add_view_from_camera`] (projection and
+//! sampling in one pass, without the `(N, 2)` pixels; the same result) once per view (any
 //! number of views, memory `O(points × channels)`), then [`FusionAccumulator::finish`].
 //! Optional extra: [`view_weights`] gives a view's built-in [`ViewWeighting`] (viewing angle,
 //! distance) for `add_view`'s weights; without weights the fusion is the paper's plain mean.
 //!
-//! Layout: feature maps are `(C, h, w)` row-major `f32` (PyTorch's CHW). Pixels come from
-//! [`crate::project_points`] at the projection image's resolution `(H, W)` and are mapped to the
-//! feature map by pixel centres: continuous feature coordinate `x_f = (x + 0.5)·w/W − 0.5`
-//! (`align_corners=False`, as `torch.nn.functional.interpolate`), then the nearest feature pixel
-//! or a bilinear blend of the four around it (clamped at the edges).
+//! Maps are `(C, h, w)` `f32`, in either memory [`Layout`]: channel planes (PyTorch's CHW, the
+//! teachers' output) or channels-last (`torch.channels_last`). Pixels at the projection image's
+//! resolution `(H, W)` are mapped to the feature map by pixel centres: continuous feature
+//! coordinate `x_f = (x + 0.5)·w/W − 0.5` (`align_corners=False`, as
+//! `torch.nn.functional.interpolate`), then the nearest feature pixel or a bilinear blend of the
+//! four around it (clamped at the edges).
 //!
-//! A view is added in two cache-friendly passes; each sum is written by exactly one task, in
-//! view order, so the result does not depend on the thread count:
+//! Each visible point's `C` sums (one contiguous row of the point-major `N × C` sums) get exactly
+//! one addition per view, of the same `f32` values whatever the layout or thread count, in view
+//! order: results are bitwise independent of both. A channels-first view is added in two passes,
+//! both visiting the samples in pixel order:
 //!
-//! 1. Gather, in parallel over groups of [`GROUP`] (16) channels: the visible points are visited
-//!    in pixel order, so each task reads its 16 feature planes forwards — 16 sequential streams,
-//!    which the hardware prefetcher follows, and every cache line of the map is fetched once —
-//!    and writes each point's 16 samples (one 64-byte line) into a group-major `M × 16` block of
-//!    a buffer kept between views. Non-finite samples are found here, before any sum changes.
-//! 2. Scatter, in parallel over fixed chunks of points: each visible point's `C` sums (one
-//!    contiguous row of the point-major `N × C` sums) get its `C / 16` buffer lines added.
+//! 1. Gather, in parallel over groups of [`GROUP`] (16) channels: each task reads its 16 feature
+//!    planes forwards — 16 sequential streams, which the hardware prefetcher follows, and every
+//!    cache line of the map is fetched at most once — and writes the samples' 16 values (one
+//!    64-byte line each) one after the other into its group-major block of a buffer kept between
+//!    views: a sequential write stream too. Non-finite samples are found here, before any sum
+//!    changes (errors leave the accumulator unchanged).
+//! 2. Scatter, in parallel over fixed chunks of samples: each sample's sums row gets its
+//!    `C / 16` buffer lines added; the buffer is read as `C / 16` sequential streams, the rows
+//!    (random, but `4·C` contiguous bytes each) once.
 //!
-//! No loop strides across channels of the map (its plane stride `h·w·4` bytes is a multiple of
-//! 4 KiB for common sizes, so channel-strided accesses all alias the same cache sets); the
-//! buffer's group blocks are padded by one line for the same reason. Traffic per view: the
-//! feature map once, the `M × C` sums of the visible points read and written, the `M × C` buffer
-//! written and read in order. Memory: `N × C` sums plus the buffer (`M ≤ N`), both on huge pages
-//! where available (`memory.rs`).
+//! Measured on the 2-core development VM (`benchmarks/bench_fusion.py`, 10k visible points of
+//! 200k, 512 × 240 × 320 maps): writing the buffer in point order instead (random lines) cost as
+//! much as reading the whole map; scattering in point order from a pixel-ordered buffer
+//! (random lines again) as much again. No loop strides across channels of the map (its plane
+//! stride `h·w·4` bytes is a multiple of 4 KiB for common sizes, so channel-strided accesses all
+//! alias the same cache sets: 2× slower measured); the buffer's group blocks are padded by one
+//! line for the same reason. Traffic per view: the map's sampled lines (most of the map), the
+//! `M × C` buffer written and read, the `M × C` sums of the visible points read and written.
+//!
+//! A channels-last view needs no buffer: a sample's `C` values are contiguous in the map, so a
+//! check pass reads the sampled pixels' rows (non-finite values → error, nothing changed) and the
+//! scatter reads them again and adds them to the sums rows — traffic `3 × M × C` values plus the
+//! rows read, instead of most of the map.
+//!
+//! Memory: `N × C` sums (faulted in in address order at creation: in random order it costs 6×
+//! more, see `memory.rs`) plus, for channels-first views, the buffer (`M ≤ N` lines per group),
+//! both on huge pages where available.
 
 use rayon::prelude::*;
 
@@ -604,7 +622,11 @@ fn check_channels_last(samples: &Samples, features: &FeatureMap<'_>) -> Result<(
                 || (vec![0.0; c], None::<usize>),
                 |(mut values, bad), j| {
                     samples.values_channels_last(j, features, &mut values);
-                    let here = values.iter().position(|v| !v.is_finite());
+                    // A branch-free test first (it vectorises); the position only when needed.
+                    let finite = values.iter().fold(true, |all, v| all & v.is_finite());
+                    let here = (!finite)
+                        .then(|| values.iter().position(|v| !v.is_finite()))
+                        .flatten();
                     let bad = match (bad, here) {
                         (Some(a), Some(b)) => Some(a.min(b)),
                         (a, b) => a.or(b),
