@@ -37,14 +37,15 @@ fn camera(
     Camera::new(k, m, [image_size.0, image_size.1]).map_err(super::errors::to_py)
 }
 
-/// The occlusion test with `depth` (which must be `image_size`), or none without depth.
+/// The occlusion test with `depth` (which must be `image_size`) and the `(relative, absolute)`
+/// `tolerances`, or none without depth.
 fn depth_test<'a>(
     depth: Option<&'a DepthArg<'_>>,
     image_size: (usize, usize),
     depth_scale: f64,
-    relative_tolerance: f64,
-    absolute_tolerance: f64,
+    tolerances: (f64, f64),
 ) -> PyResult<Option<DepthTest<'a>>> {
+    let (relative_tolerance, absolute_tolerance) = tolerances;
     let Some(arg) = depth else {
         return Ok(None);
     };
@@ -126,13 +127,8 @@ pub fn project_points<'py>(
 ) -> PyResult<(Array2<'py, i64>, Array1<'py, bool>, Array1<'py, f32>)> {
     let p = slice("points", &points, Some(3))?;
     let cam = camera(&intrinsics, &world_to_camera, image_size)?;
-    let test = depth_test(
-        depth.as_ref(),
-        image_size,
-        depth_scale,
-        relative_depth_tolerance,
-        absolute_depth_tolerance,
-    )?;
+    let tolerances = (relative_depth_tolerance, absolute_depth_tolerance);
+    let test = depth_test(depth.as_ref(), image_size, depth_scale, tolerances)?;
     let out = detached(py, || crate::project_points(p, &cam, test.as_ref(), border))?;
     Ok((
         matrix(py, out.pixels, 2)?,
@@ -267,13 +263,8 @@ impl FusionAccumulator {
     ) -> PyResult<()> {
         let p = slice("points", &points, Some(3))?;
         let cam = camera(&intrinsics, &world_to_camera, image_size)?;
-        let test = depth_test(
-            depth.as_ref(),
-            image_size,
-            depth_scale,
-            relative_depth_tolerance,
-            absolute_depth_tolerance,
-        )?;
+        let tolerances = (relative_depth_tolerance, absolute_depth_tolerance);
+        let test = depth_test(depth.as_ref(), image_size, depth_scale, tolerances)?;
         let map = feature_map(&features, channels_last)?;
         let sampling = sampling(bilinear);
         let inner = &mut self.inner;
