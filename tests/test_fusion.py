@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -112,6 +114,81 @@ class TestFuse:
         assert got.features.dtype == np.float32 and got.features.shape == (mask.sum(), 5)
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
         assert 0.1 < mask.mean() < 1.0 and counts.max() >= 2 and got.num_views == 6
+
+    def test_nearest_is_bitwise_the_float32_sum_in_view_order(self, rng):
+        # 37 channels: two full 16-channel groups and a narrow one. The reference adds each
+        # view's float32 samples to float32 sums in view order (the documented order), then
+        # divides by the count in float32: any change of the order of additions shows up here.
+        points = rng.uniform(-1.5, 1.5, size=(4000, 3))
+        views = random_views(rng, 7, channels=37, feature_size=(18, 24))
+        got = fusion.fuse(points, views, dtype=np.float32, border=1)
+        sums = np.zeros((len(points), 37), np.float32)
+        counts = np.zeros(len(points), np.int64)
+        for view in views:
+            p = geom.project_points(
+                points, K, view.world_to_camera, SIZE, depth=view.depth, border=1
+            )
+            idx = np.flatnonzero(p.visible)
+            rows = np.minimum(((p.pixels[idx, 0] + 0.5) * 18 / SIZE[0]).astype(np.int64), 17)
+            cols = np.minimum(((p.pixels[idx, 1] + 0.5) * 24 / SIZE[1]).astype(np.int64), 23)
+            sums[idx] += view.features[:, rows, cols].T
+            counts[idx] += 1
+        mask = counts > 0
+        want = sums[mask] / counts[mask, None].astype(np.float32)
+        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.view(np.uint32))
+        assert counts.max() >= 3
+
+    @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
+    def test_channels_last_maps_are_bitwise_the_same(self, rng, sampling):
+        points = rng.uniform(-1.5, 1.5, size=(3000, 3))
+        views = random_views(rng, 5, channels=37, feature_size=(18, 24))
+        want = fusion.fuse(points, views, dtype=np.float32, sampling=sampling)
+        last = []
+        for index, view in enumerate(views):
+            hwc = np.ascontiguousarray(view.features.transpose(1, 2, 0))
+            features = hwc.transpose(2, 0, 1)  # (C, h, w) with channels-last strides
+            if index % 2:
+                # [0] of a (1, C, h, w) model output in torch.channels_last memory format.
+                batch = torch.from_numpy(view.features)[None]
+                features = batch.contiguous(memory_format=torch.channels_last)[0]
+            last.append(dataclasses.replace(view, features=features))
+        got = fusion.fuse(points, last, dtype=np.float32, sampling=sampling)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
+        np.testing.assert_array_equal(got.counts, want.counts)
+        # The two-step path (with weights) takes channels-last maps too.
+        weighted = fusion.fuse(
+            points,
+            last,
+            dtype=np.float32,
+            sampling=sampling,
+            weighting=lambda p, v: p.visible * 1.0,
+        )
+        np.testing.assert_array_equal(weighted.features, want.features)
+
+    def test_channels_last_non_finite_sample_leaves_the_accumulator_unchanged(self, scene):
+        points, views = scene
+        acc = fusion.FusionAccumulator(len(points), 5)
+        p = geom.project_points(points, K, views[0].world_to_camera, SIZE, depth=views[0].depth)
+        acc.add(p, views[0].features)
+        before = acc.result(np.float32)
+        hwc = np.ascontiguousarray(views[0].features.transpose(1, 2, 0))
+        hwc[..., 3] = np.nan
+        with pytest.raises(GeomError, match="channel 3"):
+            acc.add(p, hwc.transpose(2, 0, 1))
+        with pytest.raises(GeomError, match="channel 3"):
+            acc.add_from_camera(
+                points,
+                K,
+                views[0].world_to_camera,
+                SIZE,
+                hwc.transpose(2, 0, 1),
+                depth=views[0].depth,
+            )
+        after = acc.result(np.float32)
+        assert acc.num_views == 1
+        np.testing.assert_array_equal(after.features, before.features)
+        np.testing.assert_array_equal(after.counts, before.counts)
 
     def test_float16_within_rounding(self, scene):
         points, views = scene
@@ -449,6 +526,69 @@ class TestFusionAccumulator:
         np.testing.assert_array_equal(got.features, want.features)
         np.testing.assert_array_equal(got.mask, want.mask)
         np.testing.assert_array_equal(got.counts, want.counts)
+
+    @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
+    def test_add_from_camera_is_bitwise_add_of_the_projection(self, scene, sampling):
+        points, views = scene
+        one_call = fusion.FusionAccumulator(len(points), 5)
+        two_steps = fusion.FusionAccumulator(len(points), 5)
+        options = {"depth_scale": 1200.0, "relative_depth_tolerance": 0.3, "border": 3}
+        for index, view in enumerate(views):
+            depth = view.depth if index % 2 else None  # with and without the occlusion test
+            one_call.add_from_camera(
+                points.tolist() if index == 0 else points,  # coerced like project_points
+                view.intrinsics,
+                view.world_to_camera,
+                SIZE,
+                torch.from_numpy(view.features),
+                depth=depth,
+                sampling=sampling,
+                **options,
+            )
+            p = geom.project_points(
+                points, view.intrinsics, view.world_to_camera, SIZE, depth=depth, **options
+            )
+            two_steps.add(p, view.features, sampling=sampling)
+        got, want = one_call.result(np.float32), two_steps.result(np.float32)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
+        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.counts, want.counts)
+
+    def test_add_from_camera_bad_inputs_leave_it_unchanged(self, scene):
+        points, views = scene
+        view = views[0]
+        acc = fusion.FusionAccumulator(len(points), 5)
+        acc.add_from_camera(points, K, view.world_to_camera, SIZE, view.features)
+        before = acc.result(np.float32)
+        bad_points = points.copy()
+        bad_points[7, 1] = np.nan
+        cases = [
+            (GeomError, "finite", {"features": np.full_like(view.features, np.inf)}),
+            (GeomError, "points", {"points": bad_points}),
+            (ShapeError, "points", {"points": points[:-1]}),
+            (ShapeError, "features", {"features": view.features[:4]}),
+            (ShapeError, "depth", {"depth": view.depth[:-1]}),
+            (GeomError, "depth_scale", {"depth": view.depth, "depth_scale": 0.0}),
+            (GeomError, "focal", {"intrinsics": np.diag([0.0, 1.0, 1.0])}),
+        ]
+        for error, match, change in cases:
+            arguments = {
+                "points": points,
+                "intrinsics": K,
+                "world_to_camera": view.world_to_camera,
+                "image_size": SIZE,
+                "features": view.features,
+            }
+            options = {k: change.pop(k) for k in ("depth", "depth_scale") if k in change}
+            arguments.update(change)
+            with pytest.raises(error, match=match):
+                acc.add_from_camera(**arguments, **options)
+        with pytest.raises(ValueError, match="sampling"):
+            acc.add_from_camera(points, K, view.world_to_camera, SIZE, view.features, sampling="x")
+        after = acc.result(np.float32)
+        assert acc.num_views == 1
+        np.testing.assert_array_equal(after.features, before.features)
+        np.testing.assert_array_equal(after.counts, before.counts)
 
     def test_pickles_its_result_not_itself(self, scene):
         import pickle

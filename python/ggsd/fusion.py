@@ -49,6 +49,7 @@ from ggsd.errors import DataError, GeomError, ShapeError
 from ggsd.geom.camera import (
     VIEW_WEIGHTINGS,
     Projection,
+    _projection_arguments,
     invert_pose,
     is_valid_pose,
     project_points,
@@ -68,7 +69,10 @@ class View:
     Attributes:
         features: (C, h, w) float per-pixel teacher features (NumPy or torch), covering the same
             field of view as ``image_size`` (``h, w`` may differ from it, e.g. LSeg's 240×320 on
-            480×640 depth; pixels are mapped by their centres).
+            480×640 depth; pixels are mapped by their centres). A float32 map in channels-last
+            memory (``output[0]`` of a model output in ``torch.channels_last`` format, or
+            ``hwc.transpose(2, 0, 1)`` of an (h, w, C) array) is used without a copy and fuses
+            faster: only its sampled pixels are read.
         intrinsics: (3, 3) K in pixels of ``image_size``, or ``(fx, fy, cx, cy)``.
         world_to_camera: (4, 4) affine world → camera matrix, metres.
         depth: optional (H, W) depth image (uint16 raw with ``depth_scale``, or float metres) for
@@ -135,9 +139,24 @@ def _feature_map(value: Any, channels: Optional[int]) -> np.ndarray:
     check_shape("features", array, (channels, None, None))
     if array.shape[1] == 0 or array.shape[2] == 0:
         raise ShapeError(f"features must be a non-empty (C, h, w) map, got {array.shape}")
+    if array.dtype == np.float32 and array.transpose(1, 2, 0).flags.c_contiguous:
+        # Channels-last memory ((h, w, C) row-major, torch.channels_last): kept as it is, no
+        # copy; the fusion reads only the sampled pixels' values.
+        return array
     # Finiteness is checked in Rust at the sampled pixels only (scanning every map here would
     # cost as much as the fusion itself; unsampled pixels do not affect the result).
     return float_array("features", array, array.shape, np.float32, finite=False)
+
+
+def _native_map(features: np.ndarray) -> tuple[np.ndarray, bool]:
+    """A :func:`_feature_map` result as the native methods take it.
+
+    The C-contiguous (C, h, w) map, or the (h, w, C) array of a channels-last one, and whether
+    it is channels-last.
+    """
+    if features.flags.c_contiguous:
+        return features, False
+    return features.transpose(1, 2, 0), True
 
 
 def _out_dtype(dtype: Any) -> np.dtype:
@@ -196,12 +215,80 @@ class FusionAccumulator:
         n = int(self._native.num_points)
         pixels = int_array("pixels", projection.pixels, (n, 2))
         w = None if weights is None else float_array("weights", weights, (n,))
+        native, channels_last = _native_map(_feature_map(features, int(self._native.channels)))
         self._native.add_view(
             pixels,
             projection.image_size,
-            _feature_map(features, int(self._native.channels)),
+            native,
             bilinear=sampling == "bilinear",
             weights=w,
+            channels_last=channels_last,
+        )
+
+    def add_from_camera(
+        self,
+        points: Any,
+        intrinsics: Any,
+        world_to_camera: Any,
+        image_size: Any,
+        features: Any,
+        *,
+        depth: Optional[Any] = None,
+        depth_scale: float = 1000.0,
+        relative_depth_tolerance: float = 0.25,
+        absolute_depth_tolerance: float = 0.0,
+        border: int = 0,
+        sampling: str = "nearest",
+    ) -> None:
+        """Projects and adds one view in one native call (the GIL is released while it runs).
+
+        The same result as :meth:`add` of :func:`ggsd.geom.project_points`'s projection with
+        these arguments, without the (N, 2) pixels in between; no weights (the paper's mean).
+        :func:`fuse` uses it when there is no ``weighting``.
+
+        Args:
+            points: (N, 3) float world coordinates of the accumulator's N points, metres.
+            intrinsics: (3, 3) K in pixels of ``image_size``, or ``(fx, fy, cx, cy)``.
+            world_to_camera: (4, 4) float affine world → camera matrix, metres.
+            image_size: ``(height, width)`` of the projection, pixels.
+            features: (C, h, w) float features of the view, covering ``image_size``'s field of
+                view (same aspect ratio within 2%).
+            depth: optional (height, width) depth image for the occlusion test (see
+                :func:`ggsd.geom.project_points`, as the tolerances and ``border``).
+            depth_scale: raw depth units per metre.
+            relative_depth_tolerance: occlusion tolerance as a fraction of the image depth.
+            absolute_depth_tolerance: occlusion tolerance in metres.
+            border: pixels cut at each image edge.
+            sampling: ``"nearest"`` or ``"bilinear"`` (see :func:`fuse`).
+
+        Raises:
+            ShapeError: wrong shapes, channels or aspect ratio.
+            GeomError: bad camera or depth arguments, non-finite points, a non-finite feature
+                at a sampled pixel. The accumulator is unchanged after an error.
+        """
+        if sampling not in ("nearest", "bilinear"):
+            raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
+        n = int(self._native.num_points)
+        # Finiteness is checked in Rust (once, with the projection).
+        array = float_array("points", points, (n, 3), np.float64, finite=False)
+        camera = _projection_arguments(
+            intrinsics,
+            world_to_camera,
+            image_size,
+            depth,
+            depth_scale,
+            relative_depth_tolerance,
+            absolute_depth_tolerance,
+            border,
+        )
+        native, channels_last = _native_map(_feature_map(features, int(self._native.channels)))
+        self._native.add_view_from_camera(
+            array,
+            *camera.positional,
+            native,
+            bilinear=sampling == "bilinear",
+            channels_last=channels_last,
+            **camera.options,
         )
 
     def result(self, dtype: Any = np.float16) -> FusedFeatures:
@@ -301,6 +388,22 @@ def fuse(
             if view.depth is None:
                 raise GeomError(f"view {index} has neither depth nor image_size")
             size = tuple(to_numpy(view.depth).shape)
+        if weighting is None:
+            # The paper's plain mean: projection and accumulation in one native call.
+            accumulator.add_from_camera(
+                array,
+                view.intrinsics,
+                view.world_to_camera,
+                size,
+                features,
+                depth=view.depth,
+                depth_scale=depth_scale,
+                relative_depth_tolerance=relative_depth_tolerance,
+                absolute_depth_tolerance=absolute_depth_tolerance,
+                border=border,
+                sampling=sampling,
+            )
+            continue
         projection = project_points(
             array,
             view.intrinsics,

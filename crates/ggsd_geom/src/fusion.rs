@@ -1,38 +1,56 @@
 //! Streaming multi-view feature fusion: the mean of a 2D teacher's per-pixel features over the
 //! views that see each point (OpenScene's fused features, GGSD paper §3.1).
 //!
-//! Entry point: [`FusionAccumulator`] — [`FusionAccumulator::add_view`] once per view (any
+//! Entry point: [`FusionAccumulator`] — [`FusionAccumulator::add_view`] (pixels from
+//! [`crate::project_points`]) or [`FusionAccumulator::add_view_from_camera`] (projection and
+//! sampling in one pass, without the `(N, 2)` pixels; the same result) once per view (any
 //! number of views, memory `O(points × channels)`), then [`FusionAccumulator::finish`].
 //! Optional extra: [`view_weights`] gives a view's built-in [`ViewWeighting`] (viewing angle,
 //! distance) for `add_view`'s weights; without weights the fusion is the paper's plain mean.
 //!
-//! Layout: feature maps are `(C, h, w)` row-major `f32` (PyTorch's CHW). Pixels come from
-//! [`crate::project_points`] at the projection image's resolution `(H, W)` and are mapped to the
-//! feature map by pixel centres: continuous feature coordinate `x_f = (x + 0.5)·w/W − 0.5`
-//! (`align_corners=False`, as `torch.nn.functional.interpolate`), then the nearest feature pixel
-//! or a bilinear blend of the four around it (clamped at the edges).
+//! Maps are `(C, h, w)` `f32`, in either memory [`Layout`]: channel planes (PyTorch's CHW, the
+//! teachers' output) or channels-last (`torch.channels_last`). Pixels at the projection image's
+//! resolution `(H, W)` are mapped to the feature map by pixel centres: continuous feature
+//! coordinate `x_f = (x + 0.5)·w/W − 0.5` (`align_corners=False`, as
+//! `torch.nn.functional.interpolate`), then the nearest feature pixel or a bilinear blend of the
+//! four around it (clamped at the edges).
 //!
-//! A view is added in two cache-friendly passes; each sum is written by exactly one task, in
-//! view order, so the result does not depend on the thread count:
+//! Each visible point's `C` sums (one contiguous row of the point-major `N × C` sums) get exactly
+//! one addition per view, of the same `f32` values whatever the layout or thread count, in view
+//! order: results are bitwise independent of both. A channels-first view is added in two passes,
+//! both visiting the samples in pixel order:
 //!
-//! 1. Gather, in parallel over groups of [`GROUP`] (16) channels: the visible points are visited
-//!    in pixel order, so each task reads its 16 feature planes forwards — 16 sequential streams,
-//!    which the hardware prefetcher follows, and every cache line of the map is fetched once —
-//!    and writes each point's 16 samples (one 64-byte line) into a group-major `M × 16` block of
-//!    a buffer kept between views. Non-finite samples are found here, before any sum changes.
-//! 2. Scatter, in parallel over fixed chunks of points: each visible point's `C` sums (one
-//!    contiguous row of the point-major `N × C` sums) get its `C / 16` buffer lines added.
+//! 1. Gather, in parallel over groups of [`GROUP`] (16) channels: each task reads its 16 feature
+//!    planes forwards — 16 sequential streams, which the hardware prefetcher follows, and every
+//!    cache line of the map is fetched at most once — and writes the samples' 16 values (one
+//!    64-byte line each) one after the other into its group-major block of a buffer kept between
+//!    views: a sequential write stream too. Non-finite samples are found here, before any sum
+//!    changes (errors leave the accumulator unchanged).
+//! 2. Scatter, in parallel over fixed chunks of samples: each sample's sums row gets its
+//!    `C / 16` buffer lines added; the buffer is read as `C / 16` sequential streams, the rows
+//!    (random, but `4·C` contiguous bytes each) once.
 //!
-//! No loop strides across channels of the map (its plane stride `h·w·4` bytes is a multiple of
-//! 4 KiB for common sizes, so channel-strided accesses all alias the same cache sets); the
-//! buffer's group blocks are padded by one line for the same reason. Traffic per view: the
-//! feature map once, the `M × C` sums of the visible points read and written, the `M × C` buffer
-//! written and read in order. Memory: `N × C` sums plus the buffer (`M ≤ N`), both on huge pages
-//! where available (`memory.rs`).
+//! Measured on the 2-core development VM (`benchmarks/bench_fusion.py`, 10k visible points of
+//! 200k, 512 × 240 × 320 maps): writing the buffer in point order instead (random lines) cost as
+//! much as reading the whole map; scattering in point order from a pixel-ordered buffer
+//! (random lines again) as much again. No loop strides across channels of the map (its plane
+//! stride `h·w·4` bytes is a multiple of 4 KiB for common sizes, so channel-strided accesses all
+//! alias the same cache sets: 2× slower measured); the buffer's group blocks are padded by one
+//! line for the same reason. Traffic per view: the map's sampled lines (most of the map), the
+//! `M × C` buffer written and read, the `M × C` sums of the visible points read and written.
+//!
+//! A channels-last view needs no buffer: a sample's `C` values are contiguous in the map, so a
+//! check pass reads the sampled pixels' rows (non-finite values → error, nothing changed) and the
+//! scatter reads them again and adds them to the sums rows — traffic `3 × M × C` values plus the
+//! rows read, instead of most of the map.
+//!
+//! Memory: `N × C` sums (faulted in in address order at creation: in random order it costs 6×
+//! more, see `memory.rs`) plus, for channels-first views, the buffer (`M ≤ N` lines per group),
+//! both on huge pages where available.
 
 use rayon::prelude::*;
 
-use crate::camera::Camera;
+use crate::camera::{visible_pixels, Camera, DepthTest};
 use crate::error::{check_finite, rows_of, GeomError, Result};
 use crate::parallel::CHUNK;
 use crate::{memory, parallel};
@@ -154,10 +172,10 @@ pub fn view_weights(
     Ok(weights)
 }
 
-/// A `(channels, height, width)` row-major feature map.
+/// A `(channels, height, width)` feature map.
 #[derive(Debug, Clone, Copy)]
 pub struct FeatureMap<'a> {
-    /// `channels × height × width` values.
+    /// `channels × height × width` values, in `layout` order.
     pub data: &'a [f32],
     /// C.
     pub channels: usize,
@@ -165,6 +183,18 @@ pub struct FeatureMap<'a> {
     pub height: usize,
     /// w, columns.
     pub width: usize,
+    /// How `data` is laid out in memory.
+    pub layout: Layout,
+}
+
+/// The memory order of a [`FeatureMap`]'s values (the map is `(C, h, w)` either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// `(C, h, w)` row-major: channel planes (PyTorch's default, the teachers' output).
+    ChannelsFirst,
+    /// `(h, w, C)` row-major: each pixel's channels contiguous (a `(C, h, w)` tensor in
+    /// `torch.channels_last` memory format). A view then reads only its sampled pixels' values.
+    ChannelsLast,
 }
 
 /// Channels per gather task: one 64-byte cache line of `f32` per point (see the module docs).
@@ -231,7 +261,7 @@ impl FusionAccumulator {
         Ok(Self {
             num_points,
             channels,
-            sums: memory::zeroed(len),
+            sums: memory::zeroed_resident(len),
             weights: vec![0.0; num_points],
             counts: vec![0; num_points],
             views: 0,
@@ -294,11 +324,88 @@ impl FusionAccumulator {
                 format!("{} values", pixels.len()),
             ));
         }
+        let scale = self.check_features(features, image_size)?;
+        let [big_h, big_w] = image_size;
+        if let Some(wts) = weights {
+            if wts.len() != n {
+                return Err(GeomError::shape(
+                    "weights",
+                    format!("({n},)"),
+                    format!("({},)", wts.len()),
+                ));
+            }
+            check_finite("weights", wts)?;
+            if let Some(i) = wts.iter().position(|&v| v < 0.0) {
+                return Err(GeomError::value(
+                    "weights",
+                    format!("must be >= 0, got {} at index {i}", wts[i]),
+                ));
+            }
+        }
+        if let Some(i) = (0..n).find(|&i| {
+            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+            r >= 0 && c >= 0 && (r as usize >= big_h || c as usize >= big_w)
+        }) {
+            return Err(GeomError::value(
+                "pixels",
+                format!(
+                    "row {i} = ({}, {}) is outside image_size {image_size:?}",
+                    pixels[2 * i],
+                    pixels[2 * i + 1]
+                ),
+            ));
+        }
+        let seen = (0..n).filter_map(|i| {
+            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+            let wt = weights.map_or(1.0, |wts| wts[i]);
+            (r >= 0 && c >= 0 && wt != 0.0).then_some((i, [r as usize, c as usize], wt))
+        });
+        self.add_samples(seen, scale, features, sampling)
+    }
+
+    /// [`Self::add_view`] of the points `points` (`(N, 3)` world metres) seen by `camera`, with
+    /// the occlusion test `depth` and the `border` of [`crate::project_points`], and without
+    /// weights: the same result as projecting first and adding the pixels, without the `(N, 2)`
+    /// pixels in between. `features` cover `camera.image_size`.
+    ///
+    /// Errors: those of [`crate::project_points`] and of [`Self::add_view`]; they leave the
+    /// accumulator unchanged.
+    pub fn add_view_from_camera(
+        &mut self,
+        points: &[f64],
+        camera: &Camera,
+        depth: Option<&DepthTest<'_>>,
+        border: usize,
+        features: &FeatureMap<'_>,
+        sampling: Sampling,
+    ) -> Result<()> {
+        let n = self.num_points;
+        if points.len() != 3 * n {
+            return Err(GeomError::shape(
+                "points",
+                format!("({n}, 3) (the accumulator's points)"),
+                format!("{} values", points.len()),
+            ));
+        }
+        let scale = self.check_features(features, camera.image_size)?;
+        let seen = visible_pixels(points, camera, depth, border)?;
+        let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
+        self.add_samples(samples, scale, features, sampling)
+    }
+
+    /// Checks `features` against the accumulator and the projection's `image_size`; the map's
+    /// `(h/H, w/W)` scale.
+    fn check_features(
+        &self,
+        features: &FeatureMap<'_>,
+        image_size: [usize; 2],
+    ) -> Result<[f64; 2]> {
         let FeatureMap {
             data,
             channels,
             height: h,
             width: w,
+            ..
         } = *features;
         if channels != self.channels {
             return Err(GeomError::shape(
@@ -329,57 +436,76 @@ impl FusionAccumulator {
                 format!("({channels}, {h}, {w})"),
             ));
         }
-        if let Some(wts) = weights {
-            if wts.len() != n {
-                return Err(GeomError::shape(
-                    "weights",
-                    format!("({n},)"),
-                    format!("({},)", wts.len()),
-                ));
-            }
-            check_finite("weights", wts)?;
-            if let Some(i) = wts.iter().position(|&v| v < 0.0) {
-                return Err(GeomError::value(
-                    "weights",
-                    format!("must be >= 0, got {} at index {i}", wts[i]),
-                ));
-            }
-        }
-        if let Some(i) = (0..n).find(|&i| {
-            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-            r >= 0 && c >= 0 && (r as usize >= big_h || c as usize >= big_w)
-        }) {
-            return Err(GeomError::value(
-                "pixels",
-                format!(
-                    "row {i} = ({}, {}) is outside image_size {image_size:?}",
-                    pixels[2 * i],
-                    pixels[2 * i + 1]
-                ),
-            ));
-        }
+        Ok([sy, sx])
+    }
+
+    /// Adds the samples `seen` — `(point, [row, col] at the projection resolution, weight > 0)`
+    /// in ascending point order, checked — of one view: the two passes of the module docs.
+    fn add_samples(
+        &mut self,
+        seen: impl Iterator<Item = (usize, [usize; 2], f32)>,
+        scale: [f64; 2],
+        features: &FeatureMap<'_>,
+        sampling: Sampling,
+    ) -> Result<()> {
         let mut samples = std::mem::take(&mut self.samples);
-        samples.fill(pixels, [sy, sx], [h, w], sampling, weights);
-        let needed = self.channels.div_ceil(GROUP) * block_len(samples.points.len());
-        if self.scratch.len() < needed {
-            // Reserved once for the most samples a view can have (M = N): a zeroed allocation is
-            // only address space until touched, so memory use stays that of the largest view
-            // so far, and no view ever pays for growing it (fresh pages are slow to touch).
-            self.scratch = memory::zeroed(self.channels.div_ceil(GROUP) * block_len(n));
-        }
-        let mut gathered = std::mem::take(&mut self.scratch);
-        let result = gather(&samples, features, &mut gathered[..needed]);
+        samples.fill(seen, scale, [features.height, features.width], sampling);
+        let result = match features.layout {
+            Layout::ChannelsFirst => self.add_channels_first(&samples, features),
+            Layout::ChannelsLast => {
+                let result = check_channels_last(&samples, features);
+                if result.is_ok() {
+                    self.scatter_channels_last(&samples, features);
+                }
+                result
+            }
+        };
         if result.is_ok() {
-            self.scatter(&samples.points, &gathered[..needed]);
             for (&p, &wt) in samples.points.iter().zip(&samples.view_weights) {
                 self.counts[p] += 1;
                 self.weights[p] += wt;
             }
             self.views += 1;
         }
-        self.scratch = gathered;
         self.samples = samples;
         result
+    }
+
+    /// Gather and scatter of a channels-first view (the module docs' two passes).
+    fn add_channels_first(&mut self, samples: &Samples, features: &FeatureMap<'_>) -> Result<()> {
+        let needed = self.channels.div_ceil(GROUP) * block_len(samples.points.len());
+        if self.scratch.len() < needed {
+            // Reserved once for the most samples a view can have (M = N): a zeroed allocation is
+            // only address space until touched, so memory use stays that of the largest view
+            // so far, and no view ever pays for growing it (fresh pages are slow to touch).
+            let n = self.num_points;
+            self.scratch = memory::zeroed(self.channels.div_ceil(GROUP) * block_len(n));
+        }
+        let mut gathered = std::mem::take(&mut self.scratch);
+        let result = gather(samples, features, &mut gathered[..needed]);
+        if result.is_ok() {
+            self.scatter(samples, &gathered[..needed]);
+        }
+        self.scratch = gathered;
+        result
+    }
+
+    /// Adds each sample of a channels-last view (checked by [`check_channels_last`]) straight
+    /// from the map: its `C` values are contiguous there as in its sums row.
+    fn scatter_channels_last(&mut self, samples: &Samples, features: &FeatureMap<'_>) {
+        let c = self.channels;
+        let mut rows = rows_in_pixel_order(&mut self.sums, c, samples);
+        parallel::install(|| {
+            rows.par_chunks_mut(SCATTER_SAMPLES).for_each(|rows| {
+                let mut values = vec![0.0; c];
+                for (j, row) in rows.iter_mut() {
+                    samples.values_channels_last(*j, features, &mut values);
+                    for (sum, value) in row.iter_mut().zip(&values) {
+                        *sum += value;
+                    }
+                }
+            });
+        });
     }
 
     /// The mean feature (weighted sum / weight sum) of every point seen at least once (with
@@ -419,44 +545,144 @@ impl FusionAccumulator {
                 .zip(seen.par_iter())
                 .with_min_len(64)
                 .for_each(|(out, &p)| {
-                    let total = self.weights[p];
-                    for (o, s) in out.iter_mut().zip(&self.sums[p * c..(p + 1) * c]) {
-                        *o = convert(s / total);
-                    }
+                    convert_row(
+                        out,
+                        &self.sums[p * c..(p + 1) * c],
+                        self.weights[p],
+                        &convert,
+                    );
                 });
         });
         Ok((features, mask))
     }
 
-    /// Adds the group-major gathered samples into the point-major sums (pass 2).
-    fn scatter(&mut self, points: &[usize], gathered: &[f32]) {
-        // Points per parallel task; fixed, so the split never depends on the thread count.
-        const POINTS: usize = 1024;
+    /// Adds the group-major gathered samples (in pixel order) into the point-major sums (pass
+    /// 2), visiting the samples in the same pixel order: the buffer is read as `C / 16`
+    /// sequential streams, and each sample's sums row is one contiguous `4·C`-byte run.
+    fn scatter(&mut self, samples: &Samples, gathered: &[f32]) {
         let c = self.channels;
-        let m = points.len();
+        let m = samples.points.len();
         if m == 0 {
             return;
         }
         let block = block_len(m);
+        let mut rows = rows_in_pixel_order(&mut self.sums, c, samples);
         parallel::install(|| {
-            self.sums
-                .par_chunks_mut(POINTS * c)
-                .enumerate()
-                .for_each(|(chunk, rows)| {
-                    let first = chunk * POINTS;
-                    let lo = points.partition_point(|&p| p < first);
-                    let hi = points.partition_point(|&p| p < first + POINTS);
-                    for (k, &p) in points.iter().enumerate().take(hi).skip(lo) {
-                        let row = &mut rows[(p - first) * c..(p - first + 1) * c];
-                        for (g, sums) in row.chunks_mut(GROUP).enumerate() {
-                            let line = &gathered[g * block + k * GROUP..][..sums.len()];
-                            for (sum, value) in sums.iter_mut().zip(line) {
-                                *sum += value;
-                            }
+            rows.par_chunks_mut(SCATTER_SAMPLES).for_each(|rows| {
+                for (j, row) in rows.iter_mut() {
+                    for (g, sums) in row.chunks_mut(GROUP).enumerate() {
+                        let line = &gathered[g * block + *j * GROUP..][..sums.len()];
+                        for (sum, value) in sums.iter_mut().zip(line) {
+                            *sum += value;
                         }
                     }
-                });
+                }
+            });
         });
+    }
+}
+
+/// Samples per parallel scatter task; fixed, so the split never depends on the thread count (it
+/// could not change the result anyway: every sums row receives exactly one sample per view).
+const SCATTER_SAMPLES: usize = 256;
+
+/// The `C`-value rows of `sums` (point-major) of the visible points, as `(j, row)` in pixel
+/// order: `j` indexes the samples in pixel order ([`Samples::pixel_order`]). The rows are split
+/// off in point order, then listed in pixel order.
+fn rows_in_pixel_order<'a>(
+    sums: &'a mut [f32],
+    c: usize,
+    samples: &Samples,
+) -> Vec<(usize, &'a mut [f32])> {
+    let mut by_sample: Vec<Option<&mut [f32]>> = Vec::with_capacity(samples.points.len());
+    let mut rest = sums;
+    let mut next = 0;
+    for &p in &samples.points {
+        let (row, tail) = rest[(p - next) * c..].split_at_mut(c);
+        by_sample.push(Some(row));
+        rest = tail;
+        next = p + 1;
+    }
+    samples
+        .pixel_order()
+        .enumerate()
+        .filter_map(|(j, k)| by_sample[k].take().map(|row| (j, row)))
+        .collect()
+}
+
+/// The first channel with a non-finite sample of a channels-last view, as an error.
+fn check_channels_last(samples: &Samples, features: &FeatureMap<'_>) -> Result<()> {
+    let c = features.channels;
+    let count = samples.nearest.len() + samples.bilinear.len();
+    let bad_channel = parallel::install(|| {
+        (0..count)
+            .into_par_iter()
+            .with_min_len(SCATTER_SAMPLES)
+            .fold(
+                || (vec![0.0; c], None::<usize>),
+                |(mut values, bad), j| {
+                    samples.values_channels_last(j, features, &mut values);
+                    // A branch-free test first (it vectorises); the position only when needed.
+                    let finite = values.iter().fold(true, |all, v| all & v.is_finite());
+                    let here = (!finite)
+                        .then(|| values.iter().position(|v| !v.is_finite()))
+                        .flatten();
+                    let bad = match (bad, here) {
+                        (Some(a), Some(b)) => Some(a.min(b)),
+                        (a, b) => a.or(b),
+                    };
+                    (values, bad)
+                },
+            )
+            .filter_map(|(_, bad)| bad)
+            .min()
+    });
+    match bad_channel {
+        None => Ok(()),
+        Some(channel) => Err(non_finite_feature(channel)),
+    }
+}
+
+/// The error for a non-finite sample in `channel`.
+fn non_finite_feature(channel: usize) -> GeomError {
+    GeomError::value(
+        "features",
+        format!("must be finite, found a non-finite value at a sampled pixel of channel {channel}"),
+    )
+}
+
+/// `out[i] = convert(sums[i] / total)`: one row of [`FusionAccumulator::finish`]'s means.
+///
+/// The baseline x86-64 target (SSE2) cannot vectorise the half conversion (it lacks blends and
+/// 32-bit vector multiplies), which then costs more than reading the sums; with AVX2 detected at
+/// run time the same code is compiled for it (same operations, so bitwise the same results).
+fn convert_row<T>(out: &mut [T], sums: &[f32], total: f32, convert: &impl Fn(f32) -> T) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: calling a `#[target_feature(enable = "avx2")]` function is sound exactly when
+        // the CPU supports AVX2, which was checked just above; the function has no other
+        // requirement (it is the safe loop below, compiled with AVX2 enabled).
+        #[allow(unsafe_code)]
+        unsafe {
+            convert_row_avx2(out, sums, total, convert);
+        }
+        return;
+    }
+    convert_row_portable(out, sums, total, convert);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn convert_row_avx2<T>(out: &mut [T], sums: &[f32], total: f32, convert: &impl Fn(f32) -> T) {
+    convert_row_portable(out, sums, total, convert);
+}
+
+// Always inlined, so that in `convert_row_avx2` the loop is compiled with AVX2.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn convert_row_portable<T>(out: &mut [T], sums: &[f32], total: f32, convert: &impl Fn(f32) -> T) {
+    for (o, &s) in out.iter_mut().zip(sums) {
+        *o = convert(s / total);
     }
 }
 
@@ -468,6 +694,7 @@ impl FusionAccumulator {
 /// subnormal halves are produced exactly by an f32 addition that aligns the significand (the FPU
 /// rounds ties to even).
 #[must_use]
+#[inline]
 pub fn f32_to_f16_bits(x: f32) -> u16 {
     const F32_INFTY: u32 = 255 << 23;
     // Largest f32 that rounds below the half infinity: (2 - 2^-11)·2^15 … as bits, 143 << 23.
@@ -536,10 +763,7 @@ fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) ->
     });
     match bad_channel {
         None => Ok(()),
-        Some(c) => Err(GeomError::value(
-            "features",
-            format!("must be finite, found a non-finite value at a sampled pixel of channel {c}"),
-        )),
+        Some(channel) => Err(non_finite_feature(channel)),
     }
 }
 
@@ -559,19 +783,19 @@ fn gather_group<const WIDTH: usize>(
         WIDTH
     };
     let mut finite = true;
+    // Line `j` of `out` is the `j`-th sample in pixel order: written sequentially.
+    let lines = out.chunks_exact_mut(GROUP);
     if samples.bilinear.is_empty() {
-        for &(i, k, wt) in &samples.nearest {
-            let row = &mut out[k * GROUP..k * GROUP + width];
-            for (t, o) in row.iter_mut().enumerate() {
+        for (&(i, _, wt), line) in samples.nearest.iter().zip(lines) {
+            for (t, o) in line[..width].iter_mut().enumerate() {
                 let value = wt * maps[t * plane + i];
                 finite &= value.is_finite();
                 *o = value;
             }
         }
     } else {
-        for &(taps, k, tw) in &samples.bilinear {
-            let row = &mut out[k * GROUP..k * GROUP + width];
-            for (t, o) in row.iter_mut().enumerate() {
+        for (&(taps, _, tw), line) in samples.bilinear.iter().zip(lines) {
+            for (t, o) in line[..width].iter_mut().enumerate() {
                 let map = &maps[t * plane..(t + 1) * plane];
                 let value = tw[0] * map[taps[0]]
                     + tw[1] * map[taps[1]]
@@ -586,33 +810,52 @@ fn gather_group<const WIDTH: usize>(
 }
 
 impl Samples {
-    /// Refills with the feature-map taps of the visible points of one view.
+    /// The `C` weighted values of the `j`-th sample in pixel order from a channels-last map:
+    /// the same operations, in the same order, as the channels-first gather (so the two layouts
+    /// give bitwise the same sums).
+    fn values_channels_last(&self, j: usize, features: &FeatureMap<'_>, out: &mut [f32]) {
+        let c = features.channels;
+        let map = features.data;
+        if self.bilinear.is_empty() {
+            let (i, _, wt) = self.nearest[j];
+            for (o, &x) in out.iter_mut().zip(&map[i * c..(i + 1) * c]) {
+                *o = wt * x;
+            }
+        } else {
+            let (taps, _, tw) = self.bilinear[j];
+            let [a, b, cc, d] = taps.map(|i| &map[i * c..(i + 1) * c]);
+            for (t, o) in out.iter_mut().enumerate() {
+                *o = tw[0] * a[t] + tw[1] * b[t] + tw[2] * cc[t] + tw[3] * d[t];
+            }
+        }
+    }
+
+    /// The sample index (into `points`) of each sample, in pixel order.
+    fn pixel_order(&self) -> impl Iterator<Item = usize> + '_ {
+        let nearest = self.nearest.iter().map(|&(_, k, _)| k);
+        let bilinear = self.bilinear.iter().map(|&(_, k, _)| k);
+        nearest.chain(bilinear)
+    }
+
+    /// Refills with the feature-map taps of the samples `seen` of one view (see
+    /// [`FusionAccumulator::add_samples`]).
     fn fill(
         &mut self,
-        pixels: &[i64],
+        seen: impl Iterator<Item = (usize, [usize; 2], f32)>,
         scale: [f64; 2],
         size: [usize; 2],
         sampling: Sampling,
-        weights: Option<&[f32]>,
     ) {
-        let n = pixels.len() / 2;
         let [h, w] = size;
         // Continuous feature coordinate of a pixel centre, clamped to the map's centres.
-        let coord =
-            |x: i64, s: f64, len: usize| ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64);
+        let coord = |x: usize, s: f64, len: usize| {
+            ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64)
+        };
         self.points.clear();
         self.view_weights.clear();
         self.nearest.clear();
         self.bilinear.clear();
-        for i in 0..n {
-            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-            if r < 0 || c < 0 {
-                continue;
-            }
-            let wt = weights.map_or(1.0, |wts| wts[i]);
-            if wt == 0.0 {
-                continue;
-            }
+        for (i, [r, c], wt) in seen {
             let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
             let k = self.points.len();
             self.points.push(i);
@@ -659,6 +902,7 @@ mod tests {
             channels: 2,
             height: 2,
             width: 2,
+            layout: Layout::ChannelsFirst,
         }
     }
 
@@ -805,6 +1049,7 @@ mod tests {
             channels: 2,
             height: 2,
             width: 2,
+            layout: Layout::ChannelsFirst,
         };
         assert!(acc
             .add_view(&[0, 0], [4, 8], &map, Sampling::Nearest, None)

@@ -1,7 +1,7 @@
 //! Integration tests of projection, fusion and mesh rendering against brute-force oracles.
 
 use ggsd_geom::{
-    project_points, Camera, Depth, DepthTest, FeatureMap, FusionAccumulator, MeshRaycaster,
+    project_points, Camera, Depth, DepthTest, FeatureMap, FusionAccumulator, Layout, MeshRaycaster,
     Sampling,
 };
 use proptest::prelude::*;
@@ -98,6 +98,53 @@ proptest! {
     }
 
     #[test]
+    fn fusion_from_camera_is_bitwise_fusion_of_projected_pixels(
+        poses in prop::collection::vec(
+            (prop::array::uniform3(-3.2f64..3.2), prop::array::uniform3(-1.0f64..1.0)), 1..4,
+        ),
+        coords in prop::collection::vec(-3.0f64..3.0, 600..1500),
+        bilinear in any::<bool>(),
+        with_depth in any::<bool>(),
+        border in 0usize..4,
+    ) {
+        let n = coords.len() / 3;
+        let points = &coords[..3 * n];
+        let (c, size) = (21usize, [24usize, 32usize]);
+        let k = [40.0, 0.3, 15.5, 0.0, 41.0, 11.5, 0.0, 0.0, 1.0];
+        let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
+        let depth: Vec<u16> = (0..size[0] * size[1]).map(|i| (500 + i * 7 % 3500) as u16).collect();
+        let test = DepthTest {
+            depth: Depth::Raw { values: &depth, scale: 1000.0 },
+            relative_tolerance: 0.25,
+            absolute_tolerance: 0.0,
+        };
+        let test = with_depth.then_some(&test);
+        let data: Vec<f32> = (0..c * 12 * 16).map(|i| ((i * 37 % 101) as f32).sin()).collect();
+        let map = FeatureMap { data: &data, channels: c, height: 12, width: 16, layout: Layout::ChannelsFirst };
+        let mut direct = FusionAccumulator::new(n, c).unwrap();
+        let mut projected = FusionAccumulator::new(n, c).unwrap();
+        for (angles, t) in &poses {
+            let m = pose(angles[0], angles[1], angles[2], [t[0], t[1], t[2] + 2.0]);
+            let cam = Camera::new(&k, &m, size).unwrap();
+            direct.add_view_from_camera(points, &cam, test, border, &map, sampling).unwrap();
+            let p = project_points(points, &cam, test, border).unwrap();
+            projected.add_view(&p.pixels, size, &map, sampling, None).unwrap();
+        }
+        prop_assert_eq!(direct.counts(), projected.counts());
+        prop_assert_eq!(direct.finish().unwrap(), projected.finish().unwrap());
+        // A non-finite feature at a sampled pixel: an error, nothing changes.
+        let cam = Camera::new(&k, &EYE, size).unwrap();
+        let bad = vec![f32::NAN; data.len()];
+        let bad = FeatureMap { data: &bad, ..map };
+        let before = direct.clone();
+        if project_points(points, &cam, test, border).unwrap().visible.contains(&true) {
+            prop_assert!(direct.add_view_from_camera(points, &cam, test, border, &bad, sampling).is_err());
+            prop_assert_eq!(direct.counts(), before.counts());
+            prop_assert_eq!(direct.finish().unwrap(), before.finish().unwrap());
+        }
+    }
+
+    #[test]
     fn fusion_matches_naive_mean(
         views in prop::collection::vec(
             (prop::collection::vec(-1i64..12, 40), prop::collection::vec(-5.0f32..5.0, 37 * 6 * 8)),
@@ -111,6 +158,7 @@ proptest! {
         let (n, size) = (20usize, [12usize, 16usize]);
         let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
         let mut acc = FusionAccumulator::new(n, c).unwrap();
+        let mut acc_last = FusionAccumulator::new(n, c).unwrap();
         let mut sums = vec![0.0f64; n * c];
         let mut counts = vec![0u32; n];
         for (raw, data) in &views {
@@ -120,8 +168,13 @@ proptest! {
                 .flat_map(|rc| if rc[0] < 0 { [-1, -1] } else { [rc[0], (rc[1] + 4).min(15)] })
                 .collect();
             let data = &data[..c * 48];
-            let map = FeatureMap { data, channels: c, height: 6, width: 8 };
+            let map = FeatureMap { data, channels: c, height: 6, width: 8, layout: Layout::ChannelsFirst };
             acc.add_view(&pixels, size, &map, sampling, None).unwrap();
+            // The same map in (h, w, C) memory order: bitwise the same sums.
+            let last: Vec<f32> =
+                (0..48).flat_map(|px| (0..c).map(move |ch| data[ch * 48 + px])).collect();
+            let last = FeatureMap { data: &last, layout: Layout::ChannelsLast, ..map };
+            acc_last.add_view(&pixels, size, &last, sampling, None).unwrap();
             for i in 0..n {
                 let (r, col) = (pixels[2 * i], pixels[2 * i + 1]);
                 if r < 0 {
@@ -149,6 +202,7 @@ proptest! {
         }
         let fused = acc.finish().unwrap();
         prop_assert_eq!(acc.counts(), &counts[..]);
+        prop_assert_eq!(&acc_last.finish().unwrap(), &fused);
         let mut row = 0;
         for i in 0..n {
             prop_assert_eq!(fused.mask[i], counts[i] > 0);
