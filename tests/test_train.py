@@ -129,3 +129,22 @@ def test_ddp_two_processes_match_one(tiny: Path, tmp_path: Path) -> None:
     for ha, hb in zip(a["history"], b["history"]):
         for term in ("pixel", "superpoint", "loss"):
             assert ha[term] == pytest.approx(hb[term], rel=1e-3), term
+
+
+@pytest.mark.parametrize("fresh", [True, False])
+def test_stage2_starts_with_fresh_adam_moments(tiny: Path, tmp_path: Path, fresh: bool) -> None:
+    from ggsd.train.engine import TrainState, _begin_stage2
+
+    config = _config(tiny, tmp_path / "run", f"train.stage2_fresh_optimizer={str(fresh).lower()}")
+    model = torch.nn.Linear(3, 2)
+    optimizer = torch.optim.Adam(model.parameters(), 1e-3)
+    model(torch.ones(4, 3)).sum().backward()
+    optimizer.step()
+    state = TrainState(model, optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1))
+    # Later stage-2 epochs (and resumed ones) keep the moments they have.
+    state.epoch = config.train.stage1_epochs + 1
+    _begin_stage2(state, config)
+    assert len(optimizer.state) == 2
+    state.epoch = config.train.stage1_epochs
+    _begin_stage2(state, config)
+    assert len(optimizer.state) == (0 if fresh else 2)

@@ -88,6 +88,10 @@ class TrainConfig:
     voting: bool = True  # superpoint majority vote of the pseudo-labels
     supervision: str = "ema"  # pseudo-label source: "ema", "frozen" (stage-1 model), "teacher" (2D)
     ema_momentum: float = 0.999  # EMA teacher: θ_ema ← m θ_ema + (1 − m) θ (paper: unstated)
+    # Stage 2 starts with fresh Adam moments (paper: unstated). L_sd's gradients (logits / τ)
+    # are ~100× stage 1's, and moments kept from stage 1 turn its first hundreds of steps into
+    # updates of several × lr in one direction.
+    stage2_fresh_optimizer: bool = True
     temperature: float = 0.01  # τ of L_sd
     weight_pixel: float = 1.0
     weight_superpoint: float = 1.0

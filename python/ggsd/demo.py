@@ -4,11 +4,11 @@
    teacher fused onto the points, VCCS superpoints): :mod:`ggsd.data.synthetic_teacher`.
 2. Trains the rows of the paper's Table 4 with the real training engine:
 
-   * *pixel-point distillation* (OpenScene): ``L_p`` only, for all epochs;
-   * *geometry guided distillation*: ``L_p + L_sp`` for all epochs;
-   * *GGSD*: ``L_p + L_sp`` for the stage-1 epochs, then + ``L_sd`` with EMA pseudo-labels voted
-     within superpoints — it shares its stage-1 run with the row above, which continues
-     without ``L_sd`` for the same number of epochs (same total epochs for every row).
+   * *pixel-point distillation* (OpenScene): ``L_p`` only, for the stage-1 epochs;
+   * *geometry guided distillation*: ``L_p + L_sp`` for the stage-1 epochs;
+   * *GGSD*: the geometry-guided model continued for the stage-2 epochs with ``L_d + L_sd``
+     (EMA pseudo-labels voted within superpoints) — the paper's protocol, whose GGSD trains
+     70 + 30 epochs against 70 for the rows above.
 3. Evaluates each on the validation scenes, plus the fused teacher itself ("2D fusion
    projection", its unseen points counted as wrong as in OpenScene's evaluation; the score on
    the seen points alone is printed too), prints the table and writes PLY/PNG renderings of a
@@ -49,7 +49,7 @@ class DemoSize:
 
 SIZES = {
     "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6),
-    "default": DemoSize(16, 4, 10_000, 15, 8),
+    "default": DemoSize(16, 8, 10_000, 20, 8),
     "large": DemoSize(48, 12, 20_000, 40, 20),
 }
 
@@ -132,7 +132,6 @@ def run_demo(
         f"train.stage1_epochs={size.stage1_epochs}",
         f"train.stage2_epochs={size.stage2_epochs}",
     ]
-    total = size.stage1_epochs + size.stage2_epochs
 
     def run(name: str, *overrides: str, resume_from: Optional[Path] = None) -> Config:
         out = output_dir / "runs" / name
@@ -154,18 +153,11 @@ def run_demo(
             model, _ = load_model(ckpt.last_path(config.experiment.output_dir))
         return evaluate(model, config, mode=mode, unseen=unseen, encoder=encoder, progress=False)
 
-    pixel = run(
-        "pixel_point",
-        "train.superpoint_loss=false",
-        f"train.stage1_epochs={total}",
-        "train.stage2_epochs=0",
-    )
-    ggsd_cfg = run("ggsd")
-    geometry = run(
-        "geometry_guided",
-        "train.self_distillation=false",
-        resume_from=ckpt.stage1_path(ggsd_cfg.experiment.output_dir),
-    )
+    # The paper's protocol (§4.1): every distillation row trains stage 1 for the same epochs;
+    # GGSD continues the geometry-guided model with the stage-2 epochs.
+    pixel = run("pixel_point", "train.superpoint_loss=false", "train.stage2_epochs=0")
+    geometry = run("geometry_guided", "train.stage2_epochs=0")
+    ggsd_cfg = run("ggsd", resume_from=ckpt.last_path(geometry.experiment.output_dir))
     rows = (
         ("2D fusion projection (teacher)", score(pixel, "fusion")),
         ("pixel-point distillation", score(pixel)),

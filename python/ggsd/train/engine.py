@@ -225,6 +225,9 @@ def train_one_epoch(
 
 def _begin_stage2(state: TrainState, config: Config) -> None:
     base = _unwrap(state.model)
+    if state.epoch == config.train.stage1_epochs and config.train.stage2_fresh_optimizer:
+        # The first stage-2 epoch (a run resumed later in stage 2 keeps its saved moments).
+        state.optimizer.state.clear()
     if state.ema is None and config.train.supervision == "ema":
         state.ema = ModelEMA(base, config.train.ema_momentum)
     if state.frozen is None and config.train.supervision == "frozen":
