@@ -1,9 +1,12 @@
 """The paper's Table 4 on the SYNTHETIC indoor benchmark: 2D fusion projection < pixel-point
 distillation < geometry guided distillation < GGSD, with each step's gain, measured in one run.
 
-    python benchmarks/bench_ablation.py [--size default|large|smoke] [--seed 0] [--output DIR]
+    python benchmarks/bench_ablation.py [--size benchmark|default|large|smoke] [--seed 0] [--output DIR]
 
-Same code path as `ggsd demo` (the real data writer, fusion, superpoints and training engine).
+Same code path as `ggsd demo` (the real data writer, fusion, superpoints and training engine). The
+default size is the benchmark's: the demo's data (16 train / 8 val rooms of 10k points) with 60
+stage-1 epochs per distillation row and 20 stage-2 epochs for GGSD (`ggsd demo --benchmark`);
+`--size default` is the 10-minute demo.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from ggsd.demo import SIZES, run_demo
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", choices=sorted(SIZES), default="default")
+    parser.add_argument("--size", choices=sorted(SIZES), default="benchmark")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", default="outputs/bench_ablation")
     args = parser.parse_args()

@@ -148,3 +148,14 @@ def test_stage2_starts_with_fresh_adam_moments(tiny: Path, tmp_path: Path, fresh
     state.epoch = config.train.stage1_epochs
     _begin_stage2(state, config)
     assert len(optimizer.state) == (0 if fresh else 2)
+
+
+def test_stage2_lr_scale_applies_from_the_first_stage2_step() -> None:
+    from ggsd.train.engine import lr_lambda
+
+    constant = lr_lambda("constant", 100, stage1_steps=60, stage2_scale=0.1)
+    assert [constant(s) for s in (0, 59, 60, 99)] == [1.0, 1.0, 0.1, 0.1]
+    poly = lr_lambda("poly", 100, stage1_steps=60, stage2_scale=0.5)
+    assert poly(59) == pytest.approx((1 - 59 / 100) ** 0.9)
+    assert poly(60) == pytest.approx(0.5 * (1 - 60 / 100) ** 0.9)
+    assert lr_lambda("constant", 100)(99) == 1.0  # no stage-2 scale by default

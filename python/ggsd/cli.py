@@ -23,6 +23,11 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
     )
     group = p.add_mutually_exclusive_group()
     group.add_argument("--smoke", action="store_true", help="a tiny run (about a minute)")
+    group.add_argument(
+        "--benchmark",
+        action="store_true",
+        help="the synthetic indoor benchmark: the default data, 60 + 20 epochs (~25 minutes)",
+    )
     group.add_argument("--large", action="store_true", help="a bigger run (tens of minutes)")
     p.add_argument("--output", default="outputs/demo", help="folder for data, runs and pictures")
     p.add_argument("--seed", type=int, default=0)
@@ -34,7 +39,16 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
 def _run_demo(args: argparse.Namespace) -> int:
     from ggsd.demo import SIZES, run_demo
 
-    size = SIZES["smoke" if args.smoke else "large" if args.large else "default"]
+    name = (
+        "smoke"
+        if args.smoke
+        else "benchmark"
+        if args.benchmark
+        else "large"
+        if args.large
+        else None
+    )
+    size = SIZES[name or "default"]
     result = run_demo(
         Path(args.output), size, seed=args.seed, progress=not args.quiet, reuse_data=not args.fresh
     )

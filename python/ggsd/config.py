@@ -92,6 +92,10 @@ class TrainConfig:
     # are ~100× stage 1's, and moments kept from stage 1 turn its first hundreds of steps into
     # updates of several × lr in one direction.
     stage2_fresh_optimizer: bool = True
+    # Stage 2's lr = lr × this (paper: one lr, 1e-4). L_sd's logits / τ make every Adam step
+    # follow the cross-entropy; a CPU-sized run that uses a higher stage-1 lr than the paper
+    # needs the smaller stage-2 step back.
+    stage2_lr_scale: float = 1.0
     temperature: float = 0.01  # τ of L_sd
     weight_pixel: float = 1.0
     weight_superpoint: float = 1.0
@@ -201,7 +205,7 @@ def _build(cls: type, table: dict[str, Any], prefix: str = "") -> Any:
 def _check_ranges(prefix: str, config: Any) -> None:
     positive = {
         "data": ("voxel_size",),
-        "train": ("batch_size", "lr", "temperature"),
+        "train": ("batch_size", "lr", "temperature", "stage2_lr_scale"),
         "eval": ("tta",),
     }.get(prefix, ())
     for name in positive:

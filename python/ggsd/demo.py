@@ -50,6 +50,9 @@ class DemoSize:
 SIZES = {
     "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6),
     "default": DemoSize(16, 8, 10_000, 20, 8),
+    # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's data, trained
+    # long enough for the students to learn the small classes (~22 minutes on 2 cores).
+    "benchmark": DemoSize(16, 8, 10_000, 60, 20),
     "large": DemoSize(48, 12, 20_000, 40, 20),
 }
 

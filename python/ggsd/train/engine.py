@@ -74,11 +74,20 @@ def seed_everything(seed: int, deterministic: bool) -> None:
         torch.backends.cudnn.benchmark = False
 
 
-def lr_lambda(schedule: str, total_steps: int) -> Callable[[int], float]:
-    """Multiplier of the base lr at a step: constant, or OpenScene's poly (power 0.9)."""
+def lr_lambda(
+    schedule: str, total_steps: int, stage1_steps: int = 0, stage2_scale: float = 1.0
+) -> Callable[[int], float]:
+    """Multiplier of the base lr at a step: constant, or OpenScene's poly (power 0.9).
+
+    Times ``stage2_scale`` from step ``stage1_steps`` on (stage 2).
+    """
+
+    def stage(step: int) -> float:
+        return stage2_scale if step >= stage1_steps else 1.0
+
     if schedule == "constant":
-        return lambda step: 1.0
-    return lambda step: max(0.0, 1.0 - step / max(1, total_steps)) ** 0.9
+        return stage
+    return lambda step: stage(step) * max(0.0, 1.0 - step / max(1, total_steps)) ** 0.9
 
 
 def stage_of(epoch: int, config: Config) -> int:
@@ -266,7 +275,9 @@ def _restore(state: TrainState, saved: dict[str, Any], config: Config) -> None:
     ckpt.set_rng_state(saved["rng"])
 
 
-def build_state(config: Config, info: distributed.DistInfo, total_steps: int) -> TrainState:
+def build_state(
+    config: Config, info: distributed.DistInfo, total_steps: int, stage1_steps: int = 0
+) -> TrainState:
     """Model (on ``info.device``, DDP-wrapped when distributed), optimiser and schedule."""
     torch.manual_seed(config.experiment.seed)
     model: nn.Module = build_model(config).to(info.device)
@@ -280,7 +291,10 @@ def build_state(config: Config, info: distributed.DistInfo, total_steps: int) ->
         model.parameters(), lr=config.train.lr, weight_decay=config.train.weight_decay
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lr_lambda(config.train.lr_schedule, total_steps)
+        optimizer,
+        lr_lambda(
+            config.train.lr_schedule, total_steps, stage1_steps, config.train.stage2_lr_scale
+        ),
     )
     return TrainState(model, optimizer, scheduler)
 
@@ -361,7 +375,9 @@ def train(
     )
     total_epochs = t.stage1_epochs + t.stage2_epochs
     steps_per_epoch = math.ceil(len(dataset) / info.world_size / local_batch)
-    state = build_state(config, info, total_epochs * steps_per_epoch)
+    state = build_state(
+        config, info, total_epochs * steps_per_epoch, t.stage1_epochs * steps_per_epoch
+    )
     collate_fn = functools.partial(
         collate,
         voxel_size=config.data.voxel_size,
