@@ -110,6 +110,12 @@ def test_visible_sampling_drops_hidden_surfaces() -> None:
     # Without the visibility test, the floor under the cube and the cube's bottom are sampled.
     everything = G.sample_surface(vertices, faces, 4000, np.random.default_rng(0))[0]
     assert under_cube(everything).sum() > 50
+    with pytest.raises(ConfigError, match="eyes"):
+        G.sample_visible_surface(vertices, faces, 10, np.zeros((0, 3)), rng)
+    with pytest.raises(Exception, match="eyes"):
+        G.sample_visible_surface(vertices, faces, 10, np.array([[0.0, np.nan, 1.0]]), rng)
+    with pytest.raises(Exception, match="eyes"):
+        G.sample_visible_surface(vertices, faces, 10, np.zeros((2, 2)), rng)
     # From inside the cube only its 6 m² of the 22 m² are in sight: one round of 2N candidates
     # cannot give N visible points.
     with pytest.raises(ConfigError, match="visible"):

@@ -22,6 +22,7 @@ from typing import Optional
 import numpy as np
 
 from ggsd import geom
+from ggsd._validate import float_array, positive_int
 from ggsd.data.labels import IGNORE_INDEX, get_label_set
 from ggsd.data.scene import Scene
 from ggsd.errors import ConfigError
@@ -468,11 +469,15 @@ def sample_visible_surface(
         As :func:`sample_surface`, for N visible points.
 
     Raises:
-        ConfigError: fewer than ``num_points`` visible points after ``max_rounds`` rounds (the
-            eyes see almost nothing of the mesh).
+        ConfigError: no eye, or fewer than ``num_points`` visible points after ``max_rounds``
+            rounds (the eyes see almost nothing of the mesh).
+        ShapeError, ValueError: ``eyes`` not (E, 3) finite floats; ``num_points`` < 1.
     """
+    num_points = positive_int("num_points", num_points)
+    eyes = float_array("eyes", eyes, (None, 3), np.float64)
+    if len(eyes) == 0:
+        raise ConfigError("eyes must hold at least one scanner position, got none")
     caster = geom.MeshRaycaster(vertices, faces)
-    eyes = np.asarray(eyes, np.float64).reshape(-1, 3)
     kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     total = 0
     for _ in range(max_rounds):
