@@ -527,6 +527,28 @@ class TestFusionAccumulator:
         np.testing.assert_array_equal(got.mask, want.mask)
         np.testing.assert_array_equal(got.counts, want.counts)
 
+    @pytest.mark.parametrize("dtype", [np.float16, np.float32])
+    def test_consumed_result_is_bitwise_the_result_and_uses_it_up(self, scene, dtype):
+        points, views = scene
+        acc = fusion.FusionAccumulator(len(points), 5)  # odd C: halves straddle words
+        for view in views:
+            acc.add_from_camera(
+                points, view.intrinsics, view.world_to_camera, SIZE, view.features, depth=view.depth
+            )
+        want = acc.result(dtype)
+        got = acc.result(dtype, consume=True)
+        assert got.features.dtype == dtype and got.features.shape == want.features.shape
+        bits = np.uint16 if dtype == np.float16 else np.uint32
+        np.testing.assert_array_equal(got.features.view(bits), want.features.view(bits))
+        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.counts, want.counts)
+        assert got.num_views == len(views)
+        view = views[0]
+        with pytest.raises(GeomError, match="create a new accumulator"):
+            acc.add_from_camera(points, view.intrinsics, view.world_to_camera, SIZE, view.features)
+        with pytest.raises(GeomError, match="create a new accumulator"):
+            acc.result(dtype)
+
     @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
     def test_add_from_camera_is_bitwise_add_of_the_projection(self, scene, sampling):
         points, views = scene

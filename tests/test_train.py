@@ -159,3 +159,11 @@ def test_stage2_lr_scale_applies_from_the_first_stage2_step() -> None:
     assert poly(59) == pytest.approx((1 - 59 / 100) ** 0.9)
     assert poly(60) == pytest.approx(0.5 * (1 - 60 / 100) ** 0.9)
     assert lr_lambda("constant", 100)(99) == 1.0  # no stage-2 scale by default
+    staged = lr_lambda("poly_per_stage", 100, stage1_steps=60, stage2_scale=0.5)
+    assert staged(0) == 1.0
+    assert staged(59) == pytest.approx((1 - 59 / 60) ** 0.9)
+    assert staged(60) == 0.5  # restarts at stage 2
+    assert staged(80) == pytest.approx(0.5 * (1 - 20 / 40) ** 0.9)
+    # A stage-1-only run decays the same way over its stage 1.
+    alone = lr_lambda("poly_per_stage", 60, stage1_steps=60)
+    assert [alone(i) for i in range(60)] == [staged(i) for i in range(60)]

@@ -81,7 +81,9 @@ class TrainConfig:
     stage2_epochs: int = 30  # + geometry guided self-distillation
     batch_size: int = 8  # scenes per step (global, across DDP processes)
     lr: float = 1e-4
-    lr_schedule: str = "constant"  # "constant" (paper: Adam 1e-4) or "poly" (OpenScene, power 0.9)
+    # "constant" (paper: Adam 1e-4), "poly" (OpenScene, power 0.9, over the whole run) or
+    # "poly_per_stage" (the poly decay within each stage, restarting at stage 2)
+    lr_schedule: str = "constant"
     weight_decay: float = 0.0
     superpoint_loss: bool = True  # L_sp (off: pixel-point distillation only, OpenScene)
     self_distillation: bool = True  # stage 2 L_sd (off: stage 2 continues L_d only)
@@ -146,7 +148,7 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "data.input_features": ("ones", "color"),
     "data.superpoints": ("vccs", "outdoor"),
     "text.encoder": ("clip", "minilm", "file"),
-    "train.lr_schedule": ("constant", "poly"),
+    "train.lr_schedule": ("constant", "poly", "poly_per_stage"),
     "train.supervision": ("ema", "frozen", "teacher"),
     "eval.mode": ("distill", "fusion", "ensemble"),
     "eval.unseen": ("miss", "skip"),

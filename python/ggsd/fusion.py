@@ -291,14 +291,28 @@ class FusionAccumulator:
             **camera.options,
         )
 
-    def result(self, dtype: Any = np.float16) -> FusedFeatures:
+    def result(self, dtype: Any = np.float16, *, consume: bool = False) -> FusedFeatures:
         """The mean features of the points seen so far (float16 or float32) and their mask.
 
+        Args:
+            dtype: float16 (OpenScene's files) or float32.
+            consume: write the result over the accumulator's own (N, C) float32 sums instead of
+                new memory (bitwise the same values). Faster for large scenes — a fresh result
+                array costs more to fault in than computing the means — but the accumulator is
+                then used up: adding views or taking another result raises ``GeomError``.
+                :func:`fuse` does this.
+
         Raises:
-            GeomError: no view was added.
+            GeomError: no view was added; the accumulator was consumed.
         """
+        half = _out_dtype(dtype) == np.float16
         mean: np.ndarray
-        if _out_dtype(dtype) == np.float16:
+        if consume:
+            words, mask = self._native.take_means(half)
+            shape = (int(mask.sum()), int(self._native.channels))
+            values = words.view(np.float16) if half else words
+            mean = values[: shape[0] * shape[1]].reshape(shape)
+        elif half:
             # Rounded in Rust (ties to even, exactly NumPy's astype), without an f32 copy.
             bits, mask = self._native.finish_half()
             mean = bits.view(np.float16)
@@ -431,7 +445,7 @@ def fuse(
         accumulator.add(projection, features, sampling=sampling, weights=weights)
     if accumulator is None:
         raise GeomError("views must contain at least one view, got none")
-    return accumulator.result(out_dtype)
+    return accumulator.result(out_dtype, consume=True)
 
 
 class FrameLike(Protocol):

@@ -46,7 +46,9 @@
 //!
 //! Memory: `N × C` sums (faulted in in address order at creation: in random order it costs 6×
 //! more, see `memory.rs`) plus, for channels-first views, the buffer (`M ≤ N` lines per group),
-//! both on huge pages where available.
+//! both on huge pages where available. [`FusionAccumulator::take_means`] writes the result over
+//! the sums (no second buffer of most of their size to fault in: measured 130–210 ms per 200k ×
+//! 512 scene, as much as 3–4 ms per view of the benchmark's 50).
 
 use rayon::prelude::*;
 
@@ -238,6 +240,8 @@ pub struct FusionAccumulator {
     /// The per-view group-major gather buffer, kept between views (fresh pages cost more than
     /// the gather itself); sized for `M = N`, of which only the largest view's part is touched.
     scratch: Vec<f32>,
+    /// Whether [`FusionAccumulator::take_means`] handed the sums to a result.
+    taken: bool,
 }
 
 /// The fused features of the points seen at least once.
@@ -267,6 +271,7 @@ impl FusionAccumulator {
             views: 0,
             samples: Samples::default(),
             scratch: Vec::new(),
+            taken: false,
         })
     }
 
@@ -400,6 +405,7 @@ impl FusionAccumulator {
         features: &FeatureMap<'_>,
         image_size: [usize; 2],
     ) -> Result<[f64; 2]> {
+        self.check_not_taken()?;
         let FeatureMap {
             data,
             channels,
@@ -524,11 +530,79 @@ impl FusionAccumulator {
         self.means(f32_to_f16_bits)
     }
 
+    /// [`Self::finish`] (`half = false`) or [`Self::finish_half`] (`half = true`), written over
+    /// the sums' own memory instead of a new buffer; the accumulator's sums are handed over, so
+    /// no further view can be added nor result taken (counts stay readable).
+    ///
+    /// Returns the words and the mask. The words hold the `(M, C)` means in row-major order:
+    /// `M·C` `f32`, or `M·C` halves packed two per word in memory order (the first of a pair at
+    /// the lower address; a last unpaired half is followed by zero bits), so that the buffer
+    /// reinterpreted as `u16` (e.g. a NumPy `.view(np.float16)`) reads them in order. Bitwise the
+    /// values of `finish`/`finish_half`.
+    ///
+    /// Why: the result is most of the sums' size (the seen points, half or full precision), and
+    /// a fresh buffer of that size costs more to fault in (the kernel zeroes every new page)
+    /// than computing the means. The rows are converted in ascending point order, each read into
+    /// a row-sized buffer first: its output lies at or before its own input (the `r`-th seen
+    /// point `p ≥ r` writes `(r + 1)·C` values or halves at most up to where row `p` starts,
+    /// for `p ≥ 1`), so no row is overwritten before it is read.
+    ///
+    /// Errors: no view was added; the sums were already taken.
+    pub fn take_means(&mut self, half: bool) -> Result<(Vec<f32>, Vec<bool>)> {
+        self.check_not_taken()?;
+        if self.views == 0 {
+            return Err(GeomError::value(
+                "views",
+                "must contain at least one view, got none",
+            ));
+        }
+        let c = self.channels;
+        let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
+        let mut words = std::mem::take(&mut self.sums);
+        self.scratch = Vec::new();
+        self.taken = true;
+        let mut row = vec![0.0_f32; c];
+        let mut halves = vec![0_u16; if half { c } else { 0 }];
+        let mut writer = HalfWriter::default();
+        let mut rank = 0;
+        for (p, _) in mask.iter().enumerate().filter(|(_, &seen)| seen) {
+            row.copy_from_slice(&words[p * c..(p + 1) * c]);
+            let total = self.weights[p];
+            if half {
+                convert_row(&mut halves, &row, total, &f32_to_f16_bits);
+                writer.write(&mut words, &halves);
+            } else {
+                convert_row(&mut words[rank * c..(rank + 1) * c], &row, total, &|x| x);
+            }
+            rank += 1;
+        }
+        let len = if half {
+            writer.finish(&mut words)
+        } else {
+            rank * c
+        };
+        words.truncate(len);
+        // Gives the tail back to the allocator (for large buffers an in-place `mremap`).
+        words.shrink_to_fit();
+        Ok((words, mask))
+    }
+
+    fn check_not_taken(&self) -> Result<()> {
+        if self.taken {
+            return Err(GeomError::value(
+                "accumulator",
+                "its sums were handed to a result (take_means); create a new accumulator",
+            ));
+        }
+        Ok(())
+    }
+
     /// The `(M, C)` means of the seen points, each converted by `convert`, and the mask.
     fn means<T: Copy + Default + Send>(
         &self,
         convert: impl Fn(f32) -> T + Sync,
     ) -> Result<(Vec<T>, Vec<bool>)> {
+        self.check_not_taken()?;
         if self.views == 0 {
             return Err(GeomError::value(
                 "views",
@@ -684,6 +758,53 @@ fn convert_row_portable<T>(out: &mut [T], sums: &[f32], total: f32, convert: &im
     for (o, &s) in out.iter_mut().zip(sums) {
         *o = convert(s / total);
     }
+}
+
+/// Writes a stream of halves into `f32` words from the start, two per word in memory order.
+#[derive(Debug, Default)]
+struct HalfWriter {
+    /// Words completed so far.
+    words: usize,
+    /// The first half of the next word, when one is waiting for its pair.
+    pending: Option<u16>,
+}
+
+impl HalfWriter {
+    fn write(&mut self, words: &mut [f32], halves: &[u16]) {
+        let mut rest = halves;
+        if let Some(first) = self.pending.take() {
+            let Some((&second, tail)) = rest.split_first() else {
+                self.pending = Some(first);
+                return;
+            };
+            words[self.words] = pack_halves(first, second);
+            self.words += 1;
+            rest = tail;
+        }
+        let pairs = rest.chunks_exact(2);
+        self.pending = pairs.remainder().first().copied();
+        let n = pairs.len();
+        for (word, pair) in words[self.words..self.words + n].iter_mut().zip(pairs) {
+            *word = pack_halves(pair[0], pair[1]);
+        }
+        self.words += n;
+    }
+
+    /// Flushes an unpaired last half (with zero bits after it); the number of words used.
+    fn finish(mut self, words: &mut [f32]) -> usize {
+        if let Some(first) = self.pending.take() {
+            words[self.words] = pack_halves(first, 0);
+            self.words += 1;
+        }
+        self.words
+    }
+}
+
+/// A word whose memory holds the half `first` then the half `second`, on any endianness.
+fn pack_halves(first: u16, second: u16) -> f32 {
+    let [a, b] = first.to_ne_bytes();
+    let [c, d] = second.to_ne_bytes();
+    f32::from_bits(u32::from_ne_bytes([a, b, c, d]))
 }
 
 /// IEEE 754 binary16 bits of `x`, rounding to nearest with ties to even (overflow gives ±inf,
@@ -934,6 +1055,104 @@ mod tests {
         assert_eq!(fused.mask, vec![true, false, true]);
         assert_eq!(fused.features, vec![1.0, 10.0, 5.5, 55.0]);
         assert_eq!(acc.counts(), &[1, 0, 2]);
+    }
+
+    /// Unpacks `take_means(true)`'s words into halves, in memory order.
+    fn unpack_halves(words: &[f32], len: usize) -> Vec<u16> {
+        let bytes: Vec<u8> = words
+            .iter()
+            .flat_map(|w| w.to_bits().to_ne_bytes())
+            .collect();
+        bytes
+            .chunks_exact(2)
+            .map(|b| u16::from_ne_bytes([b[0], b[1]]))
+            .take(len)
+            .collect()
+    }
+
+    #[test]
+    fn taken_means_equal_finish_bitwise_in_place() {
+        // Odd and even channel counts (halves straddling words), views that see every point
+        // (each row converted onto itself or its neighbour) and views that see few.
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = move |bound: u64| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state % bound
+        };
+        for (n, c, dense) in [
+            (1, 1, true),
+            (7, 3, true),
+            (40, 5, false),
+            (33, 16, false),
+            (64, 2, true),
+        ] {
+            let mut acc = FusionAccumulator::new(n, c).unwrap();
+            let (h, w) = (4, 6);
+            for _ in 0..3 {
+                let data: Vec<f32> = (0..c * h * w)
+                    .map(|_| (next(2001) as f32 - 1000.0) / 7.0)
+                    .collect();
+                let pixels: Vec<i64> = (0..n)
+                    .flat_map(|_| {
+                        if dense || next(3) == 0 {
+                            [next(h as u64) as i64, next(w as u64) as i64]
+                        } else {
+                            [-1, -1]
+                        }
+                    })
+                    .collect();
+                let features = FeatureMap {
+                    data: &data,
+                    channels: c,
+                    height: h,
+                    width: w,
+                    layout: Layout::ChannelsFirst,
+                };
+                acc.add_view(&pixels, [h, w], &features, Sampling::Nearest, None)
+                    .unwrap();
+            }
+            let full = acc.finish().unwrap();
+            let (half, half_mask) = acc.finish_half().unwrap();
+            let mut copy = acc.clone();
+            let (words, mask) = acc.take_means(false).unwrap();
+            assert_eq!(mask, full.mask);
+            assert_eq!(
+                words.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                full.features
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            );
+            let (words, mask) = copy.take_means(true).unwrap();
+            assert_eq!(mask, half_mask);
+            assert_eq!(words.len(), half.len().div_ceil(2));
+            assert_eq!(unpack_halves(&words, half.len()), half);
+            if half.len() % 2 == 1 {
+                assert_eq!(unpack_halves(&words, half.len() + 1)[half.len()], 0);
+            }
+            // Taken: counts stay, everything else is refused.
+            assert_eq!(copy.counts().len(), n);
+            assert!(copy.take_means(true).is_err());
+            assert!(copy.finish().is_err());
+            let empty = vec![0.0; c * 4];
+            let features = FeatureMap {
+                data: &empty,
+                channels: c,
+                height: 2,
+                width: 2,
+                layout: Layout::ChannelsFirst,
+            };
+            let err = copy
+                .add_view(&vec![-1; 2 * n], [2, 2], &features, Sampling::Nearest, None)
+                .unwrap_err();
+            assert!(err.to_string().contains("take_means"), "{err}");
+        }
+        assert!(FusionAccumulator::new(3, 2)
+            .unwrap()
+            .take_means(false)
+            .is_err());
     }
 
     #[test]

@@ -77,17 +77,29 @@ def seed_everything(seed: int, deterministic: bool) -> None:
 def lr_lambda(
     schedule: str, total_steps: int, stage1_steps: int = 0, stage2_scale: float = 1.0
 ) -> Callable[[int], float]:
-    """Multiplier of the base lr at a step: constant, or OpenScene's poly (power 0.9).
+    """Multiplier of the base lr at a step (0-based), times ``stage2_scale`` in stage 2.
 
-    Times ``stage2_scale`` from step ``stage1_steps`` on (stage 2).
+    ``"constant"``; ``"poly"``: OpenScene's ``(1 − step / total)^0.9`` over the whole run;
+    ``"poly_per_stage"``: the same decay within each stage, restarting at stage 2 — stage 1 then
+    ends converged whether or not a stage 2 follows, so a stage-1-only run (the ablation's
+    geometry-guided row) and the stage 1 of a two-stage run are the same model.
     """
 
     def stage(step: int) -> float:
         return stage2_scale if step >= stage1_steps else 1.0
 
+    def poly(step: int, steps: int) -> float:
+        return max(0.0, 1.0 - step / max(1, steps)) ** 0.9
+
     if schedule == "constant":
         return stage
-    return lambda step: stage(step) * max(0.0, 1.0 - step / max(1, total_steps)) ** 0.9
+    if schedule == "poly_per_stage":
+        return lambda step: (
+            poly(step, stage1_steps)
+            if step < stage1_steps
+            else stage2_scale * poly(step - stage1_steps, total_steps - stage1_steps)
+        )
+    return lambda step: stage(step) * poly(step, total_steps)
 
 
 def stage_of(epoch: int, config: Config) -> int:

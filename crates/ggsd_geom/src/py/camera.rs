@@ -290,6 +290,20 @@ impl FusionAccumulator {
         Ok((matrix(py, half, inner.channels())?, vector(py, mask)))
     }
 
+    /// `(words (K,) float32, mask (N,) bool)`: `finish` (`half=False`, `K = M·C`) or
+    /// `finish_half` (`half=True`, `M·C` halves packed two per word in memory order, so that
+    /// `words.view(np.float16)[:M·C]` reads them) written over the sums' memory, which the
+    /// result takes over: afterwards only `counts` works.
+    fn take_means<'py>(
+        &mut self,
+        py: Python<'py>,
+        half: bool,
+    ) -> PyResult<(Array1<'py, f32>, Array1<'py, bool>)> {
+        let inner = &mut self.inner;
+        let (words, mask) = detached(py, || inner.take_means(half))?;
+        Ok((vector(py, words), vector(py, mask)))
+    }
+
     /// (N,) int64 number of views that saw each point.
     fn counts<'py>(&self, py: Python<'py>) -> Array1<'py, i64> {
         vector(
