@@ -30,6 +30,8 @@ def test_overrides_parse_as_toml():
         ("train.batch_size=2.5", "train.batch_size must be an integer"),
         ("train.supervision=student", "must be one of ema, frozen, teacher"),
         ("train.ema_momentum=1.0", "ema_momentum"),
+        ("train.lr_decay_fraction=0", r"lr_decay_fraction must be in \(0, 1\]"),
+        ("train.lr_schedule=cosine", "must be one of constant, poly, poly_per_stage"),
         ("noequals", "section.key=value"),
     ],
 )

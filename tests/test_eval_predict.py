@@ -117,3 +117,21 @@ def test_demo_smoke(tmp_path: Path, capsys) -> None:
         assert row in printed
     assert "SYNTHETIC" in printed
     assert list((tmp_path / "pictures").glob("*.png"))
+
+
+def test_demo_trains_stage1_rows_one_by_one_when_not_parallel(tmp_path: Path, monkeypatch) -> None:
+    import ggsd.demo as demo
+    from ggsd.config import load_config
+
+    calls = []
+    monkeypatch.setattr(demo, "train", lambda config, **kw: calls.append(config))
+    configs = tuple(
+        load_config(None, [f'experiment.output_dir="{tmp_path / name}"', "train.stage1_epochs=3"])
+        for name in ("a", "b")
+    )
+    demo._train_side_by_side(configs, progress=False, parallel=False)
+    assert calls == list(configs)
+    # The parallel path's progress counts the epochs each run has logged.
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / demo.METRICS).write_text('{"epoch": 1}\n{"epoch": 2}\n')
+    assert [demo._epochs_done(c) for c in configs] == [2, 0]

@@ -167,3 +167,15 @@ def test_stage2_lr_scale_applies_from_the_first_stage2_step() -> None:
     # A stage-1-only run decays the same way over its stage 1.
     alone = lr_lambda("poly_per_stage", 60, stage1_steps=60)
     assert [alone(i) for i in range(60)] == [staged(i) for i in range(60)]
+    assert alone(60) == 0.0  # the lr logged after the last step
+    # Constant, then the decay over the last quarter of each stage.
+    late = lr_lambda(
+        "poly_per_stage", 100, stage1_steps=60, decay_fraction=0.25, stage2_decay_fraction=0.25
+    )
+    assert [late(i) for i in (0, 44, 45)] == [1.0, 1.0, 1.0]
+    assert late(46) == pytest.approx((1 - 1 / 15) ** 0.9)
+    assert late(59) == pytest.approx((1 - 14 / 15) ** 0.9)
+    assert [late(i) for i in (60, 89, 90)] == [1.0, 1.0, 1.0]
+    assert late(99) == pytest.approx((1 - 9 / 10) ** 0.9)
+    mixed = lr_lambda("poly_per_stage", 100, stage1_steps=60, decay_fraction=0.25)
+    assert mixed(45) == 1.0 and mixed(61) == pytest.approx((1 - 1 / 40) ** 0.9)

@@ -82,8 +82,12 @@ class TrainConfig:
     batch_size: int = 8  # scenes per step (global, across DDP processes)
     lr: float = 1e-4
     # "constant" (paper: Adam 1e-4), "poly" (OpenScene, power 0.9, over the whole run) or
-    # "poly_per_stage" (the poly decay within each stage, restarting at stage 2)
+    # "poly_per_stage": constant, then the poly decay to 0 over the last lr_decay_fraction of
+    # stage 1; stage 2 restarts at lr × stage2_lr_scale and decays over its last
+    # stage2_lr_decay_fraction
     lr_schedule: str = "constant"
+    lr_decay_fraction: float = 1.0
+    stage2_lr_decay_fraction: float = 1.0
     weight_decay: float = 0.0
     superpoint_loss: bool = True  # L_sp (off: pixel-point distillation only, OpenScene)
     self_distillation: bool = True  # stage 2 L_sd (off: stage 2 continues L_d only)
@@ -214,6 +218,9 @@ def _check_ranges(prefix: str, config: Any) -> None:
         if getattr(config, name) <= 0:
             raise ConfigError(f"{prefix}.{name} must be > 0, got {getattr(config, name)}")
     if prefix == "train":
+        for name in ("lr_decay_fraction", "stage2_lr_decay_fraction"):
+            if not 0.0 < getattr(config, name) <= 1.0:
+                raise ConfigError(f"train.{name} must be in (0, 1], got {getattr(config, name)}")
         if not 0.0 <= config.ema_momentum < 1.0:
             raise ConfigError(f"train.ema_momentum must be in [0, 1), got {config.ema_momentum}")
         if config.stage1_epochs < 0 or config.stage2_epochs < 0:

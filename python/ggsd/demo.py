@@ -14,11 +14,19 @@
    the seen points alone is printed too), prints the table and writes PLY/PNG renderings of a
    validation scene.
 
+The pixel-point and geometry-guided rows are independent: on a CPU with several cores they
+train at the same time in two processes, each on half the cores (small sparse convolutions use
+a second thread poorly: measured on 2 cores, two 1-thread runs side by side took 13 s/epoch each
+against ~17 s/epoch for one 2-thread run), and GGSD continues in this process.
+
 Everything is synthetic and says so; no number printed here is a ScanNet result.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import multiprocessing
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -26,6 +34,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from ggsd.config import Config, load_config
 from ggsd.eval.evaluate import EvalReport, evaluate
@@ -66,6 +75,9 @@ class DemoResult:
     pictures: tuple[Path, ...]
     seconds: float
     fusion_seen: Optional[EvalReport] = None  # the teacher scored on the points it sees only
+    # The geometry-guided model trained for the stage-2 epochs without L_sd (GGSD's control).
+    control: Optional[EvalReport] = None
+    stage2_epochs: int = 0
 
     def table(self) -> str:
         """The table the demo prints."""
@@ -89,6 +101,13 @@ class DemoResult:
                 s = self.fusion_seen.scores
                 note += f"; on the seen points alone: {100 * s.miou:.1f} / {100 * s.macc:.1f}"
             lines.append(note + ")")
+        if self.control is not None:
+            c, ggsd = self.control.scores, self.rows[-1][1].scores
+            lines.append(
+                f"(control, not a row of the paper: the geometry-guided model trained the same "
+                f"{self.stage2_epochs} stage-2 epochs without L_sd: {100 * c.miou:.1f} / "
+                f"{100 * c.macc:.1f}; GGSD − control {100 * (ggsd.miou - c.miou):+.1f} mIoU)"
+            )
         return "\n".join(lines)
 
 
@@ -100,8 +119,13 @@ def run_demo(
     progress: bool = True,
     config_path: Path = CONFIG,
     reuse_data: bool = True,
+    parallel: Optional[bool] = None,
 ) -> DemoResult:
-    """Runs the demo into ``output_dir`` and returns its table."""
+    """Runs the demo into ``output_dir`` and returns its table.
+
+    ``parallel``: train the two stage-1 rows side by side in two processes (default: when the
+    training device is the CPU and it has at least 2 cores).
+    """
     from ggsd.data.synthetic_teacher import write_synthetic_dataset
     from ggsd.text import MiniLMTextEncoder
 
@@ -136,16 +160,16 @@ def run_demo(
         f"train.stage2_epochs={size.stage2_epochs}",
     ]
 
-    def run(name: str, *overrides: str, resume_from: Optional[Path] = None) -> Config:
+    def prepare(name: str, *overrides: str, resume_from: Optional[Path] = None) -> Config:
         out = output_dir / "runs" / name
         config = load_config(config_path, [*common, f'experiment.output_dir="{out}"', *overrides])
+        # No checkpoint or metrics of an earlier demo in this folder (the metrics count the
+        # epochs of this run for the progress bar).
+        for stale in (ckpt.last_path(out), out / METRICS):
+            stale.unlink(missing_ok=True)
         if resume_from is not None:
             (out / "checkpoints").mkdir(parents=True, exist_ok=True)
             shutil.copyfile(resume_from, ckpt.last_path(out))
-        elif ckpt.last_path(out).is_file():
-            ckpt.last_path(out).unlink()
-        print(f"training: {name}", flush=True)
-        train(config, resume=resume_from is not None, progress=progress)
         return config
 
     def score(config: Config, mode: str = "distill", unseen: str = "miss") -> EvalReport:
@@ -158,9 +182,15 @@ def run_demo(
 
     # The paper's protocol (§4.1): every distillation row trains stage 1 for the same epochs;
     # GGSD continues the geometry-guided model with the stage-2 epochs.
-    pixel = run("pixel_point", "train.superpoint_loss=false", "train.stage2_epochs=0")
-    geometry = run("geometry_guided", "train.stage2_epochs=0")
-    ggsd_cfg = run("ggsd", resume_from=ckpt.last_path(geometry.experiment.output_dir))
+    pixel = prepare("pixel_point", "train.superpoint_loss=false", "train.stage2_epochs=0")
+    geometry = prepare("geometry_guided", "train.stage2_epochs=0")
+    _train_side_by_side((pixel, geometry), progress, parallel)
+    stage1 = ckpt.last_path(geometry.experiment.output_dir)
+    ggsd_cfg = prepare("ggsd", resume_from=stage1)
+    # The control: the same stage-2 epochs and schedule without L_sd, so that the table can
+    # say how much of GGSD's step is self-distillation and how much is more training.
+    control = prepare("stage2_control", "train.self_distillation=false", resume_from=stage1)
+    _train_side_by_side((ggsd_cfg, control), progress, parallel, resume=True)
     rows = (
         ("2D fusion projection (teacher)", score(pixel, "fusion")),
         ("pixel-point distillation", score(pixel)),
@@ -169,7 +199,68 @@ def run_demo(
     )
     pictures = _pictures(ggsd_cfg, output_dir / "pictures", encoder)
     seen = score(pixel, "fusion", unseen="skip")
-    return DemoResult(rows, output_dir, pictures, time.perf_counter() - start, seen)
+    return DemoResult(
+        rows,
+        output_dir,
+        pictures,
+        time.perf_counter() - start,
+        seen,
+        score(control),
+        size.stage2_epochs,
+    )
+
+
+METRICS = "metrics.jsonl"
+
+
+def _train_side_by_side(
+    configs: tuple[Config, ...], progress: bool, parallel: Optional[bool], resume: bool = False
+) -> None:
+    """Trains independent runs, in parallel processes on a multi-core CPU, else one by one."""
+    cores = os.cpu_count() or 1
+    if parallel is None:
+        parallel = cores >= 2 and _device_is_cpu(configs[0])
+    if not parallel:
+        for config in configs:
+            print(f"training: {Path(config.experiment.output_dir).name}", flush=True)
+            train(config, resume=resume, progress=progress)
+        return
+    names = " and ".join(Path(c.experiment.output_dir).name for c in configs)
+    threads = max(1, cores // len(configs))
+    print(f"training: {names}, side by side ({threads} thread(s) each)", flush=True)
+    # Resumed runs continue from the end of stage 1.
+    total = sum(c.train.stage2_epochs + (0 if resume else c.train.stage1_epochs) for c in configs)
+    # spawn: a fresh interpreter per run (forking a process that holds torch's thread pools is
+    # unsafe).
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(len(configs), mp_context=context) as pool:
+        futures = [pool.submit(_train_worker, config, threads, resume) for config in configs]
+        with tqdm(total=total, desc="epochs", unit="epoch", disable=not progress) as bar:
+            while not all(f.done() for f in futures):
+                concurrent.futures.wait(futures, timeout=1.0)
+                bar.update(sum(_epochs_done(c) for c in configs) - bar.n)
+        for future in futures:
+            future.result()  # re-raises a worker's exception here
+
+
+def _train_worker(config: Config, threads: int, resume: bool) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    train(config, resume=resume, progress=False)
+
+
+def _epochs_done(config: Config) -> int:
+    """Epochs logged so far by a run (its metrics file, rewritten atomically, has one line each)."""
+    path = Path(config.experiment.output_dir) / METRICS
+    return len(path.read_text().splitlines()) if path.is_file() else 0
+
+
+def _device_is_cpu(config: Config) -> bool:
+    import torch
+
+    device = config.experiment.device
+    return device == "cpu" or (device == "auto" and not torch.cuda.is_available())
 
 
 def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:

@@ -336,6 +336,7 @@ def write_synthetic_dataset(
     image_size: tuple[int, int] = (120, 160),
     noise: Optional[TeacherNoise] = None,
     superpoint_voxel_size: float = 0.1,
+    superpoint_color_weight: float = 1.0,
     ceiling: bool = False,
     seed: int = 0,
     progress: bool = True,
@@ -354,7 +355,13 @@ def write_synthetic_dataset(
     spacing, or the 26-neighbour adjacency falls apart and superpoints stop following surfaces.
     The default 0.1 suits the benchmark's 10k–20k-point rooms (5–9 cm spacing): on 10k-point
     rooms the superpoints' label purity is 0.95 at 0.1 m against 0.90 at 0.05 m; the paper's
-    0.02 m is for ScanNet's 2–4 cm vertex spacing.
+    0.02 m is for ScanNet's 2–4 cm vertex spacing. ``superpoint_color_weight`` is VCCS's
+    ``w_color``: doors, windows and pictures lie in their wall's plane and differ from it only in
+    colour. Measured on the benchmark's 16 training rooms, with the generator's normals: purity
+    0.957 at ``w_color`` 0.2 (PCL's default) against 0.967 at 1.0, and the superpoint vote of a
+    60-epoch geometry-guided model's predictions — stage 2's pseudo-labels — loses 1.4 mIoU
+    against its raw argmax at 0.2 (55.9 → 54.5: door 77.7 → 68.3, window 83.2 → 71.4) but gains
+    1.0 at 1.0 (→ 56.9).
     """
     root = Path(root)
     teacher = SimulatedTeacher(encoder, noise or TeacherNoise())
@@ -373,8 +380,19 @@ def write_synthetic_dataset(
             synthetic, teacher, num_frames=num_frames, image_size=image_size, seed=scene_seed
         )
         write_fused_features(features_path(root, DATASET, TEACHER, name, 0), features, mask)
-        params = {"method": "vccs", "voxel_size": superpoint_voxel_size, "seed_spacing": 0.5}
-        ids = geom.vccs(scene.points, scene.colors, scene.normals, voxel_size=superpoint_voxel_size)
+        params = {
+            "method": "vccs",
+            "voxel_size": superpoint_voxel_size,
+            "seed_spacing": 0.5,
+            "w_color": superpoint_color_weight,
+        }
+        ids = geom.vccs(
+            scene.points,
+            scene.colors,
+            scene.normals,
+            voxel_size=superpoint_voxel_size,
+            w_color=superpoint_color_weight,
+        )
         write_superpoints(superpoints_path(root, DATASET, name), ids, params)
         names[split].append(name)
         coverage.append(float(mask.mean()))

@@ -75,14 +75,21 @@ def seed_everything(seed: int, deterministic: bool) -> None:
 
 
 def lr_lambda(
-    schedule: str, total_steps: int, stage1_steps: int = 0, stage2_scale: float = 1.0
+    schedule: str,
+    total_steps: int,
+    stage1_steps: int = 0,
+    stage2_scale: float = 1.0,
+    decay_fraction: float = 1.0,
+    stage2_decay_fraction: float = 1.0,
 ) -> Callable[[int], float]:
     """Multiplier of the base lr at a step (0-based), times ``stage2_scale`` in stage 2.
 
     ``"constant"``; ``"poly"``: OpenScene's ``(1 − step / total)^0.9`` over the whole run;
-    ``"poly_per_stage"``: the same decay within each stage, restarting at stage 2 — stage 1 then
-    ends converged whether or not a stage 2 follows, so a stage-1-only run (the ablation's
-    geometry-guided row) and the stage 1 of a two-stage run are the same model.
+    ``"poly_per_stage"``: within each stage, constant and then that decay to 0 over the stage's
+    last ``decay_fraction`` (stage 1) or ``stage2_decay_fraction`` (stage 2) of steps,
+    restarting at stage 2. Stage 1 then ends converged whether or not a stage 2 follows, so a
+    stage-1-only run (the ablation's geometry-guided row) and the stage 1 of a two-stage run are
+    the same model.
     """
 
     def stage(step: int) -> float:
@@ -91,13 +98,18 @@ def lr_lambda(
     def poly(step: int, steps: int) -> float:
         return max(0.0, 1.0 - step / max(1, steps)) ** 0.9
 
+    def cooled(step: int, steps: int, fraction: float) -> float:
+        decay = max(1, round(fraction * steps))
+        return poly(max(0, step - (steps - decay)), decay)
+
     if schedule == "constant":
         return stage
     if schedule == "poly_per_stage":
         return lambda step: (
-            poly(step, stage1_steps)
-            if step < stage1_steps
-            else stage2_scale * poly(step - stage1_steps, total_steps - stage1_steps)
+            cooled(step, stage1_steps, decay_fraction)
+            if step < stage1_steps or total_steps <= stage1_steps
+            else stage2_scale
+            * cooled(step - stage1_steps, total_steps - stage1_steps, stage2_decay_fraction)
         )
     return lambda step: stage(step) * poly(step, total_steps)
 
@@ -305,7 +317,12 @@ def build_state(
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer,
         lr_lambda(
-            config.train.lr_schedule, total_steps, stage1_steps, config.train.stage2_lr_scale
+            config.train.lr_schedule,
+            total_steps,
+            stage1_steps,
+            config.train.stage2_lr_scale,
+            config.train.lr_decay_fraction,
+            config.train.stage2_lr_decay_fraction,
         ),
     )
     return TrainState(model, optimizer, scheduler)
