@@ -4,7 +4,7 @@ distillation < geometry guided distillation < GGSD, with each step's gain, measu
     python benchmarks/bench_ablation.py [--size benchmark|default|large|smoke] [--seed 0] [--output DIR]
 
 Same code path as `ggsd demo` (the real data writer, fusion, superpoints and training engine). The
-default size is the benchmark's: the demo's data (16 train / 8 val rooms of 10k points) with 60
+default size is the benchmark's: the demo's data (16 train / 8 val rooms of 10k points) with 80
 stage-1 epochs per distillation row and 20 stage-2 epochs for GGSD (`ggsd demo --benchmark`);
 `--size default` is the 10-minute demo.
 """

@@ -116,6 +116,7 @@ def test_demo_smoke(tmp_path: Path, capsys) -> None:
     for row in ("2D fusion projection", "pixel-point distillation", "geometry guided", "GGSD"):
         assert row in printed
     assert "SYNTHETIC" in printed
+    assert "control, not a row of the paper" in printed and "GGSD − control" in printed
     assert list((tmp_path / "pictures").glob("*.png"))
 
 

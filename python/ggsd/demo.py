@@ -58,10 +58,11 @@ class DemoSize:
 
 SIZES = {
     "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6),
-    "default": DemoSize(16, 8, 10_000, 20, 8),
-    # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's data, trained
-    # long enough for the students to learn the small classes (~22 minutes on 2 cores).
-    "benchmark": DemoSize(16, 8, 10_000, 60, 20),
+    # Under 10 minutes on 2 cores (the stage-1 rows side by side, ~10 s per epoch each).
+    "default": DemoSize(16, 8, 10_000, 30, 10),
+    # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's data, with a
+    # stage 1 long enough to converge (~22 minutes on 2 cores); stage 2's self-training needs it.
+    "benchmark": DemoSize(16, 8, 10_000, 80, 20),
     "large": DemoSize(48, 12, 20_000, 40, 20),
 }
 
