@@ -542,10 +542,11 @@ impl FusionAccumulator {
     ///
     /// Why: the result is most of the sums' size (the seen points, half or full precision), and
     /// a fresh buffer of that size costs more to fault in (the kernel zeroes every new page)
-    /// than computing the means. The rows are converted in ascending point order, each read into
-    /// a row-sized buffer first: its output lies at or before its own input (the `r`-th seen
-    /// point `p ≥ r` writes `(r + 1)·C` values or halves at most up to where row `p` starts,
-    /// for `p ≥ 1`), so no row is overwritten before it is read.
+    /// than computing the means. The seen rows are converted in blocks of [`TAKE_ROWS`], in
+    /// parallel into a block-sized buffer, which is then copied to its place: the `r`-th seen
+    /// point `p ≥ r` goes to values (or halves) `r·C..(r + 1)·C`, so a block of ranks `a..b`
+    /// lands before word `b·C`, where the rows of the later blocks (points `≥ b`) start, and no
+    /// row is overwritten before it is read.
     ///
     /// Errors: no view was added; the sums were already taken.
     pub fn take_means(&mut self, half: bool) -> Result<(Vec<f32>, Vec<bool>)> {
@@ -561,20 +562,25 @@ impl FusionAccumulator {
         let mut words = std::mem::take(&mut self.sums);
         self.scratch = Vec::new();
         self.taken = true;
-        let mut row = vec![0.0_f32; c];
-        let mut halves = vec![0_u16; if half { c } else { 0 }];
+        let seen: Vec<usize> = (0..self.num_points).filter(|&p| mask[p]).collect();
+        let weights = &self.weights;
         let mut writer = HalfWriter::default();
         let mut rank = 0;
-        for (p, _) in mask.iter().enumerate().filter(|(_, &seen)| seen) {
-            row.copy_from_slice(&words[p * c..(p + 1) * c]);
-            let total = self.weights[p];
-            if half {
-                convert_row(&mut halves, &row, total, &f32_to_f16_bits);
-                writer.write(&mut words, &halves);
-            } else {
-                convert_row(&mut words[rank * c..(rank + 1) * c], &row, total, &|x| x);
+        if half {
+            let mut block = vec![0_u16; TAKE_ROWS * c];
+            for points in seen.chunks(TAKE_ROWS) {
+                let out = &mut block[..points.len() * c];
+                convert_rows(out, &words, points, weights, c, &f32_to_f16_bits);
+                writer.write(&mut words, out);
             }
-            rank += 1;
+        } else {
+            let mut block = vec![0.0_f32; TAKE_ROWS * c];
+            for points in seen.chunks(TAKE_ROWS) {
+                let out = &mut block[..points.len() * c];
+                convert_rows(out, &words, points, weights, c, &|x| x);
+                words[rank * c..][..out.len()].copy_from_slice(out);
+                rank += points.len();
+            }
         }
         let len = if half {
             writer.finish(&mut words)
@@ -758,6 +764,28 @@ fn convert_row_portable<T>(out: &mut [T], sums: &[f32], total: f32, convert: &im
     for (o, &s) in out.iter_mut().zip(sums) {
         *o = convert(s / total);
     }
+}
+
+/// Seen rows per block of [`FusionAccumulator::take_means`] (1 MiB of halves or 2 MiB of `f32`
+/// for 512 channels: the block buffer stays in the caches between its fill and its copy).
+const TAKE_ROWS: usize = 1024;
+
+/// The means of the sums rows of `points`, each converted, into consecutive `c`-value rows of
+/// `out`; in parallel over rows.
+fn convert_rows<T: Send>(
+    out: &mut [T],
+    sums: &[f32],
+    points: &[usize],
+    weights: &[f32],
+    c: usize,
+    convert: &(impl Fn(f32) -> T + Sync),
+) {
+    parallel::install(|| {
+        out.par_chunks_mut(c)
+            .zip(points.par_iter())
+            .with_min_len(64)
+            .for_each(|(row, &p)| convert_row(row, &sums[p * c..(p + 1) * c], weights[p], convert));
+    });
 }
 
 /// Writes a stream of halves into `f32` words from the start, two per word in memory order.
@@ -1081,12 +1109,15 @@ mod tests {
             state ^= state << 17;
             state % bound
         };
+        // More points than one take block (TAKE_ROWS), seen densely and sparsely.
         for (n, c, dense) in [
             (1, 1, true),
             (7, 3, true),
             (40, 5, false),
             (33, 16, false),
             (64, 2, true),
+            (2 * TAKE_ROWS + 37, 3, true),
+            (3 * TAKE_ROWS + 5, 4, false),
         ] {
             let mut acc = FusionAccumulator::new(n, c).unwrap();
             let (h, w) = (4, 6);
