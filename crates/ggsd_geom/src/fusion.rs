@@ -550,19 +550,11 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added; the sums were already taken.
     pub fn take_means(&mut self, half: bool) -> Result<(Vec<f32>, Vec<bool>)> {
-        self.check_not_taken()?;
-        if self.views == 0 {
-            return Err(GeomError::value(
-                "views",
-                "must contain at least one view, got none",
-            ));
-        }
+        let (mask, seen) = self.seen()?;
         let c = self.channels;
-        let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
         let mut words = std::mem::take(&mut self.sums);
         self.scratch = Vec::new();
         self.taken = true;
-        let seen: Vec<usize> = (0..self.num_points).filter(|&p| mask[p]).collect();
         let weights = &self.weights;
         let mut writer = HalfWriter::default();
         let mut rank = 0;
@@ -608,6 +600,17 @@ impl FusionAccumulator {
         &self,
         convert: impl Fn(f32) -> T + Sync,
     ) -> Result<(Vec<T>, Vec<bool>)> {
+        let (mask, seen) = self.seen()?;
+        let c = self.channels;
+        let mut features = memory::zeroed(seen.len() * c);
+        convert_rows(&mut features, &self.sums, &seen, &self.weights, c, &convert);
+        Ok((features, mask))
+    }
+
+    /// The mask of the points seen at least once (positive total weight) and their indices.
+    ///
+    /// Errors: no view was added; the sums were taken.
+    fn seen(&self) -> Result<(Vec<bool>, Vec<usize>)> {
         self.check_not_taken()?;
         if self.views == 0 {
             return Err(GeomError::value(
@@ -615,25 +618,9 @@ impl FusionAccumulator {
                 "must contain at least one view, got none",
             ));
         }
-        let c = self.channels;
         let mask: Vec<bool> = self.weights.iter().map(|&w| w > 0.0).collect();
-        let seen: Vec<usize> = (0..self.num_points).filter(|&i| mask[i]).collect();
-        let mut features = memory::zeroed(seen.len() * c);
-        parallel::install(|| {
-            features
-                .par_chunks_mut(c)
-                .zip(seen.par_iter())
-                .with_min_len(64)
-                .for_each(|(out, &p)| {
-                    convert_row(
-                        out,
-                        &self.sums[p * c..(p + 1) * c],
-                        self.weights[p],
-                        &convert,
-                    );
-                });
-        });
-        Ok((features, mask))
+        let seen = (0..self.num_points).filter(|&p| mask[p]).collect();
+        Ok((mask, seen))
     }
 
     /// Adds the group-major gathered samples (in pixel order) into the point-major sums (pass
