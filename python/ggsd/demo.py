@@ -16,8 +16,9 @@
 
 The pixel-point and geometry-guided rows are independent: on a CPU with several cores they
 train at the same time in two processes, each on half the cores (small sparse convolutions use
-a second thread poorly: measured on 2 cores, two 1-thread runs side by side took 13 s/epoch each
-against ~17 s/epoch for one 2-thread run), and GGSD continues in this process.
+a second thread poorly: measured on 2 cores, two 1-thread runs side by side took 10.1 s/epoch each
+against 9.0 s/epoch for one 2-thread run, 1.8× the throughput), then GGSD and its control the same
+way.
 
 Everything is synthetic and says so; no number printed here is a ScanNet result.
 """
