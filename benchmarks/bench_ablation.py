@@ -3,6 +3,7 @@ distillation < geometry guided distillation < GGSD, with each step's gain, measu
 
     python benchmarks/bench_ablation.py [--size benchmark|default|large|smoke] [--seed 0] [--output DIR]
     python benchmarks/bench_ablation.py --seeds 0 1 2      # each seed, then the mean over seeds
+    python benchmarks/bench_ablation.py --seeds 0 1 2 3 4 --resume   # reuses the finished seeds
 
 Same code path as `ggsd demo` (the real data writer, fusion, superpoints and training engine). The
 default size is the benchmark's: the demo's data (16 train / 8 val rooms of 10k points) with 80
@@ -14,6 +15,8 @@ run's rows move by about ±2 mIoU between seeds, so `--seeds` reports their mean
 from __future__ import annotations
 
 import argparse
+import math
+import statistics
 from pathlib import Path
 
 from ggsd.demo import SIZES, DemoResult, run_demo
@@ -25,26 +28,44 @@ def ordered(mious: list[float]) -> bool:
     return all(a < b for a, b in zip(mious, mious[1:]))
 
 
+def _spread(values: list[float]) -> str:
+    """``mean ± standard error`` of per-seed values (the error is blank for one seed)."""
+    mean = statistics.fmean(values)
+    if len(values) < 2:
+        return f"{mean:+5.1f}"
+    return f"{mean:+5.1f} ± {statistics.stdev(values) / math.sqrt(len(values)):.1f}"
+
+
 def mean_table(results: list[DemoResult]) -> str:
-    """The rows' mIoU / mAcc averaged over the seeds' results, with gains and the control."""
+    """The rows' mIoU / mAcc averaged over the seeds' results, with gains and the control.
+
+    Each step's gain is also given per seed (the same rooms and initialisation for both rows) as
+    mean ± standard error of the paired differences, and how many seeds it was positive on.
+    """
+    n = len(results)
     lines = [
-        f"mean over {len(results)} seeds",
-        f"{'method':<36} {'mIoU':>6} {'mAcc':>6} {'gain':>6}",
+        f"mean over {n} seeds",
+        f"{'method':<36} {'mIoU':>6} {'mAcc':>6} {'gain':>6}   {'paired gain':>12} {'> 0':>5}",
     ]
-    previous = None
+    per_seed = [[100 * report.scores.miou for _, report in r.rows] for r in results]
     mious = []
     for index, (name, _) in enumerate(results[0].rows):
-        miou = sum(100 * r.rows[index][1].scores.miou for r in results) / len(results)
-        macc = sum(100 * r.rows[index][1].scores.macc for r in results) / len(results)
-        gain = "" if previous is None else f"{miou - previous:+6.1f}"
-        lines.append(f"{name:<36} {miou:6.1f} {macc:6.1f} {gain:>6}")
-        previous = miou
+        miou = statistics.fmean(row[index] for row in per_seed)
+        macc = statistics.fmean(100 * r.rows[index][1].scores.macc for r in results)
+        line = f"{name:<36} {miou:6.1f} {macc:6.1f}"
+        if index:
+            steps = [row[index] - row[index - 1] for row in per_seed]
+            wins = sum(step > 0 for step in steps)
+            line += f" {miou - mious[-1]:+6.1f}   {_spread(steps):>12} {wins:>2}/{n}"
+        lines.append(line)
         mious.append(miou)
     controls = [r.control for r in results if r.control is not None]
-    if len(controls) == len(results):
-        control = sum(100 * c.scores.miou for c in controls) / len(controls)
+    if len(controls) == n:
+        control = [100 * c.scores.miou for c in controls]
+        steps = [row[-1] - c for row, c in zip(per_seed, control)]
         lines.append(
-            f"(control, mean: {control:.1f}; GGSD − control {mious[-1] - control:+.1f} mIoU)"
+            f"(control, mean: {statistics.fmean(control):.1f}; GGSD − control "
+            f"{_spread(steps)} mIoU, > 0 on {sum(step > 0 for step in steps)}/{n} seeds)"
         )
     lines.append(f"{ORDER} (means): {'yes' if ordered(mious) else 'NO'}")
     return "\n".join(lines)
@@ -56,6 +77,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seeds", type=int, nargs="+", help="several seeds, then their mean")
     parser.add_argument("--output", default="outputs/bench_ablation")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the finished or killed runs in OUTPUT that have the same config and data",
+    )
     args = parser.parse_args()
     size = SIZES[args.size]
     seeds = args.seeds or [args.seed]
@@ -64,7 +90,7 @@ def main() -> None:
         folder = Path(args.output) / args.size
         if args.seeds:
             folder = folder / f"seed_{seed}"
-        result = run_demo(folder, size, seed=seed, progress=False)
+        result = run_demo(folder, size, seed=seed, progress=False, resume=args.resume)
         results.append(result)
         print(f"size {args.size}: {size}; seed {seed}")
         print(result.table())

@@ -136,3 +136,29 @@ def test_demo_trains_stage1_rows_one_by_one_when_not_parallel(tmp_path: Path, mo
     (tmp_path / "a").mkdir()
     (tmp_path / "a" / demo.METRICS).write_text('{"epoch": 1}\n{"epoch": 2}\n')
     assert [demo._epochs_done(c) for c in configs] == [2, 0]
+
+
+def test_demo_resume_keeps_the_runs_of_the_same_config(tmp_path: Path) -> None:
+    import dataclasses
+
+    from ggsd.demo import SIZES, run_demo
+
+    def stamps() -> dict[str, int]:
+        runs = tmp_path / "runs"
+        return {p.parts[-3]: p.stat().st_mtime_ns for p in runs.glob("*/checkpoints/last.pt")}
+
+    size = SIZES["smoke"]
+    first = run_demo(tmp_path, size, progress=False, parallel=False)
+    before = stamps()
+    assert sorted(before) == ["geometry_guided", "ggsd", "pixel_point", "stage2_control"]
+    again = run_demo(tmp_path, size, progress=False, parallel=False, resume=True)
+    assert stamps() == before  # nothing retrained
+    assert again.table().splitlines()[2:] == first.table().splitlines()[2:]
+    # Another stage-2 length: the stage-1 rows are kept, the stage-2 runs start again.
+    longer = dataclasses.replace(size, stage2_epochs=size.stage2_epochs + 1)
+    run_demo(tmp_path, longer, progress=False, parallel=False, resume=True)
+    after = stamps()
+    assert {k for k in after if after[k] == before[k]} == {"geometry_guided", "pixel_point"}
+    # Without resume every run trains afresh.
+    run_demo(tmp_path, longer, progress=False, parallel=False)
+    assert all(stamps()[k] != after[k] for k in after)

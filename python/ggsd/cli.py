@@ -32,6 +32,11 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--output", default="outputs/demo", help="folder for data, runs and pictures")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fresh", action="store_true", help="regenerate the data even if present")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the runs of an earlier (killed) demo in OUTPUT that have this config",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(run=_run_demo)
 
@@ -50,7 +55,12 @@ def _run_demo(args: argparse.Namespace) -> int:
     )
     size = SIZES[name or "default"]
     result = run_demo(
-        Path(args.output), size, seed=args.seed, progress=not args.quiet, reuse_data=not args.fresh
+        Path(args.output),
+        size,
+        seed=args.seed,
+        progress=not args.quiet,
+        reuse_data=not args.fresh,
+        resume=args.resume,
     )
     print()
     print(result.table())

@@ -37,7 +37,7 @@ from typing import Any, Optional
 import numpy as np
 from tqdm.auto import tqdm
 
-from ggsd.config import Config, load_config
+from ggsd.config import Config, load_config, to_toml
 from ggsd.eval.evaluate import EvalReport, evaluate
 from ggsd.train import checkpoint as ckpt
 from ggsd.train.engine import train
@@ -122,11 +122,14 @@ def run_demo(
     config_path: Path = CONFIG,
     reuse_data: bool = True,
     parallel: Optional[bool] = None,
+    resume: bool = False,
 ) -> DemoResult:
     """Runs the demo into ``output_dir`` and returns its table.
 
     ``parallel``: train the two stage-1 rows side by side in two processes (default: when the
     training device is the CPU and it has at least 2 cores).
+    ``resume``: keep each run of an earlier (killed or finished) demo in this folder whose saved
+    config is this run's, and continue it from its last checkpoint; other runs start afresh.
     """
     from ggsd.data.synthetic_teacher import write_synthetic_dataset
     from ggsd.text import MiniLMTextEncoder
@@ -137,6 +140,8 @@ def run_demo(
     marker = data / "COMPLETE"
     encoder = MiniLMTextEncoder()
     if not (reuse_data and marker.is_file()):
+        # Runs of other data are not continued.
+        resume = False
         shutil.rmtree(data, ignore_errors=True)
         print(f"writing the synthetic dataset to {data} ...", flush=True)
         info = write_synthetic_dataset(
@@ -162,9 +167,15 @@ def run_demo(
         f"train.stage2_epochs={size.stage2_epochs}",
     ]
 
-    def prepare(name: str, *overrides: str, resume_from: Optional[Path] = None) -> Config:
+    def prepare(
+        name: str, *overrides: str, resume_from: Optional[Path] = None, keep: bool = True
+    ) -> Config:
         out = output_dir / "runs" / name
         config = load_config(config_path, [*common, f'experiment.output_dir="{out}"', *overrides])
+        if resume and keep and _same_run(config, out):
+            print(f"continuing {name} (its checkpoint has this config)", flush=True)
+            kept.add(name)
+            return config
         # No checkpoint or metrics of an earlier demo in this folder (the metrics count the
         # epochs of this run for the progress bar).
         for stale in (ckpt.last_path(out), out / METRICS):
@@ -182,17 +193,22 @@ def run_demo(
             model, _ = load_model(ckpt.last_path(config.experiment.output_dir))
         return evaluate(model, config, mode=mode, unseen=unseen, encoder=encoder, progress=False)
 
+    kept: set[str] = set()
     # The paper's protocol (§4.1): every distillation row trains stage 1 for the same epochs;
     # GGSD continues the geometry-guided model with the stage-2 epochs.
     pixel = prepare("pixel_point", "train.superpoint_loss=false", "train.stage2_epochs=0")
     geometry = prepare("geometry_guided", "train.stage2_epochs=0")
-    _train_side_by_side((pixel, geometry), progress, parallel)
+    _train_side_by_side((pixel, geometry), progress, parallel, resume=resume)
     stage1 = ckpt.last_path(geometry.experiment.output_dir)
-    ggsd_cfg = prepare("ggsd", resume_from=stage1)
+    # Stage-2 runs are continued only on top of the same stage-1 model.
+    same_stage1 = "geometry_guided" in kept
+    ggsd_cfg = prepare("ggsd", resume_from=stage1, keep=same_stage1)
     # The control: the same stage-2 epochs and schedule without L_sd, so that the table can
     # say how much of GGSD's step is self-distillation and how much is more training.
-    control = prepare("stage2_control", "train.self_distillation=false", resume_from=stage1)
-    _train_side_by_side((ggsd_cfg, control), progress, parallel, resume=True)
+    control = prepare(
+        "stage2_control", "train.self_distillation=false", resume_from=stage1, keep=same_stage1
+    )
+    _train_side_by_side((ggsd_cfg, control), progress, parallel, resume=True, from_stage1=True)
     rows = (
         ("2D fusion projection (teacher)", score(pixel, "fusion")),
         ("pixel-point distillation", score(pixel)),
@@ -215,10 +231,27 @@ def run_demo(
 METRICS = "metrics.jsonl"
 
 
+def _same_run(config: Config, out: Path) -> bool:
+    """Whether ``out`` holds a checkpoint of a run of exactly ``config`` (its saved config)."""
+    saved = out / "config.toml"
+    return (
+        ckpt.last_path(out).is_file() and saved.is_file() and saved.read_text() == to_toml(config)
+    )
+
+
 def _train_side_by_side(
-    configs: tuple[Config, ...], progress: bool, parallel: Optional[bool], resume: bool = False
+    configs: tuple[Config, ...],
+    progress: bool,
+    parallel: Optional[bool],
+    resume: bool = False,
+    from_stage1: bool = False,
 ) -> None:
-    """Trains independent runs, in parallel processes on a multi-core CPU, else one by one."""
+    """Trains independent runs, in parallel processes on a multi-core CPU, else one by one.
+
+    ``resume``: each run continues from its last checkpoint where it has one (a kept run from
+    where it stopped, a stage-2 run from the copy of the stage-1 model). ``from_stage1``: the runs
+    are stage-2 runs whose metrics start at the end of stage 1 (for the progress bar).
+    """
     cores = os.cpu_count() or 1
     if parallel is None:
         parallel = cores >= 2 and _device_is_cpu(configs[0])
@@ -230,14 +263,19 @@ def _train_side_by_side(
     names = " and ".join(Path(c.experiment.output_dir).name for c in configs)
     threads = max(1, cores // len(configs))
     print(f"training: {names}, side by side ({threads} thread(s) each)", flush=True)
-    # Resumed runs continue from the end of stage 1.
-    total = sum(c.train.stage2_epochs + (0 if resume else c.train.stage1_epochs) for c in configs)
+    # Each run's metrics file gets one line per epoch it trains from its start.
+    final = sum(
+        c.train.stage2_epochs + (0 if from_stage1 else c.train.stage1_epochs) for c in configs
+    )
+    done = sum(_epochs_done(c) for c in configs)
     # spawn: a fresh interpreter per run (forking a process that holds torch's thread pools is
     # unsafe).
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(len(configs), mp_context=context) as pool:
         futures = [pool.submit(_train_worker, config, threads, resume) for config in configs]
-        with tqdm(total=total, desc="epochs", unit="epoch", disable=not progress) as bar:
+        with tqdm(
+            total=final, initial=done, desc="epochs", unit="epoch", disable=not progress
+        ) as bar:
             while not all(f.done() for f in futures):
                 concurrent.futures.wait(futures, timeout=1.0)
                 bar.update(sum(_epochs_done(c) for c in configs) - bar.n)
