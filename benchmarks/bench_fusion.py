@@ -88,6 +88,21 @@ def memory_bandwidth(nbytes=512 * 2**20, repeats=3):
     return 2 * nbytes / best
 
 
+def read_bandwidth(threads, nbytes=1 << 30, repeats=3):
+    """Bytes/s of reading a large array once (``np.sum`` of ``threads`` parts in threads; NumPy
+    releases the GIL in the loop), best of ``repeats``: the rate at which a map can be read."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    parts = np.array_split(np.ones(nbytes // 4, np.float32), threads)
+    best = np.inf
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            list(pool.map(np.sum, parts))
+            best = min(best, time.perf_counter() - t0)
+    return nbytes / best
+
+
 def first_touch_rate(nbytes=256 * 2**20):
     """Bytes/s of writing freshly allocated memory (``np.ones``): the kernel zeroes each new page
     on first touch. Both implementations allocate their (N, C) sums fresh for every scene."""
@@ -176,6 +191,10 @@ def main() -> int:
     # written, the output written once.
     traffic = feature_bytes + 8 * visible * args.channels + ours.features.nbytes
     bandwidth = memory_bandwidth()
+    reading = read_bandwidth(threads)
+    # The floor of any implementation on these (C, h, w) maps: each map read once at the read
+    # rate, the sums' and the output's traffic at the copy rate.
+    floor = feature_bytes / reading + (traffic - feature_bytes) / bandwidth
     fresh = first_touch_rate()
 
     print(
@@ -199,6 +218,12 @@ def main() -> int:
         f"memory bandwidth (NumPy copy, read+write): {bandwidth / 1e9:.2f} GB/s; ggsd reaches "
         f"{100 * traffic / min(t_ours, t_single) / bandwidth:.0f}% of it at best "
         f"(traffic {traffic / 1e9:.2f} GB: feature maps once, sums of visible points read+written)"
+    )
+    print(
+        f"floor: the maps read once at {reading / 1e9:.1f} GB/s ({threads}-thread read) and the "
+        f"sums and output at the copy rate: {1e3 * floor / len(views):.1f} ms/view, i.e. at most "
+        f"{t_numpy / floor:.1f}× NumPy; ggsd ({threads} threads) runs at "
+        f"{100 * floor / t_ours:.0f}% of that floor"
     )
     print(
         f"first touch of fresh memory (np.ones, 256 MiB, after the runs): {fresh / 1e9:.2f} GB/s; "

@@ -519,7 +519,7 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added.
     pub fn finish(&self) -> Result<Fused> {
-        let (features, mask) = self.means(|x| x)?;
+        let (features, mask) = self.means::<f32>()?;
         Ok(Fused { features, mask })
     }
 
@@ -527,7 +527,7 @@ impl FusionAccumulator {
     /// to even, as NumPy's `astype(np.float16)` of the `f32` means): `(M, C)` raw `f16` bits and
     /// the mask. Writes the halves directly, without an `M × C` `f32` intermediate.
     pub fn finish_half(&self) -> Result<(Vec<u16>, Vec<bool>)> {
-        self.means(f32_to_f16_bits)
+        self.means::<u16>()
     }
 
     /// [`Self::finish`] (`half = false`) or [`Self::finish_half`] (`half = true`), written over
@@ -543,41 +543,26 @@ impl FusionAccumulator {
     /// Why: the result is most of the sums' size (the seen points, half or full precision), and
     /// a fresh buffer of that size costs more to fault in (the kernel zeroes every new page)
     /// than computing the means. The seen rows are converted in blocks of [`TAKE_ROWS`], in
-    /// parallel into a block-sized buffer, which is then copied to its place: the `r`-th seen
-    /// point `p ≥ r` goes to values (or halves) `r·C..(r + 1)·C`, so a block of ranks `a..b`
-    /// lands before word `b·C`, where the rows of the later blocks (points `≥ b`) start, and no
-    /// row is overwritten before it is read.
+    /// parallel into a block-sized buffer, which is then copied (in parallel) to its place: the
+    /// `r`-th seen point `p ≥ r` goes to values (or halves) `r·C..(r + 1)·C`, so a block of ranks
+    /// `a..b` lands before word `b·C`, where the rows of the later blocks (points `≥ b`) start,
+    /// and no row is overwritten before it is read.
     ///
     /// Errors: no view was added; the sums were already taken.
     pub fn take_means(&mut self, half: bool) -> Result<(Vec<f32>, Vec<bool>)> {
         let (mask, seen) = self.seen()?;
-        let c = self.channels;
         let mut words = std::mem::take(&mut self.sums);
         self.scratch = Vec::new();
         self.taken = true;
-        let weights = &self.weights;
-        let mut writer = HalfWriter::default();
-        let mut rank = 0;
-        if half {
-            let mut block = vec![0_u16; TAKE_ROWS * c];
-            for points in seen.chunks(TAKE_ROWS) {
-                let out = &mut block[..points.len() * c];
-                convert_rows(out, &words, points, weights, c, &f32_to_f16_bits);
-                writer.write(&mut words, out);
-            }
-        } else {
-            let mut block = vec![0.0_f32; TAKE_ROWS * c];
-            for points in seen.chunks(TAKE_ROWS) {
-                let out = &mut block[..points.len() * c];
-                convert_rows(out, &words, points, weights, c, &|x| x);
-                words[rank * c..][..out.len()].copy_from_slice(out);
-                rank += points.len();
-            }
-        }
         let len = if half {
-            writer.finish(&mut words)
+            let halves = take_rows::<u16>(&mut words, &seen, &self.weights, self.channels);
+            if halves % 2 == 1 {
+                // The pad after a last unpaired half: zero bits, not leftover sums.
+                bytemuck::cast_slice_mut::<f32, u16>(&mut words)[halves] = 0;
+            }
+            halves.div_ceil(2)
         } else {
-            rank * c
+            take_rows::<f32>(&mut words, &seen, &self.weights, self.channels)
         };
         words.truncate(len);
         // Gives the tail back to the allocator (for large buffers an in-place `mremap`).
@@ -595,15 +580,12 @@ impl FusionAccumulator {
         Ok(())
     }
 
-    /// The `(M, C)` means of the seen points, each converted by `convert`, and the mask.
-    fn means<T: Copy + Default + Send>(
-        &self,
-        convert: impl Fn(f32) -> T + Sync,
-    ) -> Result<(Vec<T>, Vec<bool>)> {
+    /// The `(M, C)` means of the seen points, as `T`, and the mask.
+    fn means<T: Mean>(&self) -> Result<(Vec<T>, Vec<bool>)> {
         let (mask, seen) = self.seen()?;
         let c = self.channels;
         let mut features = memory::zeroed(seen.len() * c);
-        convert_rows(&mut features, &self.sums, &seen, &self.weights, c, &convert);
+        convert_rows(&mut features, &self.sums, &seen, &self.weights, c);
         Ok((features, mask))
     }
 
@@ -718,11 +700,41 @@ fn non_finite_feature(channel: usize) -> GeomError {
     )
 }
 
-/// `out[i] = convert(sums[i] / total)`: one row of [`FusionAccumulator::finish`]'s means.
+/// An element type of the fused means: `f32`, or `u16` for the bits of IEEE halves.
+trait Mean: Copy + Default + Send + Sync + bytemuck::Pod {
+    /// `out[i] = sums[i] / total`, as `Self`: one row of [`FusionAccumulator::finish`]'s means.
+    fn write_row(out: &mut [Self], sums: &[f32], total: f32);
+}
+
+impl Mean for f32 {
+    fn write_row(out: &mut [f32], sums: &[f32], total: f32) {
+        convert_row(out, sums, total, &|x| x);
+    }
+}
+
+impl Mean for u16 {
+    fn write_row(out: &mut [u16], sums: &[f32], total: f32) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") && std::arch::is_x86_feature_detected!("f16c")
+        {
+            // SAFETY: `half_row_f16c` is a `#[target_feature(enable = "avx,f16c")]` function;
+            // calling it is sound exactly when the CPU has AVX and F16C, checked just above.
+            // Its own memory accesses are argued at its `unsafe` blocks.
+            #[allow(unsafe_code)]
+            unsafe {
+                half_row_f16c(out, sums, total);
+            }
+            return;
+        }
+        convert_row(out, sums, total, &f32_to_f16_bits);
+    }
+}
+
+/// `out[i] = convert(sums[i] / total)` for [`Mean::write_row`].
 ///
-/// The baseline x86-64 target (SSE2) cannot vectorise the half conversion (it lacks blends and
-/// 32-bit vector multiplies), which then costs more than reading the sums; with AVX2 detected at
-/// run time the same code is compiled for it (same operations, so bitwise the same results).
+/// The baseline x86-64 target (SSE2) cannot vectorise the software half conversion (it lacks
+/// blends and 32-bit vector multiplies); with AVX2 detected at run time the same code is
+/// compiled for it (same operations, so bitwise the same results).
 fn convert_row<T>(out: &mut [T], sums: &[f32], total: f32, convert: &impl Fn(f32) -> T) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
@@ -753,73 +765,83 @@ fn convert_row_portable<T>(out: &mut [T], sums: &[f32], total: f32, convert: &im
     }
 }
 
+/// [`Mean::write_row`] for halves with the F16C instruction (8 lanes per `vcvtps2ph`, rounding
+/// to nearest even: bitwise [`f32_to_f16_bits`] of the same `f32` quotient, tested on a sweep
+/// of bit patterns). The software conversion, even vectorised, cost more than reading the sums.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,f16c")]
+#[allow(unsafe_code)]
+fn half_row_f16c(out: &mut [u16], sums: &[f32], total: f32) {
+    use std::arch::x86_64::{
+        _mm256_cvtps_ph, _mm256_div_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm_storeu_si128,
+        _MM_FROUND_TO_NEAREST_INT,
+    };
+    let n = out.len().min(sums.len());
+    let (out, sums) = (&mut out[..n], &sums[..n]);
+    let divisor = _mm256_set1_ps(total);
+    let mut lanes_out = out.chunks_exact_mut(8);
+    let mut lanes_in = sums.chunks_exact(8);
+    for (o, s) in (&mut lanes_out).zip(&mut lanes_in) {
+        // SAFETY: `s` and `o` are exactly 8 elements long (`chunks_exact`), so the unaligned
+        // 32-byte load reads only `s` and the unaligned 16-byte store writes only `o`; both
+        // intrinsics accept any alignment.
+        unsafe {
+            let quotient = _mm256_div_ps(_mm256_loadu_ps(s.as_ptr()), divisor);
+            let halves = _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(quotient);
+            _mm_storeu_si128(o.as_mut_ptr().cast(), halves);
+        }
+    }
+    for (o, &s) in lanes_out
+        .into_remainder()
+        .iter_mut()
+        .zip(lanes_in.remainder())
+    {
+        *o = f32_to_f16_bits(s / total);
+    }
+}
+
 /// Seen rows per block of [`FusionAccumulator::take_means`] (1 MiB of halves or 2 MiB of `f32`
 /// for 512 channels: the block buffer stays in the caches between its fill and its copy).
 const TAKE_ROWS: usize = 1024;
 
-/// The means of the sums rows of `points`, each converted, into consecutive `c`-value rows of
+/// The means of the sums rows of `points`, each as `T`, into consecutive `c`-value rows of
 /// `out`; in parallel over rows.
-fn convert_rows<T: Send>(
-    out: &mut [T],
-    sums: &[f32],
-    points: &[usize],
-    weights: &[f32],
-    c: usize,
-    convert: &(impl Fn(f32) -> T + Sync),
-) {
+fn convert_rows<T: Mean>(out: &mut [T], sums: &[f32], points: &[usize], weights: &[f32], c: usize) {
     parallel::install(|| {
         out.par_chunks_mut(c)
             .zip(points.par_iter())
             .with_min_len(64)
-            .for_each(|(row, &p)| convert_row(row, &sums[p * c..(p + 1) * c], weights[p], convert));
+            .for_each(|(row, &p)| T::write_row(row, &sums[p * c..(p + 1) * c], weights[p]));
     });
 }
 
-/// Writes a stream of halves into `f32` words from the start, two per word in memory order.
-#[derive(Debug, Default)]
-struct HalfWriter {
-    /// Words completed so far.
-    words: usize,
-    /// The first half of the next word, when one is waiting for its pair.
-    pending: Option<u16>,
+/// Writes the means of the sums rows of `seen` (ascending) over `words` itself, as `T` from
+/// the start of its memory (see [`FusionAccumulator::take_means`] for why no row is overwritten
+/// before it is read); returns the number of `T` written.
+fn take_rows<T: Mean>(words: &mut [f32], seen: &[usize], weights: &[f32], c: usize) -> usize {
+    let mut block = vec![T::default(); TAKE_ROWS.min(seen.len()) * c];
+    let mut written = 0;
+    for points in seen.chunks(TAKE_ROWS) {
+        let out = &mut block[..points.len() * c];
+        convert_rows(out, words, points, weights, c);
+        // Ranks `written / c ..` come before the rows of the later blocks: a plain copy.
+        let target: &mut [T] = bytemuck::cast_slice_mut(&mut *words);
+        parallel_copy(&mut target[written..written + out.len()], out);
+        written += out.len();
+    }
+    written
 }
 
-impl HalfWriter {
-    fn write(&mut self, words: &mut [f32], halves: &[u16]) {
-        let mut rest = halves;
-        if let Some(first) = self.pending.take() {
-            let Some((&second, tail)) = rest.split_first() else {
-                self.pending = Some(first);
-                return;
-            };
-            words[self.words] = pack_halves(first, second);
-            self.words += 1;
-            rest = tail;
-        }
-        let pairs = rest.chunks_exact(2);
-        self.pending = pairs.remainder().first().copied();
-        let n = pairs.len();
-        for (word, pair) in words[self.words..self.words + n].iter_mut().zip(pairs) {
-            *word = pack_halves(pair[0], pair[1]);
-        }
-        self.words += n;
-    }
-
-    /// Flushes an unpaired last half (with zero bits after it); the number of words used.
-    fn finish(mut self, words: &mut [f32]) -> usize {
-        if let Some(first) = self.pending.take() {
-            words[self.words] = pack_halves(first, 0);
-            self.words += 1;
-        }
-        self.words
-    }
-}
-
-/// A word whose memory holds the half `first` then the half `second`, on any endianness.
-fn pack_halves(first: u16, second: u16) -> f32 {
-    let [a, b] = first.to_ne_bytes();
-    let [c, d] = second.to_ne_bytes();
-    f32::from_bits(u32::from_ne_bytes([a, b, c, d]))
+/// `target.copy_from_slice(source)`, in parallel chunks (one thread cannot saturate the memory).
+fn parallel_copy<T: Copy + Send + Sync>(target: &mut [T], source: &[T]) {
+    const CHUNK_BYTES: usize = 64 << 10;
+    let chunk = (CHUNK_BYTES / std::mem::size_of::<T>().max(1)).max(1);
+    parallel::install(|| {
+        target
+            .par_chunks_mut(chunk)
+            .zip(source.par_chunks(chunk))
+            .for_each(|(t, s)| t.copy_from_slice(s));
+    });
 }
 
 /// IEEE 754 binary16 bits of `x`, rounding to nearest with ties to even (overflow gives ±inf,
@@ -1249,6 +1271,28 @@ mod tests {
         for bits in (0..=u32::MAX).step_by(61).chain(dense) {
             let x = f32::from_bits(bits);
             assert_eq!(f32_to_f16_bits(x), reference_f16_bits(x), "{bits:#x}");
+        }
+    }
+
+    #[test]
+    fn half_rows_match_the_software_conversion_on_a_sweep_of_bit_patterns() {
+        // `Mean::write_row` for halves (F16C where the CPU has it) against `f32_to_f16_bits` of
+        // the same quotient: every 251st bit pattern as sums, divided by a few totals, and rows
+        // whose length is not a multiple of the 8 lanes.
+        let patterns: Vec<f32> = (0..=u32::MAX).step_by(251).map(f32::from_bits).collect();
+        for total in [1.0_f32, 3.0, 0.37] {
+            for row in patterns.chunks(4093) {
+                let mut out = vec![0_u16; row.len()];
+                <u16 as Mean>::write_row(&mut out, row, total);
+                for (&h, &s) in out.iter().zip(row) {
+                    let expected = f32_to_f16_bits(s / total);
+                    if (s / total).is_nan() {
+                        assert_eq!(h & 0x7e00, 0x7e00, "{:#x}", s.to_bits());
+                    } else {
+                        assert_eq!(h, expected, "{:#x} / {total}", s.to_bits());
+                    }
+                }
+            }
         }
     }
 
