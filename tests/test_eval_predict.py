@@ -161,4 +161,10 @@ def test_demo_resume_keeps_the_runs_of_the_same_config(tmp_path: Path) -> None:
     assert {k for k in after if after[k] == before[k]} == {"geometry_guided", "pixel_point"}
     # Without resume every run trains afresh.
     run_demo(tmp_path, longer, progress=False, parallel=False)
-    assert all(stamps()[k] != after[k] for k in after)
+    fresh = stamps()
+    assert all(fresh[k] != after[k] for k in after)
+    # Data of another size is written afresh (not reused), and no run of the old data is kept.
+    more_val = dataclasses.replace(longer, val_scenes=size.val_scenes + 1)
+    run_demo(tmp_path, more_val, progress=False, parallel=False, resume=True)
+    assert len(list((tmp_path / "data" / "synthetic_3d" / "val").glob("*.pth"))) == 3
+    assert all(stamps()[k] != fresh[k] for k in fresh)

@@ -26,6 +26,7 @@ Everything is synthetic and says so; no number printed here is a ScanNet result.
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import multiprocessing
 import os
 import shutil
@@ -39,6 +40,7 @@ from tqdm.auto import tqdm
 
 from ggsd.config import Config, load_config, to_toml
 from ggsd.eval.evaluate import EvalReport, evaluate
+from ggsd.io import atomic_write_text
 from ggsd.train import checkpoint as ckpt
 from ggsd.train.engine import train
 
@@ -139,7 +141,18 @@ def run_demo(
     data = output_dir / "data"
     marker = data / "COMPLETE"
     encoder = MiniLMTextEncoder()
-    if not (reuse_data and marker.is_file()):
+    # What the data was generated with: data of another size or seed is written afresh.
+    wanted = json.dumps(
+        {
+            "train_scenes": size.train_scenes,
+            "val_scenes": size.val_scenes,
+            "num_points": size.num_points,
+            "num_frames": size.num_frames,
+            "seed": seed,
+        },
+        sort_keys=True,
+    )
+    if not (reuse_data and marker.is_file() and marker.read_text().strip() == wanted):
         # Runs of other data are not continued.
         resume = False
         shutil.rmtree(data, ignore_errors=True)
@@ -154,7 +167,7 @@ def run_demo(
             seed=seed,
             progress=progress,
         )
-        marker.write_text(f"{info.train} {info.val}\n")
+        atomic_write_text(marker, wanted + "\n")
         print(
             f"  {len(info.train)} train + {len(info.val)} val scenes, {size.num_points:,} points "
             f"each; the teacher sees {100 * info.coverage:.0f}% of the points",
