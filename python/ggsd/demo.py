@@ -63,9 +63,12 @@ SIZES = {
     "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6),
     # Under 10 minutes on 2 cores (the stage-1 rows side by side, ~10 s per epoch each).
     "default": DemoSize(16, 8, 10_000, 30, 10),
-    # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's data, with a
-    # stage 1 long enough to converge (~22 minutes on 2 cores); stage 2's self-training needs it.
-    "benchmark": DemoSize(16, 8, 10_000, 80, 20),
+    # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's 16 training
+    # rooms, with a stage 1 long enough to converge (stage 2's self-training needs it), scored on
+    # 32 validation rooms (~22 minutes on 2 cores). On 8 rooms, as the demo, a step between two
+    # rows moved by up to 2.4 mIoU against the same models on 32 rooms: whole classes of a
+    # room flip between confusable names (floor / picture).
+    "benchmark": DemoSize(16, 32, 10_000, 80, 20),
     "large": DemoSize(48, 12, 20_000, 40, 20),
 }
 
