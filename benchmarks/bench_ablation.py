@@ -29,12 +29,13 @@ def ordered(mious: list[float]) -> bool:
     return all(a < b for a, b in zip(mious, mious[1:]))
 
 
-def _spread(values: list[float]) -> str:
-    """``mean ± standard error`` of per-seed values (the error is blank for one seed)."""
-    mean = statistics.fmean(values)
-    if len(values) < 2:
-        return f"{mean:+5.1f}"
-    return f"{mean:+5.1f} ± {statistics.stdev(values) / math.sqrt(len(values)):.1f}"
+def _paired(steps: list[float]) -> tuple[str, int]:
+    """``mean ± standard error`` of per-seed gains (no error for one seed) and how many are > 0."""
+    mean = statistics.fmean(steps)
+    spread = f"{mean:+5.1f}"
+    if len(steps) > 1:
+        spread += f" ± {statistics.stdev(steps) / math.sqrt(len(steps)):.1f}"
+    return spread, sum(step > 0 for step in steps)
 
 
 def mean_table(results: list[DemoResult]) -> str:
@@ -55,18 +56,17 @@ def mean_table(results: list[DemoResult]) -> str:
         macc = statistics.fmean(100 * r.rows[index][1].scores.macc for r in results)
         line = f"{name:<36} {miou:6.1f} {macc:6.1f}"
         if index:
-            steps = [row[index] - row[index - 1] for row in per_seed]
-            wins = sum(step > 0 for step in steps)
-            line += f" {miou - mious[-1]:+6.1f}   {_spread(steps):>12} {wins:>2}/{n}"
+            spread, wins = _paired([row[index] - row[index - 1] for row in per_seed])
+            line += f" {miou - mious[-1]:+6.1f}   {spread:>12} {wins:>2}/{n}"
         lines.append(line)
         mious.append(miou)
     controls = [r.control for r in results if r.control is not None]
     if len(controls) == n:
         control = [100 * c.scores.miou for c in controls]
-        steps = [row[-1] - c for row, c in zip(per_seed, control)]
+        spread, wins = _paired([row[-1] - c for row, c in zip(per_seed, control)])
         lines.append(
             f"(control, mean: {statistics.fmean(control):.1f}; GGSD − control "
-            f"{_spread(steps)} mIoU, > 0 on {sum(step > 0 for step in steps)}/{n} seeds)"
+            f"{spread} mIoU, > 0 on {wins}/{n} seeds)"
         )
     lines.append(f"{ORDER} (means): {'yes' if ordered(mious) else 'NO'}")
     return "\n".join(lines)
