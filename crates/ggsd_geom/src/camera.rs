@@ -314,25 +314,30 @@ pub fn project_points(
     let mut pixels = vec![-1_i64; 2 * n];
     let mut visible = vec![false; n];
     let mut z_out = vec![0.0_f32; n];
-    parallel::install(|| {
+    let finite = parallel::install(|| {
         pixels
             .par_chunks_mut(2 * CHUNK)
             .zip(visible.par_chunks_mut(CHUNK))
             .zip(z_out.par_chunks_mut(CHUNK))
             .enumerate()
-            .for_each(|(chunk, ((pix, vis), zs))| {
+            .map(|(chunk, ((pix, vis), zs))| {
                 let first = chunk * CHUNK;
                 let coords = &points[3 * first..3 * (first + zs.len())];
-                project_chunk(coords, camera, depth, border, |j, z, pixel| {
-                    zs[j] = z as f32;
-                    if let Some([row, col]) = pixel {
-                        vis[j] = true;
-                        pix[2 * j] = row as i64;
-                        pix[2 * j + 1] = col as i64;
+                project_chunk(coords, camera, depth, border, |start, block, seen| {
+                    let zs = &mut zs[start..];
+                    for (out, &z) in zs.iter_mut().zip(&block.z) {
+                        *out = z as f32;
                     }
-                });
-            });
+                    for &j in seen {
+                        vis[start + j] = true;
+                        pix[2 * (start + j)] = block.row[j] as i64;
+                        pix[2 * (start + j) + 1] = block.col[j] as i64;
+                    }
+                })
+            })
+            .reduce(|| true, |a, b| a & b)
     });
+    check_points_finite(finite, points)?;
     Ok(Projection {
         pixels,
         visible,
@@ -348,24 +353,42 @@ pub(crate) fn visible_pixels(
     depth: Option<&DepthTest<'_>>,
     border: usize,
 ) -> Result<Vec<(usize, [usize; 2])>> {
+    // Per chunk: its visible points and whether its coordinates were finite.
+    type Chunk = (Vec<(usize, [usize; 2])>, bool);
     check_projection(points, camera, depth)?;
-    let chunks: Vec<Vec<(usize, [usize; 2])>> = parallel::install(|| {
+    let chunks: Vec<Chunk> = parallel::install(|| {
         points
             .par_chunks(3 * CHUNK)
             .enumerate()
             .map(|(chunk, coords)| {
                 let first = chunk * CHUNK;
                 let mut seen = Vec::new();
-                project_chunk(coords, camera, depth, border, |j, _, pixel| {
-                    if let Some(pixel) = pixel {
-                        seen.push((first + j, pixel));
-                    }
-                });
-                seen
+                let finite =
+                    project_chunk(coords, camera, depth, border, |start, block, visible| {
+                        seen.extend(visible.iter().map(|&j| {
+                            (
+                                first + start + j,
+                                [block.row[j] as usize, block.col[j] as usize],
+                            )
+                        }));
+                    });
+                (seen, finite)
             })
             .collect()
     });
-    Ok(chunks.concat())
+    check_points_finite(chunks.iter().all(|(_, finite)| *finite), points)?;
+    Ok(chunks.into_iter().flat_map(|(seen, _)| seen).collect())
+}
+
+/// The error for non-finite `points`, if any, after a projection whose pass saw only finite
+/// camera coordinates when `finite`: checking there lets the common, valid case read the
+/// points once. Otherwise (a non-finite point, or a finite one so large that its camera
+/// coordinates overflow) the full scan decides, and locates the first bad value.
+fn check_points_finite(finite: bool, points: &[f64]) -> Result<()> {
+    if finite {
+        return Ok(());
+    }
+    check_finite("points", points)
 }
 
 /// The checks of [`project_points`]; the number of points.
@@ -374,8 +397,8 @@ fn check_projection(
     camera: &Camera,
     depth: Option<&DepthTest<'_>>,
 ) -> Result<usize> {
+    // Finiteness of the points is checked by the projection pass itself (`project_chunk`).
     let n = rows_of("points", points.len(), 3)?;
-    check_finite("points", points)?;
     let [height, width] = camera.image_size;
     if let Some(test) = depth {
         if test.depth.len() != height * width {
@@ -403,48 +426,148 @@ fn check_projection(
     Ok(n)
 }
 
-/// Projects the points `coords` (`(n, 3)`, checked), calling `visit(j, z, pixel)` for each in
-/// order with its camera `z` and, if visible, its `[row, col]`.
+/// Points per block of [`project_chunk`]: its arrays (five of 2 KiB, the flags) stay in L1.
+const BLOCK: usize = 256;
+
+/// Projects the points `coords` (`(n, 3)`) block by block: calls `visit(first, block, visible)`
+/// for each block of up to [`BLOCK`] points starting at point `first`, with their camera `z` and
+/// rounded pixels in `block` and the block indices of the visible points in ascending order.
+/// Returns whether all camera coordinates were finite (if not, the caller checks the points;
+/// see [`check_points_finite`]).
 fn project_chunk(
     coords: &[f64],
     camera: &Camera,
     depth: Option<&DepthTest<'_>>,
     border: usize,
-    mut visit: impl FnMut(usize, f64, Option<[usize; 2]>),
-) {
-    // Points per inner block (6 KiB of rounded coordinates).
-    const BLOCK: usize = 256;
-    let [height, width] = camera.image_size;
-    // Bounds as f64 half-open ranges on the rounded pixel.
-    let b = border as f64;
-    let inside = |x: f64, len: usize| x >= b && x < len as f64 - b;
-    // Two loops per block: the arithmetic (no branches, so it vectorises and the divisions
-    // pipeline), then the tests and the depth look-ups.
-    let mut rounded = [[0.0_f64; 3]; BLOCK];
-    for (block, coords) in coords.chunks(3 * BLOCK).enumerate() {
-        for (out, p) in rounded.iter_mut().zip(coords.chunks_exact(3)) {
-            let c = camera.to_camera([p[0], p[1], p[2]]);
-            // Garbage (inf, NaN) where z <= 0; such points are dropped below.
-            let [u, v] = camera.to_pixel(c);
-            *out = [c[2], round_half_even(u), round_half_even(v)];
+    mut visit: impl FnMut(usize, &Projected, &[usize]),
+) -> bool {
+    let width = camera.image_size[1];
+    let mut block = Projected::default();
+    let mut visible = [0_usize; BLOCK];
+    let mut finite = true;
+    for (index, coords) in coords.chunks(3 * BLOCK).enumerate() {
+        let len = coords.len() / 3;
+        // The arithmetic and the frustum test, branch-free and vectorised.
+        finite &= project_block(coords, camera, border, &mut block);
+        // The points inside the image, listed without a branch per point (whether a point is
+        // inside is unpredictable), then the depth test of those only.
+        let mut count = 0;
+        for j in 0..len {
+            visible[count] = j;
+            count += usize::from(block.inside[j]);
         }
-        for (j, &[z, col, row]) in rounded[..coords.len() / 3].iter().enumerate() {
-            // NaN (an overflowing point) counts as not in front. Compare the pixel in f64
-            // first: a far-off point may round to a value outside the integers.
-            let mut pixel = (z > 0.0 && inside(col, width) && inside(row, height))
-                .then_some([row as usize, col as usize]);
-            if let (Some([r, c]), Some(test)) = (pixel, depth) {
-                let passes = test.depth.at(r * width + c).is_some_and(|d| {
+        if let Some(test) = depth {
+            let mut kept = 0;
+            for k in 0..count {
+                let j = visible[k];
+                let (z, pixel) = (
+                    block.z[j],
+                    block.row[j] as usize * width + block.col[j] as usize,
+                );
+                let passes = test.depth.at(pixel).is_some_and(|d| {
                     let difference = (z - d).abs();
                     difference <= test.relative_tolerance * d + test.absolute_tolerance
                 });
-                if !passes {
-                    pixel = None;
-                }
+                visible[kept] = j;
+                kept += usize::from(passes);
             }
-            visit(block * BLOCK + j, z, pixel);
+            count = kept;
+        }
+        visit(index * BLOCK, &block, &visible[..count]);
+    }
+    finite
+}
+
+/// One block's camera `z`, rounded pixel `(col, row)` and whether it lies in front of the
+/// camera and inside the image minus the border, as separate arrays (so that the arithmetic
+/// loop stores whole vectors).
+struct Projected {
+    x: [f64; BLOCK],
+    y: [f64; BLOCK],
+    z: [f64; BLOCK],
+    col: [f64; BLOCK],
+    row: [f64; BLOCK],
+    inside: [bool; BLOCK],
+}
+
+impl Default for Projected {
+    fn default() -> Self {
+        Self {
+            x: [0.0; BLOCK],
+            y: [0.0; BLOCK],
+            z: [0.0; BLOCK],
+            col: [0.0; BLOCK],
+            row: [0.0; BLOCK],
+            inside: [false; BLOCK],
         }
     }
+}
+
+/// The arithmetic and frustum test of [`project_chunk`] for up to [`BLOCK`] points; whether
+/// all camera coordinates were finite.
+///
+/// With AVX2 detected at run time the same code is compiled for it (four `f64` lanes instead
+/// of two: the divisions dominate). Same operations in the same order, no fused multiply-adds
+/// (Rust never contracts `a * b + c`), so bitwise the same pixels as the baseline build.
+fn project_block(coords: &[f64], camera: &Camera, border: usize, out: &mut Projected) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: calling a `#[target_feature(enable = "avx2")]` function is sound exactly when
+        // the CPU supports AVX2, which was checked just above; the function has no other
+        // requirement (it is the safe loop below, compiled with AVX2 enabled).
+        #[allow(unsafe_code)]
+        unsafe {
+            return project_block_avx2(coords, camera, border, out);
+        }
+    }
+    project_block_portable(coords, camera, border, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn project_block_avx2(coords: &[f64], camera: &Camera, border: usize, out: &mut Projected) -> bool {
+    project_block_portable(coords, camera, border, out)
+}
+
+// Always inlined, so that in `project_block_avx2` the loops are compiled with AVX2. The tests
+// use `&` on purpose: lazy `&&` would be a branch per point and stop the vectorisation.
+#[allow(clippy::inline_always, clippy::needless_bitwise_bool)]
+#[inline(always)]
+fn project_block_portable(
+    coords: &[f64],
+    camera: &Camera,
+    border: usize,
+    out: &mut Projected,
+) -> bool {
+    let len = (coords.len() / 3).min(BLOCK);
+    // World → camera, into separate x, y, z arrays (the interleaved input defeats the
+    // vectoriser in one loop with the divisions).
+    for (j, p) in coords.chunks_exact(3).take(len).enumerate() {
+        let c = camera.to_camera([p[0], p[1], p[2]]);
+        out.x[j] = c[0];
+        out.y[j] = c[1];
+        out.z[j] = c[2];
+    }
+    // Bounds as f64 half-open ranges on the rounded pixel; comparing in f64 first, since a
+    // far-off point may round to a value outside the integers.
+    let [height, width] = camera.image_size;
+    let b = border as f64;
+    let (max_col, max_row) = (width as f64 - b, height as f64 - b);
+    let mut finite = true;
+    for j in 0..len {
+        let c = [out.x[j], out.y[j], out.z[j]];
+        // A non-finite coordinate makes every camera coordinate non-finite (inf·0 is NaN); a
+        // finite point only rarely overflows (the caller's full check then clears it).
+        // Branch-free (`&`, not `&&`) so that the loop stays vectorised.
+        finite &= c[0].is_finite() & c[1].is_finite() & c[2].is_finite();
+        // Garbage (inf, NaN) where z <= 0; such points fail the test (NaN compares false).
+        let [u, v] = camera.to_pixel(c);
+        let (col, row) = (round_half_even(u), round_half_even(v));
+        out.col[j] = col;
+        out.row[j] = row;
+        out.inside[j] = (c[2] > 0.0) & (col >= b) & (col < max_col) & (row >= b) & (row < max_row);
+    }
+    finite
 }
 
 /// `x` rounded to the nearest integer, halves to even (`f64::round_ties_even`, NumPy's
@@ -459,8 +582,10 @@ fn project_chunk(
 fn round_half_even(x: f64) -> f64 {
     const TWO_52: f64 = 4_503_599_627_370_496.0;
     let magnitude = x.abs();
+    // Computed unconditionally, then selected: a select, not a branch, so loops vectorise.
+    let rounded = ((magnitude + TWO_52) - TWO_52).copysign(x);
     if magnitude < TWO_52 {
-        ((magnitude + TWO_52) - TWO_52).copysign(x)
+        rounded
     } else {
         x
     }
@@ -522,6 +647,33 @@ mod tests {
         m[5] = f64::NAN;
         assert!(Camera::new(&K, &m, [8, 10]).is_err());
         assert!(Camera::new(&K, &EYE, [0, 10]).is_err());
+    }
+
+    #[test]
+    fn non_finite_points_are_found_in_any_block_and_huge_finite_ones_pass() {
+        let cam = Camera::new(&K, &EYE, [8, 10]).unwrap();
+        // Three blocks and a partial one; a point in front of the camera everywhere.
+        let n = 3 * BLOCK + 7;
+        let mut points: Vec<f64> = (0..n).flat_map(|i| [0.0, 0.0, 1.0 + i as f64]).collect();
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            for flat in [2, 3 * BLOCK + 1, 3 * n - 1] {
+                let mut p = points.clone();
+                p[flat] = bad;
+                let message = project_points(&p, &cam, None, 0).unwrap_err().to_string();
+                assert!(message.contains(&format!("flat index {flat}")), "{message}");
+                assert!(visible_pixels(&p, &cam, None, 0).is_err());
+            }
+        }
+        // Finite, but the camera coordinates overflow: not an error, and not visible.
+        points[3 * (2 * BLOCK)] = 1e308;
+        points[3 * (2 * BLOCK) + 2] = 1e308;
+        let m = [
+            1e10, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let wide = Camera::new(&K, &m, [8, 10]).unwrap();
+        let p = project_points(&points, &wide, None, 0).unwrap();
+        assert!(!p.visible[2 * BLOCK]);
+        assert!(visible_pixels(&points, &wide, None, 0).is_ok());
     }
 
     #[test]

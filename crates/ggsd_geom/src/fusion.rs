@@ -221,6 +221,42 @@ struct Samples {
     nearest: Vec<(usize, usize, f32)>,
     /// Bilinear sampling: `(taps, sample, tap weights)` sorted by the first tap's pixel.
     bilinear: Vec<([usize; 4], usize, [f32; 4])>,
+    /// The counting sort's per-pixel offsets and its output (swapped in), reused.
+    offsets: Vec<usize>,
+    sorted_nearest: Vec<(usize, usize, f32)>,
+    sorted_bilinear: Vec<([usize; 4], usize, [f32; 4])>,
+}
+
+/// Stable counting sort of `items` by `key(item) < keys` into `out`; `offsets` is scratch.
+///
+/// The fusion sorts each view's samples by pixel (10k samples of a 76,800-pixel map in the
+/// benchmark): linear in samples + pixels, where the comparison sort was `M log M` (0.5 ms of
+/// a view's ~10 ms, on the calling thread).
+fn counting_sort<T: Copy>(
+    items: &[T],
+    key: impl Fn(&T) -> usize,
+    keys: usize,
+    offsets: &mut Vec<usize>,
+    out: &mut Vec<T>,
+) {
+    out.clear();
+    let Some(&first) = items.first() else {
+        return;
+    };
+    offsets.clear();
+    offsets.resize(keys + 1, 0);
+    for item in items {
+        offsets[key(item) + 1] += 1;
+    }
+    for k in 1..=keys {
+        offsets[k] += offsets[k - 1];
+    }
+    out.resize(items.len(), first);
+    for item in items {
+        let slot = &mut offsets[key(item)];
+        out[*slot] = *item;
+        *slot += 1;
+    }
 }
 
 /// Per-point running sums of features over views, and of the views that saw each point.
@@ -1043,10 +1079,23 @@ impl Samples {
                 }
             }
         }
-        // Keys are unique (sample ids), so the unstable sort is deterministic.
-        self.nearest.sort_unstable_by_key(|&(i, k, _)| (i, k));
-        self.bilinear
-            .sort_unstable_by_key(|&(taps, k, _)| (taps[0], k));
+        // By pixel, ties in sample order (the order they were pushed in: the sort is stable).
+        counting_sort(
+            &self.nearest,
+            |&(i, _, _)| i,
+            h * w,
+            &mut self.offsets,
+            &mut self.sorted_nearest,
+        );
+        std::mem::swap(&mut self.nearest, &mut self.sorted_nearest);
+        counting_sort(
+            &self.bilinear,
+            |&(taps, _, _)| taps[0],
+            h * w,
+            &mut self.offsets,
+            &mut self.sorted_bilinear,
+        );
+        std::mem::swap(&mut self.bilinear, &mut self.sorted_bilinear);
     }
 }
 
@@ -1105,6 +1154,21 @@ mod tests {
             .map(|b| u16::from_ne_bytes([b[0], b[1]]))
             .take(len)
             .collect()
+    }
+
+    #[test]
+    fn counting_sort_is_sorted_and_stable() {
+        let items: Vec<(usize, usize)> = (0..500).map(|k| ((k * 7919) % 37, k)).collect();
+        let (mut offsets, mut out) = (Vec::new(), Vec::new());
+        counting_sort(&items, |&(key, _)| key, 37, &mut offsets, &mut out);
+        let mut expected = items.clone();
+        expected.sort_by_key(|&(key, k)| (key, k));
+        assert_eq!(out, expected);
+        // Reused buffers, and nothing to sort.
+        counting_sort(&items[..3], |&(key, _)| key, 37, &mut offsets, &mut out);
+        assert_eq!(out, vec![items[0], items[1], items[2]]);
+        counting_sort(&items[..0], |&(key, _)| key, 37, &mut offsets, &mut out);
+        assert!(out.is_empty());
     }
 
     #[test]

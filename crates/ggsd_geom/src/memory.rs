@@ -24,15 +24,27 @@ pub(crate) fn zeroed<T: Default + Clone>(len: usize) -> Vec<T> {
 /// order): measured on this project's 2-core VM for 410 MB with huge pages, faulting the pages in
 /// random order took 490 ms, in address order 66 ms (the random writes that follow then cost
 /// 80 ms, as in an already resident buffer).
+///
+/// Each 4 KiB page gets one write of zero (the kernel zeroes a page when it faults it in, so
+/// writing all of it again would double the traffic: 45 → 25 ms measured for 410 MB); with
+/// huge pages only the first write of each 2 MiB faults, and the rest are single cache lines.
 pub(crate) fn zeroed_resident<T: Default + Clone + Send + Sync>(len: usize) -> Vec<T> {
     use rayon::prelude::*;
-    // 2 MiB of f32: one huge page per task.
-    const CHUNK: usize = 1 << 19;
+    const PAGE_BYTES: usize = 4096;
+    // 2 MiB: one huge page per task.
+    const CHUNK_BYTES: usize = 2 << 20;
+    let size = std::mem::size_of::<T>().max(1);
+    let (step, chunk) = ((PAGE_BYTES / size).max(1), (CHUNK_BYTES / size).max(1));
     let mut buffer = zeroed(len);
     crate::parallel::install(|| {
-        buffer
-            .par_chunks_mut(CHUNK)
-            .for_each(|chunk| chunk.fill(T::default()));
+        buffer.par_chunks_mut(chunk).for_each(|chunk| {
+            // Opaque to the optimiser, which could otherwise drop stores of zeros into memory
+            // it knows came zeroed from the allocator.
+            let chunk = std::hint::black_box(chunk);
+            for value in chunk.iter_mut().step_by(step) {
+                *value = T::default();
+            }
+        });
     });
     buffer
 }
