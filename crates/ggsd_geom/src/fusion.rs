@@ -221,41 +221,53 @@ struct Samples {
     nearest: Vec<(usize, usize, f32)>,
     /// Bilinear sampling: `(taps, sample, tap weights)` sorted by the first tap's pixel.
     bilinear: Vec<([usize; 4], usize, [f32; 4])>,
-    /// The counting sort's per-pixel offsets and its output (swapped in), reused.
-    offsets: Vec<usize>,
-    sorted_nearest: Vec<(usize, usize, f32)>,
-    sorted_bilinear: Vec<([usize; 4], usize, [f32; 4])>,
+    /// The sorts' scratch buffers, reused.
+    sort_nearest: Vec<(usize, usize, f32)>,
+    sort_bilinear: Vec<([usize; 4], usize, [f32; 4])>,
 }
 
-/// Stable counting sort of `items` by `key(item) < keys` into `out`; `offsets` is scratch.
+/// Sorts `items` by `key(item) < keys`, stably, with an LSD radix sort of 11-bit digits
+/// (two passes for maps up to 2²² pixels); `scratch` is reused between calls.
 ///
 /// The fusion sorts each view's samples by pixel (10k samples of a 76,800-pixel map in the
-/// benchmark): linear in samples + pixels, where the comparison sort was `M log M` (0.5 ms of
-/// a view's ~10 ms, on the calling thread).
-fn counting_sort<T: Copy>(
-    items: &[T],
+/// benchmark): a comparison sort, or a counting sort over all pixels (its prefix sum over the
+/// pixels), each took ~0.4 ms of a view's ~12 ms on the calling thread; with this sort the
+/// whole sample preparation takes 0.22 ms.
+fn radix_sort<T: Copy>(
+    items: &mut Vec<T>,
     key: impl Fn(&T) -> usize,
     keys: usize,
-    offsets: &mut Vec<usize>,
-    out: &mut Vec<T>,
+    scratch: &mut Vec<T>,
 ) {
-    out.clear();
+    const BITS: u32 = 11;
+    const BUCKETS: usize = 1 << BITS;
     let Some(&first) = items.first() else {
         return;
     };
-    offsets.clear();
-    offsets.resize(keys + 1, 0);
-    for item in items {
-        offsets[key(item) + 1] += 1;
-    }
-    for k in 1..=keys {
-        offsets[k] += offsets[k - 1];
-    }
-    out.resize(items.len(), first);
-    for item in items {
-        let slot = &mut offsets[key(item)];
-        out[*slot] = *item;
-        *slot += 1;
+    let bits = usize::BITS - keys.saturating_sub(1).leading_zeros();
+    let mut offsets = [0_usize; BUCKETS];
+    let mut shift = 0;
+    while shift < bits {
+        let digit = |item: &T| (key(item) >> shift) & (BUCKETS - 1);
+        offsets.fill(0);
+        for item in items.iter() {
+            offsets[digit(item)] += 1;
+        }
+        let mut total = 0;
+        for offset in &mut offsets {
+            let count = *offset;
+            *offset = total;
+            total += count;
+        }
+        scratch.clear();
+        scratch.resize(items.len(), first);
+        for item in items.iter() {
+            let slot = &mut offsets[digit(item)];
+            scratch[*slot] = *item;
+            *slot += 1;
+        }
+        std::mem::swap(items, scratch);
+        shift += BITS;
     }
 }
 
@@ -1080,22 +1092,18 @@ impl Samples {
             }
         }
         // By pixel, ties in sample order (the order they were pushed in: the sort is stable).
-        counting_sort(
-            &self.nearest,
+        radix_sort(
+            &mut self.nearest,
             |&(i, _, _)| i,
             h * w,
-            &mut self.offsets,
-            &mut self.sorted_nearest,
+            &mut self.sort_nearest,
         );
-        std::mem::swap(&mut self.nearest, &mut self.sorted_nearest);
-        counting_sort(
-            &self.bilinear,
+        radix_sort(
+            &mut self.bilinear,
             |&(taps, _, _)| taps[0],
             h * w,
-            &mut self.offsets,
-            &mut self.sorted_bilinear,
+            &mut self.sort_bilinear,
         );
-        std::mem::swap(&mut self.bilinear, &mut self.sorted_bilinear);
     }
 }
 
@@ -1157,18 +1165,21 @@ mod tests {
     }
 
     #[test]
-    fn counting_sort_is_sorted_and_stable() {
-        let items: Vec<(usize, usize)> = (0..500).map(|k| ((k * 7919) % 37, k)).collect();
-        let (mut offsets, mut out) = (Vec::new(), Vec::new());
-        counting_sort(&items, |&(key, _)| key, 37, &mut offsets, &mut out);
-        let mut expected = items.clone();
-        expected.sort_by_key(|&(key, k)| (key, k));
-        assert_eq!(out, expected);
-        // Reused buffers, and nothing to sort.
-        counting_sort(&items[..3], |&(key, _)| key, 37, &mut offsets, &mut out);
-        assert_eq!(out, vec![items[0], items[1], items[2]]);
-        counting_sort(&items[..0], |&(key, _)| key, 37, &mut offsets, &mut out);
-        assert!(out.is_empty());
+    fn radix_sort_is_sorted_and_stable() {
+        let mut scratch = Vec::new();
+        // One, two and three 11-bit digits; duplicate keys (ties keep the input order).
+        for keys in [1, 37, 76_800, 5_000_000] {
+            let items: Vec<(usize, usize)> =
+                (0..3000).map(|k| ((k * 7919 + k * k) % keys, k)).collect();
+            let mut sorted = items.clone();
+            radix_sort(&mut sorted, |&(key, _)| key, keys, &mut scratch);
+            let mut expected = items;
+            expected.sort_by_key(|&(key, k)| (key, k));
+            assert_eq!(sorted, expected, "keys < {keys}");
+        }
+        let mut empty: Vec<(usize, usize)> = Vec::new();
+        radix_sort(&mut empty, |&(key, _)| key, 10, &mut scratch);
+        assert!(empty.is_empty());
     }
 
     #[test]
