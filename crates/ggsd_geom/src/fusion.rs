@@ -590,11 +590,8 @@ impl FusionAccumulator {
     ///
     /// Why: the result is most of the sums' size (the seen points, half or full precision), and
     /// a fresh buffer of that size costs more to fault in (the kernel zeroes every new page)
-    /// than computing the means. The seen rows are converted in blocks of [`TAKE_ROWS`], in
-    /// parallel into a block-sized buffer, which is then copied (in parallel) to its place: the
-    /// `r`-th seen point `p ≥ r` goes to values (or halves) `r·C..(r + 1)·C`, so a block of ranks
-    /// `a..b` lands before word `b·C`, where the rows of the later blocks (points `≥ b`) start,
-    /// and no row is overwritten before it is read.
+    /// than computing the means. The seen rows are converted in order, in blocks of ranks such
+    /// that no row is overwritten before it is read (see `take_rows`).
     ///
     /// Errors: no view was added; the sums were already taken.
     pub fn take_means(&mut self, half: bool) -> Result<(Vec<f32>, Vec<bool>)> {
@@ -633,7 +630,7 @@ impl FusionAccumulator {
         let (mask, seen) = self.seen()?;
         let c = self.channels;
         let mut features = memory::zeroed(seen.len() * c);
-        convert_rows(&mut features, &self.sums, &seen, &self.weights, c);
+        convert_rows(&mut features, &self.sums, 0, &seen, &self.weights, c);
         Ok((features, mask))
     }
 
@@ -853,31 +850,70 @@ fn half_row_f16c(out: &mut [u16], sums: &[f32], total: f32) {
 const TAKE_ROWS: usize = 1024;
 
 /// The means of the sums rows of `points`, each as `T`, into consecutive `c`-value rows of
-/// `out`; in parallel over rows.
-fn convert_rows<T: Mean>(out: &mut [T], sums: &[f32], points: &[usize], weights: &[f32], c: usize) {
+/// `out`; in parallel over rows. `sums` holds the rows from point `first` on.
+fn convert_rows<T: Mean>(
+    out: &mut [T],
+    sums: &[f32],
+    first: usize,
+    points: &[usize],
+    weights: &[f32],
+    c: usize,
+) {
     parallel::install(|| {
         out.par_chunks_mut(c)
             .zip(points.par_iter())
             .with_min_len(64)
-            .for_each(|(row, &p)| T::write_row(row, &sums[p * c..(p + 1) * c], weights[p]));
+            .for_each(|(row, &p)| {
+                let at = (p - first) * c;
+                T::write_row(row, &sums[at..at + c], weights[p]);
+            });
     });
 }
 
 /// Writes the means of the sums rows of `seen` (ascending) over `words` itself, as `T` from
-/// the start of its memory (see [`FusionAccumulator::take_means`] for why no row is overwritten
-/// before it is read); returns the number of `T` written.
+/// the start of its memory; returns the number of `T` written.
+///
+/// The `r`-th seen point `p ≥ r` goes to `T` values `r·C..(r + 1)·C`. Ranks are converted in
+/// blocks, in order, each in parallel over its rows:
+/// * A block `a..b` whose output would reach past word `a·C`, where its own sources start
+///   (always so for `f32` output), is converted into a buffer of [`TAKE_ROWS`] rows (in the
+///   caches) and then copied into place: its output lands before word `b·C`, where the rows of
+///   the later blocks (points `≥ b`) start.
+/// * Otherwise (halves from rank [`TAKE_ROWS`] on) the block `a..2a` is converted straight into
+///   place: its `2a·C` halves end at word `a·C`, so output and sources (points `≥ a`) are
+///   disjoint slices of `words`. Seven such blocks cover a 154k-point scene, instead of 150
+///   buffered ones and their copies.
 fn take_rows<T: Mean>(words: &mut [f32], seen: &[usize], weights: &[f32], c: usize) -> usize {
-    let mut block = vec![T::default(); TAKE_ROWS.min(seen.len()) * c];
-    let mut written = 0;
-    for points in seen.chunks(TAKE_ROWS) {
-        let out = &mut block[..points.len() * c];
-        convert_rows(out, words, points, weights, c);
-        // Ranks `written / c ..` come before the rows of the later blocks: a plain copy.
-        let target: &mut [T] = bytemuck::cast_slice_mut(&mut *words);
-        parallel_copy(&mut target[written..written + out.len()], out);
-        written += out.len();
+    let size = std::mem::size_of::<T>();
+    let mut block = Vec::new();
+    let mut done = 0;
+    while done < seen.len() {
+        let a = done;
+        // The ranks whose output ends at or before word `a·C`.
+        let direct_end = (a * 4 / size).min(seen.len());
+        if direct_end >= a + TAKE_ROWS.min(seen.len() - a) {
+            let (targets, sources) = words.split_at_mut(a * c);
+            let targets: &mut [T] = bytemuck::cast_slice_mut(targets);
+            let points = &seen[a..direct_end];
+            convert_rows(
+                &mut targets[a * c..direct_end * c],
+                sources,
+                a,
+                points,
+                weights,
+                c,
+            );
+            done = direct_end;
+        } else {
+            let points = &seen[a..(a + TAKE_ROWS).min(seen.len())];
+            block.resize(points.len() * c, T::default());
+            convert_rows(&mut block, words, 0, points, weights, c);
+            let target: &mut [T] = bytemuck::cast_slice_mut(&mut *words);
+            parallel_copy(&mut target[a * c..(a + points.len()) * c], &block);
+            done += points.len();
+        }
     }
-    written
+    done * c
 }
 
 /// `target.copy_from_slice(source)`, in parallel chunks (one thread cannot saturate the memory).
@@ -1193,7 +1229,7 @@ mod tests {
             state ^= state << 17;
             state % bound
         };
-        // More points than one take block (TAKE_ROWS), seen densely and sparsely.
+        // More points than one buffered take block (TAKE_ROWS), seen densely and sparsely.
         for (n, c, dense) in [
             (1, 1, true),
             (7, 3, true),
@@ -1202,6 +1238,10 @@ mod tests {
             (64, 2, true),
             (2 * TAKE_ROWS + 37, 3, true),
             (3 * TAKE_ROWS + 5, 4, false),
+            // Several blocks converted straight into place (ranks TAKE_ROWS.. in doubling
+            // blocks), after dense and sparse views.
+            (9 * TAKE_ROWS + 11, 3, true),
+            (12 * TAKE_ROWS + 1, 2, false),
         ] {
             let mut acc = FusionAccumulator::new(n, c).unwrap();
             let (h, w) = (4, 6);
