@@ -113,13 +113,18 @@ def first_touch_rate(nbytes=256 * 2**20):
     return nbytes / elapsed
 
 
-def timed(fn, repeats):
+def timed(fn, repeats, medians=None):
+    """The last result of ``repeats`` runs of ``fn`` and the best time (s); the median time is
+    appended to ``medians`` when given. As a user's loop over scenes, each run starts while the
+    previous result is still held (it is released when the new one replaces it)."""
     times = []
     result = None
     for _ in range(repeats):
         t0 = time.perf_counter()
         result = fn()
         times.append(time.perf_counter() - t0)
+    if medians is not None:
+        medians.append(float(np.median(times)))
     return result, min(times)
 
 
@@ -131,11 +136,14 @@ def main() -> int:
     parser.add_argument("--triangles", type=int, default=100_000)
     # 4 × 157 MB: more than this machine's L3, so maps are read from memory as in real use.
     parser.add_argument("--feature-pool", type=int, default=4, help="distinct feature maps")
+    # On the development VM the first runs in a process fault in memory the host has not
+    # backed yet (34 → 20 → 17 → 16 ms/view over four runs of one session); five runs of each
+    # implementation reach the steady state, which the best of them reports.
     parser.add_argument(
         "--repeats",
         type=int,
-        default=2,
-        help="timed runs of each implementation (best is reported)",
+        default=5,
+        help="timed runs of each implementation (the best and the median are reported)",
     )
     args = parser.parse_args()
     # The machine may be shared: say how busy it was (1-, 5-, 15-minute load averages).
@@ -173,13 +181,17 @@ def main() -> int:
     )
 
     threads = geom.num_threads()
-    ours, t_ours = timed(lambda: fusion.fuse(points, views, border=10), args.repeats)
+    medians: list[float] = []
+    ours, t_ours = timed(lambda: fusion.fuse(points, views, border=10), args.repeats, medians)
     # GGSD_NUM_THREADS is read at every call: the same code on the calling thread only.
     os.environ["GGSD_NUM_THREADS"] = "1"
-    _, t_single = timed(lambda: fusion.fuse(points, views, border=10), args.repeats)
+    _, t_single = timed(lambda: fusion.fuse(points, views, border=10), args.repeats, medians)
     del os.environ["GGSD_NUM_THREADS"]
     # Timed like ggsd (best of the same number of runs): each run allocates its sums afresh.
-    (ref_features, ref_mask), t_numpy = timed(lambda: numpy_fuse(points, views), args.repeats)
+    (ref_features, ref_mask), t_numpy = timed(
+        lambda: numpy_fuse(points, views), args.repeats, medians
+    )
+    m_ours, m_single, m_numpy = medians
     assert np.array_equal(ours.mask, ref_mask), "mask differs from the NumPy implementation"
     assert np.allclose(
         ours.features.astype(np.float32), ref_features.astype(np.float32), rtol=2e-3, atol=1e-3
@@ -202,16 +214,23 @@ def main() -> int:
         f"{visible / len(views):,.0f} visible points per view"
     )
     print()
-    print(f"{'project + fuse':<32}{'time (s)':>10}{'ms/view':>10}{'GB/s':>8}{'vs NumPy':>10}")
-    rows = (
-        ("NumPy (vectorised, 1 thread)", t_numpy),
-        (f"ggsd (Rust, {threads} threads)", t_ours),
-        ("ggsd (Rust, 1 thread)", t_single),
+    print(
+        f"best of {args.repeats} runs each; median: the middle run's ms/view, and its ratio to "
+        "NumPy's middle run"
     )
-    for name, t in rows:
+    print(
+        f"{'project + fuse':<32}{'time (s)':>10}{'ms/view':>10}{'GB/s':>8}{'vs NumPy':>10}"
+        f"{'median':>9}{'vs NumPy':>10}"
+    )
+    rows = (
+        ("NumPy (vectorised, 1 thread)", t_numpy, m_numpy),
+        (f"ggsd (Rust, {threads} threads)", t_ours, m_ours),
+        ("ggsd (Rust, 1 thread)", t_single, m_single),
+    )
+    for name, t, median in rows:
         print(
             f"{name:<32}{t:>10.2f}{1e3 * t / len(views):>10.1f}{traffic / t / 1e9:>8.2f}"
-            f"{t_numpy / t:>9.1f}×"
+            f"{t_numpy / t:>9.1f}×{1e3 * median / len(views):>9.1f}{m_numpy / median:>9.1f}×"
         )
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     print(
