@@ -576,6 +576,30 @@ class TestFusionAccumulator:
         np.testing.assert_array_equal(got.mask, want.mask)
         np.testing.assert_array_equal(got.counts, want.counts)
 
+    def test_unstaged_equals_staged_and_a_non_finite_feature_closes_it(self, scene):
+        points, views = scene
+        staged = fusion.FusionAccumulator(len(points), 5)
+        unstaged = fusion.FusionAccumulator(len(points), 5, staged=False)
+        assert staged.staged and not unstaged.staged
+        for view in views:
+            for acc in (staged, unstaged):
+                acc.add_from_camera(
+                    points, K, view.world_to_camera, SIZE, view.features, depth=view.depth
+                )
+        want, got = staged.result(np.float32), unstaged.result(np.float32)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
+        np.testing.assert_array_equal(got.counts, want.counts)
+        bad = views[0].features.copy()
+        bad[2] = np.nan
+        with pytest.raises(GeomError, match="channel 2"):
+            unstaged.add_from_camera(points, K, views[0].world_to_camera, SIZE, bad)
+        with pytest.raises(GeomError, match="partly added"):
+            unstaged.result()
+        with pytest.raises(GeomError, match="partly added"):
+            unstaged.add_from_camera(points, K, views[0].world_to_camera, SIZE, views[0].features)
+        with pytest.raises(TypeError, match="staged"):
+            fusion.FusionAccumulator(len(points), 5, staged="no")
+
     def test_add_from_camera_bad_inputs_leave_it_unchanged(self, scene):
         points, views = scene
         view = views[0]

@@ -175,13 +175,29 @@ class FusionAccumulator:
     Args:
         num_points: N, the points of the cloud.
         channels: C, the teacher's feature width.
+        staged: gather all of a (C, h, w) view's samples into a buffer before adding any (the
+            default): then every error, a non-finite feature at a sampled pixel included, leaves
+            the accumulator unchanged. ``False`` adds them in cache-sized tiles as they are
+            read: about 10% faster on 512-channel views and without that buffer (up to
+            N × C floats), but a non-finite feature is found only after part of the view was
+            added, and the accumulator then raises ``GeomError`` on any further use. For
+            callers that drop the accumulator on an error, as :func:`fuse` does. Results are
+            bitwise the same either way.
     """
 
-    def __init__(self, num_points: int, channels: int) -> None:
+    def __init__(self, num_points: int, channels: int, *, staged: bool = True) -> None:
+        if not isinstance(staged, bool):
+            raise TypeError(f"staged must be a bool, got {type(staged).__name__}")
         self._native = _geom.FusionAccumulator(
             positive_int("num_points", num_points, minimum=0, maximum=2**62),
             positive_int("channels", channels),
+            staged=staged,
         )
+
+    @property
+    def staged(self) -> bool:
+        """Whether (C, h, w) views are staged (see the class docs)."""
+        return bool(self._native.staged)
 
     @property
     def num_views(self) -> int:
@@ -208,7 +224,7 @@ class FusionAccumulator:
         Raises:
             ShapeError: wrong channels, aspect ratio or number of points.
             GeomError: a non-finite feature at a sampled pixel, negative weights. The
-                accumulator is unchanged after an error.
+                accumulator is unchanged after an error (unstaged: see the class docs).
         """
         if sampling not in ("nearest", "bilinear"):
             raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
@@ -264,7 +280,8 @@ class FusionAccumulator:
         Raises:
             ShapeError: wrong shapes, channels or aspect ratio.
             GeomError: bad camera or depth arguments, non-finite points, a non-finite feature
-                at a sampled pixel. The accumulator is unchanged after an error.
+                at a sampled pixel. The accumulator is unchanged after an error (unstaged: see
+                the class docs).
         """
         if sampling not in ("nearest", "bilinear"):
             raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
@@ -396,7 +413,8 @@ def fuse(
         features = _feature_map(view.features, channels)
         if accumulator is None:
             channels = int(features.shape[0])
-            accumulator = FusionAccumulator(array.shape[0], channels)
+            # Unstaged: an error ends the fusion and drops the accumulator anyway.
+            accumulator = FusionAccumulator(array.shape[0], channels, staged=False)
         size = view.image_size
         if size is None:
             if view.depth is None:

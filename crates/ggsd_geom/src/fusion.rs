@@ -17,8 +17,8 @@
 //!
 //! Each visible point's `C` sums (one contiguous row of the point-major `N × C` sums) get exactly
 //! one addition per view, of the same `f32` values whatever the layout or thread count, in view
-//! order: results are bitwise independent of both. A channels-first view is added in two passes,
-//! both visiting the samples in pixel order:
+//! order: results are bitwise independent of both. A *staged* channels-first view (the
+//! default) is added in two passes, both visiting the samples in pixel order:
 //!
 //! 1. Gather, in parallel over groups of [`GROUP`] (16) channels: each task reads its 16 feature
 //!    planes forwards — 16 sequential streams, which the hardware prefetcher follows, and every
@@ -39,14 +39,22 @@
 //! line for the same reason. Traffic per view: the map's sampled lines (most of the map), the
 //! `M × C` buffer written and read, the `M × C` sums of the visible points read and written.
 //!
+//! An *unstaged* channels-first view ([`FusionAccumulator::set_staged`]) is added in tiles of
+//! consecutive samples in pixel order (512 KiB of values: 256 samples at 512 channels), in
+//! parallel over tiles: a task gathers its tile group by group (16 plane streams over the tile's
+//! stretch of the map) into a tile buffer that stays in its L2 cache, checks it, and adds it to
+//! the tile's sums rows. No `M × C` buffer goes through memory (measured: 12.8 → 11.7 ms/view,
+//! medians of alternating runs), but a non-finite sample is found after other tiles were added,
+//! so the accumulator is then closed.
+//!
 //! A channels-last view needs no buffer: a sample's `C` values are contiguous in the map, so a
 //! check pass reads the sampled pixels' rows (non-finite values → error, nothing changed) and the
 //! scatter reads them again and adds them to the sums rows — traffic `3 × M × C` values plus the
 //! rows read, instead of most of the map.
 //!
 //! Memory: `N × C` sums (faulted in in address order at creation: in random order it costs 6×
-//! more, see `memory.rs`) plus, for channels-first views, the buffer (`M ≤ N` lines per group),
-//! both on huge pages where available. [`FusionAccumulator::take_means`] writes the result over
+//! more, see `memory.rs`) plus, for staged channels-first views, the buffer (`M ≤ N` lines per
+//! group), both on huge pages where available; unstaged, a tile buffer per thread. [`FusionAccumulator::take_means`] writes the result over
 //! the sums (no second buffer of most of their size to fault in: measured 130–210 ms per 200k ×
 //! 512 scene, as much as 3–4 ms per view of the benchmark's 50).
 
@@ -285,11 +293,23 @@ pub struct FusionAccumulator {
     views: usize,
     /// The current view's samples, reused.
     samples: Samples,
-    /// The per-view group-major gather buffer, kept between views (fresh pages cost more than
-    /// the gather itself); sized for `M = N`, of which only the largest view's part is touched.
+    /// The per-view group-major gather buffer of staged views, kept between views (fresh pages
+    /// cost more than the gather itself); sized for `M = N`, of which only the largest view's
+    /// part is touched.
     scratch: Vec<f32>,
-    /// Whether [`FusionAccumulator::take_means`] handed the sums to a result.
-    taken: bool,
+    /// Whether channels-first views are staged (see [`FusionAccumulator::set_staged`]).
+    staged: bool,
+    /// Why no view can be added any more, nor a result taken, if so.
+    closed: Option<Closed>,
+}
+
+/// Why a [`FusionAccumulator`] is no longer usable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Closed {
+    /// [`FusionAccumulator::take_means`] handed the sums to a result.
+    Taken,
+    /// An unstaged view with a non-finite feature was partly added.
+    PartlyAdded,
 }
 
 /// The fused features of the points seen at least once.
@@ -319,8 +339,29 @@ impl FusionAccumulator {
             views: 0,
             samples: Samples::default(),
             scratch: Vec::new(),
-            taken: false,
+            staged: true,
+            closed: None,
         })
+    }
+
+    /// Whether channels-first views are staged (the default): all of a view's samples are
+    /// gathered into a buffer before any sum changes, so that an error leaves the accumulator
+    /// unchanged, including a non-finite feature at a sampled pixel.
+    ///
+    /// Unstaged, the samples are gathered and added in tiles that stay in the caches: about 10%
+    /// faster on the benchmark's 512-channel views and without the `M × C` buffer (up to the
+    /// size of the sums), but a non-finite feature is found only once part of the view has been
+    /// added, and the accumulator then refuses any further use. For callers that discard the
+    /// accumulator on an error anyway (`ggsd.fusion.fuse`). Channels-last views are unaffected
+    /// (they are checked first at no extra cost) and results are bitwise the same either way.
+    pub fn set_staged(&mut self, staged: bool) {
+        self.staged = staged;
+    }
+
+    /// See [`Self::set_staged`].
+    #[must_use]
+    pub fn is_staged(&self) -> bool {
+        self.staged
     }
 
     /// Number of points N.
@@ -360,7 +401,8 @@ impl FusionAccumulator {
     ///   not seen by this view.
     ///
     /// Errors (including a non-finite feature at a sampled pixel; unsampled pixels are not
-    /// read) leave the accumulator unchanged.
+    /// read) leave the accumulator unchanged, except that a non-finite feature of an unstaged
+    /// channels-first view closes it ([`Self::set_staged`]).
     pub fn add_view(
         &mut self,
         pixels: &[i64],
@@ -422,7 +464,7 @@ impl FusionAccumulator {
     /// pixels in between. `features` cover `camera.image_size`.
     ///
     /// Errors: those of [`crate::project_points`] and of [`Self::add_view`]; they leave the
-    /// accumulator unchanged.
+    /// accumulator unchanged (but see [`Self::set_staged`]).
     pub fn add_view_from_camera(
         &mut self,
         points: &[f64],
@@ -453,7 +495,7 @@ impl FusionAccumulator {
         features: &FeatureMap<'_>,
         image_size: [usize; 2],
     ) -> Result<[f64; 2]> {
-        self.check_not_taken()?;
+        self.check_open()?;
         let FeatureMap {
             data,
             channels,
@@ -505,7 +547,14 @@ impl FusionAccumulator {
         let mut samples = std::mem::take(&mut self.samples);
         samples.fill(seen, scale, [features.height, features.width], sampling);
         let result = match features.layout {
-            Layout::ChannelsFirst => self.add_channels_first(&samples, features),
+            Layout::ChannelsFirst if self.staged => self.add_channels_first(&samples, features),
+            Layout::ChannelsFirst => {
+                let result = self.add_tiles(&samples, features);
+                if result.is_err() {
+                    self.closed = Some(Closed::PartlyAdded);
+                }
+                result
+            }
             Layout::ChannelsLast => {
                 let result = check_channels_last(&samples, features);
                 if result.is_ok() {
@@ -542,6 +591,46 @@ impl FusionAccumulator {
         }
         self.scratch = gathered;
         result
+    }
+
+    /// Gathers and adds an unstaged channels-first view tile by tile (see the module docs);
+    /// on a non-finite sample, the tiles added so far stay added.
+    fn add_tiles(&mut self, samples: &Samples, features: &FeatureMap<'_>) -> Result<()> {
+        let c = self.channels;
+        let tile = (TILE_VALUES / c).clamp(1, MAX_TILE_SAMPLES);
+        let mut rows = rows_in_pixel_order(&mut self.sums, c, samples);
+        let bad_channel = parallel::install(|| {
+            rows.par_chunks_mut(tile)
+                .enumerate()
+                .map_init(
+                    || vec![0.0_f32; tile * c],
+                    |values, (t, rows)| {
+                        let values = &mut values[..rows.len() * c];
+                        let first = t * tile;
+                        let mut finite = true;
+                        for g in 0..c.div_ceil(GROUP) {
+                            let out = &mut values[g * GROUP..];
+                            finite &= gather_group(samples, first, features, g, out, c);
+                        }
+                        if !finite {
+                            return (0..c)
+                                .find(|&t| values.chunks_exact(c).any(|row| !row[t].is_finite()));
+                        }
+                        for ((_, row), values) in rows.iter_mut().zip(values.chunks_exact(c)) {
+                            for (sum, value) in row.iter_mut().zip(values) {
+                                *sum += value;
+                            }
+                        }
+                        None
+                    },
+                )
+                .flatten()
+                .min()
+        });
+        match bad_channel {
+            None => Ok(()),
+            Some(channel) => Err(non_finite_feature(channel)),
+        }
     }
 
     /// Adds each sample of a channels-last view (checked by [`check_channels_last`]) straight
@@ -598,7 +687,7 @@ impl FusionAccumulator {
         let (mask, seen) = self.seen()?;
         let mut words = std::mem::take(&mut self.sums);
         self.scratch = Vec::new();
-        self.taken = true;
+        self.closed = Some(Closed::Taken);
         let len = if half {
             let halves = take_rows::<u16>(&mut words, &seen, &self.weights, self.channels);
             if halves % 2 == 1 {
@@ -615,14 +704,19 @@ impl FusionAccumulator {
         Ok((words, mask))
     }
 
-    fn check_not_taken(&self) -> Result<()> {
-        if self.taken {
-            return Err(GeomError::value(
+    fn check_open(&self) -> Result<()> {
+        match self.closed {
+            None => Ok(()),
+            Some(Closed::Taken) => Err(GeomError::value(
                 "accumulator",
                 "its sums were handed to a result (take_means); create a new accumulator",
-            ));
+            )),
+            Some(Closed::PartlyAdded) => Err(GeomError::value(
+                "accumulator",
+                "an unstaged view with a non-finite feature was partly added to it; create a \
+                 new accumulator",
+            )),
         }
-        Ok(())
     }
 
     /// The `(M, C)` means of the seen points, as `T`, and the mask.
@@ -638,7 +732,7 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added; the sums were taken.
     fn seen(&self) -> Result<(Vec<bool>, Vec<usize>)> {
-        self.check_not_taken()?;
+        self.check_open()?;
         if self.views == 0 {
             return Err(GeomError::value(
                 "views",
@@ -675,6 +769,13 @@ impl FusionAccumulator {
         });
     }
 }
+
+/// Values per tile of an unstaged view (512 KiB of `f32`: the tile stays in the L2 cache between
+/// its gather and its addition to the sums).
+const TILE_VALUES: usize = 1 << 17;
+
+/// At most this many samples per tile (few channels).
+const MAX_TILE_SAMPLES: usize = 1024;
 
 /// Samples per parallel scatter task; fixed, so the split never depends on the thread count (it
 /// could not change the result anyway: every sums row receives exactly one sample per view).
@@ -972,7 +1073,6 @@ pub fn f32_to_f16_bits(x: f32) -> u16 {
 /// Pass 1: the group-major `M × C` samples, or the first channel with a non-finite sample.
 fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) -> Result<()> {
     let m = samples.points.len();
-    let plane = features.height * features.width;
     if m == 0 {
         return Ok(());
     }
@@ -982,13 +1082,7 @@ fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) ->
             .enumerate()
             .filter_map(|(g, out)| {
                 let width = GROUP.min(features.channels - g * GROUP);
-                let first = g * GROUP * plane;
-                let maps = &features.data[first..first + width * plane];
-                let finite = if width == GROUP {
-                    gather_group::<GROUP>(samples, maps, plane, out)
-                } else {
-                    gather_group::<0>(samples, maps, plane, out)
-                };
+                let finite = gather_group(samples, 0, features, g, out, GROUP);
                 // The first bad channel of the group, for the message.
                 (!finite).then(|| {
                     let bad = (0..width)
@@ -1009,15 +1103,38 @@ fn gather(samples: &Samples, features: &FeatureMap<'_>, gathered: &mut [f32]) ->
     }
 }
 
-/// The samples of one channel group (`maps`: its `width` planes, `out`: `M` lines of
-/// [`GROUP`] values, of which the first `width` are written, plus padding), visiting
-/// the samples in pixel order. `WIDTH` is the group width when known at compile time (the
-/// common full group, unrolled), 0 for the narrower last group. Whether all samples are finite.
-fn gather_group<const WIDTH: usize>(
+/// Gathers channel group `g` (channels `16g..`, at most [`GROUP`]) of the samples from the
+/// `first`-th on, in pixel order, into `out`: the `k`-th sample's values at `out[k·stride..]`,
+/// for as many samples as `out` has lines of `stride` values (the last line may be shorter,
+/// down to the group's width). A staged view's group block has lines of `stride = GROUP`, an
+/// unstaged tile rows of `stride = C`. Whether all gathered values are finite.
+fn gather_group(
     samples: &Samples,
+    first: usize,
+    features: &FeatureMap<'_>,
+    g: usize,
+    out: &mut [f32],
+    stride: usize,
+) -> bool {
+    let plane = features.height * features.width;
+    let width = GROUP.min(features.channels - g * GROUP);
+    let maps = &features.data[g * GROUP * plane..(g * GROUP + width) * plane];
+    if width == GROUP {
+        gather_lines::<GROUP>(samples, first, maps, plane, out, stride)
+    } else {
+        gather_lines::<0>(samples, first, maps, plane, out, stride)
+    }
+}
+
+/// [`gather_group`] of the group's planes `maps`. `WIDTH` is the group width when known at
+/// compile time (the common full group, unrolled), 0 for the narrower last group.
+fn gather_lines<const WIDTH: usize>(
+    samples: &Samples,
+    first: usize,
     maps: &[f32],
     plane: usize,
     out: &mut [f32],
+    stride: usize,
 ) -> bool {
     let width = if WIDTH == 0 {
         maps.len() / plane
@@ -1025,10 +1142,10 @@ fn gather_group<const WIDTH: usize>(
         WIDTH
     };
     let mut finite = true;
-    // Line `j` of `out` is the `j`-th sample in pixel order: written sequentially.
-    let lines = out.chunks_exact_mut(GROUP);
+    // Line `k` of `out` is the `(first + k)`-th sample in pixel order: written in order.
+    let lines = out.chunks_mut(stride);
     if samples.bilinear.is_empty() {
-        for (&(i, _, wt), line) in samples.nearest.iter().zip(lines) {
+        for (&(i, _, wt), line) in samples.nearest[first..].iter().zip(lines) {
             for (t, o) in line[..width].iter_mut().enumerate() {
                 let value = wt * maps[t * plane + i];
                 finite &= value.is_finite();
@@ -1036,7 +1153,7 @@ fn gather_group<const WIDTH: usize>(
             }
         }
     } else {
-        for (&(taps, _, tw), line) in samples.bilinear.iter().zip(lines) {
+        for (&(taps, _, tw), line) in samples.bilinear[first..].iter().zip(lines) {
             for (t, o) in line[..width].iter_mut().enumerate() {
                 let map = &maps[t * plane..(t + 1) * plane];
                 let value = tw[0] * map[taps[0]]
@@ -1198,6 +1315,92 @@ mod tests {
             .map(|b| u16::from_ne_bytes([b[0], b[1]]))
             .take(len)
             .collect()
+    }
+
+    #[test]
+    fn unstaged_views_sum_bitwise_as_staged_ones_over_many_tiles() {
+        // 3000 points (three tiles of 1024 samples at 37 channels: full groups and a partial
+        // one), nearest and bilinear, with weights; views of most and of few points.
+        let (n, c, h, w) = (3000, 37, 9, 12);
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut next = move |bound: u64| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state % bound
+        };
+        for sampling in [Sampling::Nearest, Sampling::Bilinear] {
+            let mut staged = FusionAccumulator::new(n, c).unwrap();
+            let mut unstaged = FusionAccumulator::new(n, c).unwrap();
+            unstaged.set_staged(false);
+            assert!(staged.is_staged() && !unstaged.is_staged());
+            for view in 0..4 {
+                let data: Vec<f32> = (0..c * h * w)
+                    .map(|_| (next(2001) as f32 - 1000.0) / 9.0)
+                    .collect();
+                let pixels: Vec<i64> = (0..n)
+                    .flat_map(|_| {
+                        if next(10) < if view % 2 == 0 { 9 } else { 1 } {
+                            [next(2 * h as u64) as i64, next(2 * w as u64) as i64]
+                        } else {
+                            [-1, -1]
+                        }
+                    })
+                    .collect();
+                let weights: Vec<f32> = (0..n).map(|_| next(5) as f32 / 4.0).collect();
+                let features = FeatureMap {
+                    data: &data,
+                    channels: c,
+                    height: h,
+                    width: w,
+                    layout: Layout::ChannelsFirst,
+                };
+                let weights = (view == 3).then_some(&weights[..]);
+                for acc in [&mut staged, &mut unstaged] {
+                    acc.add_view(&pixels, [2 * h, 2 * w], &features, sampling, weights)
+                        .unwrap();
+                }
+            }
+            assert_eq!(staged.counts(), unstaged.counts());
+            let (a, b) = (staged.finish().unwrap(), unstaged.finish().unwrap());
+            assert_eq!(a.mask, b.mask);
+            let bits = |f: &[f32]| f.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a.features), bits(&b.features));
+        }
+    }
+
+    #[test]
+    fn unstaged_non_finite_feature_closes_the_accumulator() {
+        let mut acc = FusionAccumulator::new(2, 2).unwrap();
+        acc.set_staged(false);
+        let mut data = [1.0; 8];
+        data[4 + 3] = f32::INFINITY; // channel 1, pixel (1, 1)
+        acc.add_view(
+            &[0, 0, -1, -1],
+            [2, 2],
+            &map(&data),
+            Sampling::Nearest,
+            None,
+        )
+        .unwrap();
+        let err = acc
+            .add_view(&[1, 1, 0, 0], [2, 2], &map(&data), Sampling::Nearest, None)
+            .unwrap_err();
+        assert!(err.to_string().contains("channel 1"), "{err}");
+        for err in [
+            acc.add_view(
+                &[0, 0, -1, -1],
+                [2, 2],
+                &map(&data),
+                Sampling::Nearest,
+                None,
+            )
+            .unwrap_err(),
+            acc.finish().unwrap_err(),
+            acc.take_means(true).unwrap_err(),
+        ] {
+            assert!(err.to_string().contains("partly added"), "{err}");
+        }
     }
 
     #[test]

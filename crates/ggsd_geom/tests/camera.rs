@@ -159,6 +159,8 @@ proptest! {
         let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
         let mut acc = FusionAccumulator::new(n, c).unwrap();
         let mut acc_last = FusionAccumulator::new(n, c).unwrap();
+        let mut acc_unstaged = FusionAccumulator::new(n, c).unwrap();
+        acc_unstaged.set_staged(false);
         let mut sums = vec![0.0f64; n * c];
         let mut counts = vec![0u32; n];
         for (raw, data) in &views {
@@ -170,6 +172,7 @@ proptest! {
             let data = &data[..c * 48];
             let map = FeatureMap { data, channels: c, height: 6, width: 8, layout: Layout::ChannelsFirst };
             acc.add_view(&pixels, size, &map, sampling, None).unwrap();
+            acc_unstaged.add_view(&pixels, size, &map, sampling, None).unwrap();
             // The same map in (h, w, C) memory order: bitwise the same sums.
             let last: Vec<f32> =
                 (0..48).flat_map(|px| (0..c).map(move |ch| data[ch * 48 + px])).collect();
@@ -203,6 +206,7 @@ proptest! {
         let fused = acc.finish().unwrap();
         prop_assert_eq!(acc.counts(), &counts[..]);
         prop_assert_eq!(&acc_last.finish().unwrap(), &fused);
+        prop_assert_eq!(&acc_unstaged.finish().unwrap(), &fused);
         let mut row = 0;
         for i in 0..n {
             prop_assert_eq!(fused.mask[i], counts[i] > 0);

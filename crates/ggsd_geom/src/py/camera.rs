@@ -184,9 +184,17 @@ pub struct FusionAccumulator {
 #[pymethods]
 impl FusionAccumulator {
     #[new]
-    fn new(num_points: usize, channels: usize) -> PyResult<Self> {
-        let inner = CoreAccumulator::new(num_points, channels).map_err(super::errors::to_py)?;
+    #[pyo3(signature = (num_points, channels, *, staged = true))]
+    fn new(num_points: usize, channels: usize, staged: bool) -> PyResult<Self> {
+        let mut inner = CoreAccumulator::new(num_points, channels).map_err(super::errors::to_py)?;
+        inner.set_staged(staged);
         Ok(Self { inner })
+    }
+
+    /// Whether channels-first views are staged (errors leave the accumulator unchanged).
+    #[getter]
+    fn staged(&self) -> bool {
+        self.inner.is_staged()
     }
 
     /// Number of points N.
