@@ -600,6 +600,34 @@ class TestFusionAccumulator:
         with pytest.raises(TypeError, match="staged"):
             fusion.FusionAccumulator(len(points), 5, staged="no")
 
+    def test_point_blocks_give_the_array_result(self, scene):
+        points, views = scene
+        blocks = geom.PointBlocks(points)
+        assert blocks.num_points == len(points) and blocks.num_blocks == -(-len(points) // 256)
+        plain = fusion.FusionAccumulator(len(points), 5)
+        culled = fusion.FusionAccumulator(len(points), 5)
+        for view in views:
+            for acc, p in ((plain, points), (culled, blocks)):
+                acc.add_from_camera(
+                    p, K, view.world_to_camera, SIZE, view.features, depth=view.depth, border=2
+                )
+        want, got = plain.result(np.float32), culled.result(np.float32)
+        np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
+        np.testing.assert_array_equal(got.counts, want.counts)
+        # fuse() culls from its second view on: the same as the plain accumulator.
+        fused = fusion.fuse(points, views, border=2, dtype=np.float32)
+        np.testing.assert_array_equal(fused.features.view(np.uint32), want.features.view(np.uint32))
+        with pytest.raises(ShapeError, match="points"):
+            plain.add_from_camera(
+                geom.PointBlocks(points[:-1]), K, views[0].world_to_camera, SIZE, views[0].features
+            )
+        bad = points.copy()
+        bad[3, 2] = np.inf
+        with pytest.raises(GeomError, match="points must be finite"):
+            geom.PointBlocks(bad)
+        with pytest.raises(ShapeError, match="points"):
+            geom.PointBlocks(points[:, :2])
+
     def test_add_from_camera_bad_inputs_leave_it_unchanged(self, scene):
         points, views = scene
         view = views[0]

@@ -43,7 +43,11 @@ def view_weights(
 
 @typing.final
 class FusionAccumulator:
-    def __new__(cls, num_points: int, channels: int) -> FusionAccumulator: ...
+    def __new__(
+        cls, num_points: int, channels: int, *, staged: bool = True
+    ) -> FusionAccumulator: ...
+    @property
+    def staged(self) -> bool: ...
     @property
     def num_points(self) -> int: ...
     @property
@@ -62,7 +66,7 @@ class FusionAccumulator:
     ) -> None: ...
     def add_view_from_camera(
         self,
-        points: npt.NDArray[np.float64],
+        points: typing.Union[npt.NDArray[np.float64], PointBlocks],
         intrinsics: npt.NDArray[np.float64],
         world_to_camera: npt.NDArray[np.float64],
         image_size: tuple[int, int],
@@ -80,6 +84,14 @@ class FusionAccumulator:
     def finish_half(self) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.bool_]]: ...
     def take_means(self, half: bool) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]: ...
     def counts(self) -> npt.NDArray[np.int64]: ...
+
+@typing.final
+class PointBlocks:
+    def __new__(cls, points: npt.NDArray[np.float64]) -> PointBlocks: ...
+    @property
+    def num_points(self) -> int: ...
+    @property
+    def num_blocks(self) -> int: ...
 
 @typing.final
 class MeshRaycaster:

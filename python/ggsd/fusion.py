@@ -48,6 +48,7 @@ from ggsd._validate import check_shape, float_array, int_array, positive_int, to
 from ggsd.errors import DataError, GeomError, ShapeError
 from ggsd.geom.camera import (
     VIEW_WEIGHTINGS,
+    PointBlocks,
     Projection,
     _projection_arguments,
     invert_pose,
@@ -263,7 +264,9 @@ class FusionAccumulator:
         :func:`fuse` uses it when there is no ``weighting``.
 
         Args:
-            points: (N, 3) float world coordinates of the accumulator's N points, metres.
+            points: (N, 3) float world coordinates of the accumulator's N points, metres, or
+                the same points as :class:`ggsd.geom.PointBlocks` (built once for many views:
+                the projection then skips the blocks outside the view; the same result).
             intrinsics: (3, 3) K in pixels of ``image_size``, or ``(fx, fy, cx, cy)``.
             world_to_camera: (4, 4) float affine world → camera matrix, metres.
             image_size: ``(height, width)`` of the projection, pixels.
@@ -286,8 +289,16 @@ class FusionAccumulator:
         if sampling not in ("nearest", "bilinear"):
             raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
         n = int(self._native.num_points)
-        # Finiteness is checked in Rust (once, with the projection).
-        array = float_array("points", points, (n, 3), np.float64, finite=False)
+        if isinstance(points, PointBlocks):
+            if points.num_points != n:
+                raise ShapeError(
+                    f"points must hold the accumulator's {n} points, got PointBlocks of "
+                    f"{points.num_points}"
+                )
+            native_points = points._native
+        else:
+            # Finiteness is checked in Rust (once, with the projection).
+            native_points = float_array("points", points, (n, 3), np.float64, finite=False)
         camera = _projection_arguments(
             intrinsics,
             world_to_camera,
@@ -300,7 +311,7 @@ class FusionAccumulator:
         )
         native, channels_last = _native_map(_feature_map(features, int(self._native.channels)))
         self._native.add_view_from_camera(
-            array,
+            native_points,
             *camera.positional,
             native,
             bilinear=sampling == "bilinear",
@@ -409,6 +420,7 @@ def fuse(
     if normals is not None:
         normals = float_array("normals", normals, (array.shape[0], 3))
     accumulator: Optional[FusionAccumulator] = None
+    blocks: Optional[PointBlocks] = None
     for index, view in enumerate(views):
         features = _feature_map(view.features, channels)
         if accumulator is None:
@@ -421,9 +433,13 @@ def fuse(
                 raise GeomError(f"view {index} has neither depth nor image_size")
             size = tuple(to_numpy(view.depth).shape)
         if weighting is None:
-            # The paper's plain mean: projection and accumulation in one native call.
+            # The paper's plain mean: projection and accumulation in one native call. From the
+            # second view on, the points are projected from blocks that cull what a view cannot
+            # see (built once, ~10 ms for 200k points; the same result).
+            if index == 1:
+                blocks = PointBlocks(array)
             accumulator.add_from_camera(
-                array,
+                array if blocks is None else blocks,
                 view.intrinsics,
                 view.world_to_camera,
                 size,

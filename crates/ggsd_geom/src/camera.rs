@@ -18,6 +18,8 @@ use rayon::prelude::*;
 
 use crate::error::{check_finite, rows_of, GeomError, Result};
 use crate::parallel::{self, CHUNK};
+use crate::point_blocks::{PointBlocks, BLOCK_POINTS};
+use crate::sort::radix_sort;
 
 /// A validated pinhole camera: intrinsics, world-to-camera pose and the image it sees.
 #[derive(Debug, Clone, PartialEq)]
@@ -380,6 +382,46 @@ pub(crate) fn visible_pixels(
     Ok(chunks.into_iter().flat_map(|(seen, _)| seen).collect())
 }
 
+/// [`visible_pixels`] of the points of `blocks`, skipping the blocks outside the camera's view
+/// ([`PointBlocks::is_outside`]): the same pairs, in ascending original point order.
+///
+/// Errors: those of [`project_points`] for the camera and depth (the points were checked when
+/// the blocks were built).
+pub(crate) fn visible_pixels_in_blocks(
+    blocks: &PointBlocks,
+    camera: &Camera,
+    depth: Option<&DepthTest<'_>>,
+    border: usize,
+) -> Result<Vec<(usize, [usize; 2])>> {
+    check_projection(&blocks.coords, camera, depth)?;
+    let per_block: Vec<Vec<(usize, [usize; 2])>> = parallel::install(|| {
+        blocks
+            .coords
+            .par_chunks(3 * BLOCK_POINTS)
+            .enumerate()
+            .with_min_len(8)
+            .map(|(b, coords)| {
+                let mut seen = Vec::new();
+                if blocks.is_outside(b, camera, border) {
+                    return seen;
+                }
+                let ids = &blocks.ids[b * BLOCK_POINTS..];
+                // One inner block of `project_chunk` (`BLOCK == BLOCK_POINTS`): `start` is 0.
+                project_chunk(coords, camera, depth, border, |start, block, visible| {
+                    seen.extend(visible.iter().map(|&j| {
+                        let pixel = [block.row[j] as usize, block.col[j] as usize];
+                        (ids[start + j], pixel)
+                    }));
+                });
+                seen
+            })
+            .collect()
+    });
+    let mut seen = per_block.concat();
+    radix_sort(&mut seen, |&(i, _)| i, blocks.num_points(), &mut Vec::new());
+    Ok(seen)
+}
+
 /// The error for non-finite `points`, if any, after a projection whose pass saw only finite
 /// camera coordinates when `finite`: checking there lets the common, valid case read the
 /// points once. Otherwise (a non-finite point, or a finite one so large that its camera
@@ -427,7 +469,8 @@ fn check_projection(
 }
 
 /// Points per block of [`project_chunk`]: its arrays (five of 2 KiB, the flags) stay in L1.
-const BLOCK: usize = 256;
+/// [`PointBlocks`] cut the cloud into blocks of the same size.
+const BLOCK: usize = BLOCK_POINTS;
 
 /// Projects the points `coords` (`(n, 3)`) block by block: calls `visit(first, block, visible)`
 /// for each block of up to [`BLOCK`] points starting at point `first`, with their camera `z` and
@@ -674,6 +717,75 @@ mod tests {
         let p = project_points(&points, &wide, None, 0).unwrap();
         assert!(!p.visible[2 * BLOCK]);
         assert!(visible_pixels(&points, &wide, None, 0).is_ok());
+    }
+
+    #[test]
+    fn culled_projection_keeps_exactly_the_visible_points() {
+        // 20k points: a floor and walls of a 6 × 5 × 3 m room plus small clusters, in random
+        // order; cameras inside and outside the room in random directions, with and without
+        // depth, several borders. Culling must skip blocks and change nothing.
+        let mut state = 0x853c_49e6_748f_ea9b_u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (state >> 11) as f64 / (1_u64 << 53) as f64
+        };
+        let mut points = Vec::new();
+        for i in 0..20_000 {
+            let (u, v) = (next(), next());
+            let p = match i % 4 {
+                0 => [6.0 * u, 5.0 * v, 0.0],
+                1 => [0.0, 5.0 * u, 3.0 * v],
+                2 => [6.0 * u, 5.0, 3.0 * v],
+                _ => [
+                    1.0 + 0.2 * u + 3.0 * next(),
+                    2.0 + 0.2 * v,
+                    0.5 + 0.2 * next(),
+                ],
+            };
+            points.extend_from_slice(&p);
+        }
+        let blocks = PointBlocks::new(&points).unwrap();
+        let k = [290.0, 0.0, 159.5, 0.0, 290.0, 119.5, 0.0, 0.0, 1.0];
+        let size = [240, 320];
+        let depth: Vec<f32> = (0..size[0] * size[1])
+            .map(|i| 0.5 + (i % 977) as f32 / 200.0)
+            .collect();
+        let test = DepthTest {
+            depth: Depth::Metres(&depth),
+            relative_tolerance: 0.25,
+            absolute_tolerance: 0.0,
+        };
+        let mut skipped = 0;
+        for view in 0..60 {
+            // A camera at a random place looking in a random direction (rotation from angles).
+            let (a, b, c) = (6.3 * next(), 6.3 * next(), 6.3 * next());
+            let (sa, ca) = f64::sin_cos(a);
+            let (sb, cb) = f64::sin_cos(b);
+            let (sc, cc) = f64::sin_cos(c);
+            let r = [
+                [cb * cc, -cb * sc, sb],
+                [sa * sb * cc + ca * sc, -sa * sb * sc + ca * cc, -sa * cb],
+                [-ca * sb * cc + sa * sc, ca * sb * sc + sa * cc, ca * cb],
+            ];
+            let eye = [8.0 * next() - 1.0, 7.0 * next() - 1.0, 4.0 * next() - 0.5];
+            let t = [0, 1, 2].map(|i| -(0..3).map(|j| r[i][j] * eye[j]).sum::<f64>());
+            let m = [
+                r[0][0], r[0][1], r[0][2], t[0], r[1][0], r[1][1], r[1][2], t[1], r[2][0], r[2][1],
+                r[2][2], t[2], 0.0, 0.0, 0.0, 1.0,
+            ];
+            let cam = Camera::new(&k, &m, size).unwrap();
+            let border = view % 3 * 5;
+            let depth = (view % 2 == 0).then_some(&test);
+            let plain = visible_pixels(&points, &cam, depth, border).unwrap();
+            let culled = visible_pixels_in_blocks(&blocks, &cam, depth, border).unwrap();
+            assert_eq!(plain, culled, "view {view}");
+            skipped += (0..blocks.num_blocks())
+                .filter(|&b| blocks.is_outside(b, &cam, border))
+                .count();
+        }
+        assert!(skipped > 60 * blocks.num_blocks() / 4, "{skipped}");
     }
 
     #[test]

@@ -60,9 +60,11 @@
 
 use rayon::prelude::*;
 
-use crate::camera::{visible_pixels, Camera, DepthTest};
+use crate::camera::{visible_pixels, visible_pixels_in_blocks, Camera, DepthTest};
 use crate::error::{check_finite, rows_of, GeomError, Result};
 use crate::parallel::CHUNK;
+use crate::point_blocks::PointBlocks;
+use crate::sort::radix_sort;
 use crate::{memory, parallel};
 
 /// How a feature map is sampled at a projected pixel.
@@ -232,51 +234,6 @@ struct Samples {
     /// The sorts' scratch buffers, reused.
     sort_nearest: Vec<(usize, usize, f32)>,
     sort_bilinear: Vec<([usize; 4], usize, [f32; 4])>,
-}
-
-/// Sorts `items` by `key(item) < keys`, stably, with an LSD radix sort of 11-bit digits
-/// (two passes for maps up to 2²² pixels); `scratch` is reused between calls.
-///
-/// The fusion sorts each view's samples by pixel (10k samples of a 76,800-pixel map in the
-/// benchmark): a comparison sort, or a counting sort over all pixels (its prefix sum over the
-/// pixels), each took ~0.4 ms of a view's ~12 ms on the calling thread; with this sort the
-/// whole sample preparation takes 0.22 ms.
-fn radix_sort<T: Copy>(
-    items: &mut Vec<T>,
-    key: impl Fn(&T) -> usize,
-    keys: usize,
-    scratch: &mut Vec<T>,
-) {
-    const BITS: u32 = 11;
-    const BUCKETS: usize = 1 << BITS;
-    let Some(&first) = items.first() else {
-        return;
-    };
-    let bits = usize::BITS - keys.saturating_sub(1).leading_zeros();
-    let mut offsets = [0_usize; BUCKETS];
-    let mut shift = 0;
-    while shift < bits {
-        let digit = |item: &T| (key(item) >> shift) & (BUCKETS - 1);
-        offsets.fill(0);
-        for item in items.iter() {
-            offsets[digit(item)] += 1;
-        }
-        let mut total = 0;
-        for offset in &mut offsets {
-            let count = *offset;
-            *offset = total;
-            total += count;
-        }
-        scratch.clear();
-        scratch.resize(items.len(), first);
-        for item in items.iter() {
-            let slot = &mut offsets[digit(item)];
-            scratch[*slot] = *item;
-            *slot += 1;
-        }
-        std::mem::swap(items, scratch);
-        shift += BITS;
-    }
 }
 
 /// Per-point running sums of features over views, and of the views that saw each point.
@@ -484,6 +441,34 @@ impl FusionAccumulator {
         }
         let scale = self.check_features(features, camera.image_size)?;
         let seen = visible_pixels(points, camera, depth, border)?;
+        let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
+        self.add_samples(samples, scale, features, sampling)
+    }
+
+    /// [`Self::add_view_from_camera`] of the points of `blocks`, which lets the projection skip
+    /// the blocks outside the camera's view (build them once per cloud with
+    /// [`PointBlocks::new`]): the same result.
+    ///
+    /// Errors: those of [`Self::add_view_from_camera`].
+    pub fn add_view_from_blocks(
+        &mut self,
+        blocks: &PointBlocks,
+        camera: &Camera,
+        depth: Option<&DepthTest<'_>>,
+        border: usize,
+        features: &FeatureMap<'_>,
+        sampling: Sampling,
+    ) -> Result<()> {
+        let n = self.num_points;
+        if blocks.num_points() != n {
+            return Err(GeomError::shape(
+                "points",
+                format!("({n}, 3) (the accumulator's points)"),
+                format!("({}, 3)", blocks.num_points()),
+            ));
+        }
+        let scale = self.check_features(features, camera.image_size)?;
+        let seen = visible_pixels_in_blocks(blocks, camera, depth, border)?;
         let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
         self.add_samples(samples, scale, features, sampling)
     }
@@ -1401,24 +1386,6 @@ mod tests {
         ] {
             assert!(err.to_string().contains("partly added"), "{err}");
         }
-    }
-
-    #[test]
-    fn radix_sort_is_sorted_and_stable() {
-        let mut scratch = Vec::new();
-        // One, two and three 11-bit digits; duplicate keys (ties keep the input order).
-        for keys in [1, 37, 76_800, 5_000_000] {
-            let items: Vec<(usize, usize)> =
-                (0..3000).map(|k| ((k * 7919 + k * k) % keys, k)).collect();
-            let mut sorted = items.clone();
-            radix_sort(&mut sorted, |&(key, _)| key, keys, &mut scratch);
-            let mut expected = items;
-            expected.sort_by_key(|&(key, k)| (key, k));
-            assert_eq!(sorted, expected, "keys < {keys}");
-        }
-        let mut empty: Vec<(usize, usize)> = Vec::new();
-        radix_sort(&mut empty, |&(key, _)| key, 10, &mut scratch);
-        assert!(empty.is_empty());
     }
 
     #[test]

@@ -18,6 +18,7 @@ pub mod hash;
 pub mod kernel_map;
 mod memory;
 pub mod parallel;
+mod sort;
 pub mod types;
 pub mod voxel;
 
@@ -28,10 +29,12 @@ mod py;
 pub mod camera;
 pub mod fusion;
 pub mod mesh;
+pub mod point_blocks;
 pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
 pub use fusion::Layout;
 pub use fusion::{view_weights, FeatureMap, Fused, FusionAccumulator, Sampling, ViewWeighting};
 pub use mesh::{DepthRender, MeshRaycaster, RayHits};
+pub use point_blocks::PointBlocks;
 
 pub use error::{GeomError, Result};
 pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};

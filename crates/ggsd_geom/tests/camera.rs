@@ -2,7 +2,7 @@
 
 use ggsd_geom::{
     project_points, Camera, Depth, DepthTest, FeatureMap, FusionAccumulator, Layout, MeshRaycaster,
-    Sampling,
+    PointBlocks, Sampling,
 };
 use proptest::prelude::*;
 
@@ -123,15 +123,19 @@ proptest! {
         let map = FeatureMap { data: &data, channels: c, height: 12, width: 16, layout: Layout::ChannelsFirst };
         let mut direct = FusionAccumulator::new(n, c).unwrap();
         let mut projected = FusionAccumulator::new(n, c).unwrap();
+        let mut culled = FusionAccumulator::new(n, c).unwrap();
+        let blocks = PointBlocks::new(points).unwrap();
         for (angles, t) in &poses {
             let m = pose(angles[0], angles[1], angles[2], [t[0], t[1], t[2] + 2.0]);
             let cam = Camera::new(&k, &m, size).unwrap();
             direct.add_view_from_camera(points, &cam, test, border, &map, sampling).unwrap();
+            culled.add_view_from_blocks(&blocks, &cam, test, border, &map, sampling).unwrap();
             let p = project_points(points, &cam, test, border).unwrap();
             projected.add_view(&p.pixels, size, &map, sampling, None).unwrap();
         }
         prop_assert_eq!(direct.counts(), projected.counts());
         prop_assert_eq!(direct.finish().unwrap(), projected.finish().unwrap());
+        prop_assert_eq!(culled.finish().unwrap(), projected.finish().unwrap());
         // A non-finite feature at a sampled pixel: an error, nothing changes.
         let cam = Camera::new(&k, &EYE, size).unwrap();
         let bad = vec![f32::NAN; data.len()];

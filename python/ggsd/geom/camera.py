@@ -396,6 +396,38 @@ class RayHits:
         return self.triangle_ids >= 0
 
 
+class PointBlocks:
+    """A point cloud regrouped into spatial blocks for frustum culling.
+
+    Each view then projects only the blocks that can reach its image. Build it once per cloud
+    and pass it as ``points`` to :meth:`ggsd.fusion.FusionAccumulator.add_from_camera` for
+    every view: the result is exactly that of the plain array (a block is skipped only when its
+    bounding box lies outside the view), and a view that sees a fifth of a room projects about a
+    fifth of its points. :func:`ggsd.fusion.fuse` does this by itself. The points are copied
+    (in Z-order, blocks of 256).
+
+    Args:
+        points: (N, 3) float world coordinates, metres.
+
+    Raises:
+        ShapeError: not (N, 3). GeomError: non-finite points.
+    """
+
+    def __init__(self, points: Any) -> None:
+        array = float_array("points", points, (None, 3), np.float64, finite=False)
+        self._native = _geom.PointBlocks(array)
+
+    @property
+    def num_points(self) -> int:
+        """Number of points N."""
+        return int(self._native.num_points)
+
+    @property
+    def num_blocks(self) -> int:
+        """Number of blocks."""
+        return int(self._native.num_blocks)
+
+
 class MeshRaycaster:
     """A triangle mesh with its ray-casting BVH (parry3d), for many views or rays of one scene.
 

@@ -1,9 +1,10 @@
 //! Wrappers of [`crate::camera`], [`crate::fusion`] and [`crate::mesh`] (depth rendering and
 //! ray casting).
 //!
-//! The two stateful objects are `#[pyclass]`es: `FusionAccumulator` (running sums over a stream
-//! of views) and `MeshRaycaster` (a mesh with its BVH, rendered from many cameras). Neither is
-//! meant to be pickled; the Python facade returns frozen dataclasses of their results.
+//! The stateful objects are `#[pyclass]`es: `FusionAccumulator` (running sums over a stream of
+//! views), `PointBlocks` (a cloud regrouped for frustum culling, projected into many views) and
+//! `MeshRaycaster` (a mesh with its BVH, rendered from many cameras). None is meant to be
+//! pickled; the Python facade returns frozen dataclasses of their results.
 
 use numpy::PyUntypedArrayMethods;
 use numpy::{PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
@@ -17,6 +18,15 @@ use crate::{
 
 type Array2<'py, T> = Bound<'py, PyArray2<T>>;
 type Array1<'py, T> = Bound<'py, PyArray1<T>>;
+
+/// The points of a view: an `(N, 3)` float64 array, or the same points as `PointBlocks`.
+#[derive(FromPyObject)]
+pub enum PointsArg<'py> {
+    /// Blocks for frustum culling.
+    Blocks(Bound<'py, PointBlocks>),
+    /// `(N, 3)` float64 world metres.
+    Array(PyReadonlyArray2<'py, f64>),
+}
 
 /// A depth image of either accepted dtype.
 #[derive(FromPyObject)]
@@ -256,7 +266,7 @@ impl FusionAccumulator {
     fn add_view_from_camera(
         &mut self,
         py: Python<'_>,
-        points: PyReadonlyArray2<'_, f64>,
+        points: PointsArg<'_>,
         intrinsics: PyReadonlyArray2<'_, f64>,
         world_to_camera: PyReadonlyArray2<'_, f64>,
         image_size: (usize, usize),
@@ -269,16 +279,27 @@ impl FusionAccumulator {
         bilinear: bool,
         channels_last: bool,
     ) -> PyResult<()> {
-        let p = slice("points", &points, Some(3))?;
         let cam = camera(&intrinsics, &world_to_camera, image_size)?;
         let tolerances = (relative_depth_tolerance, absolute_depth_tolerance);
         let test = depth_test(depth.as_ref(), image_size, depth_scale, tolerances)?;
         let map = feature_map(&features, channels_last)?;
         let sampling = sampling(bilinear);
         let inner = &mut self.inner;
-        detached(py, || {
-            inner.add_view_from_camera(p, &cam, test.as_ref(), border, &map, sampling)
-        })
+        match &points {
+            PointsArg::Blocks(blocks) => {
+                // Frozen: a shared reference, no borrow flag, valid while `points` lives.
+                let blocks = &blocks.get().inner;
+                detached(py, || {
+                    inner.add_view_from_blocks(blocks, &cam, test.as_ref(), border, &map, sampling)
+                })
+            }
+            PointsArg::Array(array) => {
+                let p = slice("points", array, Some(3))?;
+                detached(py, || {
+                    inner.add_view_from_camera(p, &cam, test.as_ref(), border, &map, sampling)
+                })
+            }
+        }
     }
 
     /// `(features (M, C) float32 mean of the seen points, mask (N,) bool)`.
@@ -318,6 +339,34 @@ impl FusionAccumulator {
             py,
             self.inner.counts().iter().map(|&c| i64::from(c)).collect(),
         )
+    }
+}
+
+/// A point cloud in spatial blocks for frustum culling (see `ggsd.geom.PointBlocks`).
+#[pyclass(module = "ggsd._geom", frozen)]
+pub struct PointBlocks {
+    inner: crate::PointBlocks,
+}
+
+#[pymethods]
+impl PointBlocks {
+    #[new]
+    fn new(py: Python<'_>, points: PyReadonlyArray2<'_, f64>) -> PyResult<Self> {
+        let p = slice("points", &points, Some(3))?;
+        let inner = detached(py, || crate::PointBlocks::new(p))?;
+        Ok(Self { inner })
+    }
+
+    /// Number of points N.
+    #[getter]
+    fn num_points(&self) -> usize {
+        self.inner.num_points()
+    }
+
+    /// Number of blocks.
+    #[getter]
+    fn num_blocks(&self) -> usize {
+        self.inner.num_blocks()
     }
 }
 

@@ -29,6 +29,7 @@ fn geom_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(camera::view_weights, m)?)?;
     m.add_class::<camera::FusionAccumulator>()?;
     m.add_class::<camera::MeshRaycaster>()?;
+    m.add_class::<camera::PointBlocks>()?;
     m.add_function(wrap_pyfunction!(voxel::voxelize, m)?)?;
     m.add_function(wrap_pyfunction!(voxel::downsample, m)?)?;
     m.add_function(wrap_pyfunction!(voxel::kernel_map, m)?)?;
