@@ -289,6 +289,7 @@ class FusionAccumulator:
         if sampling not in ("nearest", "bilinear"):
             raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
         n = int(self._native.num_points)
+        native_points: Any
         if isinstance(points, PointBlocks):
             if points.num_points != n:
                 raise ShapeError(
