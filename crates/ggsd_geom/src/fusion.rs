@@ -412,7 +412,7 @@ impl FusionAccumulator {
             let wt = weights.map_or(1.0, |wts| wts[i]);
             (r >= 0 && c >= 0 && wt != 0.0).then_some((i, [r as usize, c as usize], wt))
         });
-        self.add_samples(seen, scale, features, sampling)
+        self.in_pool(|acc| acc.add_samples(seen, scale, features, sampling))
     }
 
     /// [`Self::add_view`] of the points `points` (`(N, 3)` world metres) seen by `camera`, with
@@ -440,9 +440,19 @@ impl FusionAccumulator {
             ));
         }
         let scale = self.check_features(features, camera.image_size)?;
-        let seen = visible_pixels(points, camera, depth, border)?;
-        let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
-        self.add_samples(samples, scale, features, sampling)
+        self.in_pool(|acc| {
+            let seen = visible_pixels(points, camera, depth, border)?;
+            let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
+            acc.add_samples(samples, scale, features, sampling)
+        })
+    }
+
+    /// Runs `work` (one view's projection and addition) on the crate's pool, entered once: the
+    /// serial steps between the parallel ones then run on a pool thread, and the workers are
+    /// not woken again for each of them (on the development VM a wake-up after a pause costs
+    /// 50–140 µs).
+    fn in_pool<R: Send>(&mut self, work: impl FnOnce(&mut Self) -> R + Send) -> R {
+        parallel::install(|| work(self))
     }
 
     /// [`Self::add_view_from_camera`] of the points of `blocks`, which lets the projection skip
@@ -468,9 +478,11 @@ impl FusionAccumulator {
             ));
         }
         let scale = self.check_features(features, camera.image_size)?;
-        let seen = visible_pixels_in_blocks(blocks, camera, depth, border)?;
-        let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
-        self.add_samples(samples, scale, features, sampling)
+        self.in_pool(|acc| {
+            let seen = visible_pixels_in_blocks(blocks, camera, depth, border)?;
+            let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
+            acc.add_samples(samples, scale, features, sampling)
+        })
     }
 
     /// Checks `features` against the accumulator and the projection's `image_size`; the map's
