@@ -561,10 +561,7 @@ impl FusionAccumulator {
             }
         };
         if result.is_ok() {
-            for (&p, &wt) in samples.points.iter().zip(&samples.view_weights) {
-                self.counts[p] += 1;
-                self.weights[p] += wt;
-            }
+            count_views(&mut self.counts, &mut self.weights, &samples);
             self.views += 1;
         }
         self.samples = samples;
@@ -773,6 +770,30 @@ const TILE_VALUES: usize = 1 << 17;
 
 /// At most this many samples per tile (few channels).
 const MAX_TILE_SAMPLES: usize = 1024;
+
+/// Adds one view to the `counts` and `weights` of its samples' points, in parallel over
+/// fixed chunks of points (the samples' points are ascending: a chunk's are one run of them).
+fn count_views(counts: &mut [u32], weights: &mut [f32], samples: &Samples) {
+    let points = &samples.points;
+    parallel::install(|| {
+        counts
+            .par_chunks_mut(CHUNK)
+            .zip(weights.par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each(|(chunk, (counts, weights))| {
+                let first = chunk * CHUNK;
+                let start = points.partition_point(|&p| p < first);
+                let end = start + points[start..].partition_point(|&p| p < first + counts.len());
+                for (&p, &wt) in points[start..end]
+                    .iter()
+                    .zip(&samples.view_weights[start..end])
+                {
+                    counts[p - first] += 1;
+                    weights[p - first] += wt;
+                }
+            });
+    });
+}
 
 /// Samples per parallel scatter task; fixed, so the split never depends on the thread count (it
 /// could not change the result anyway: every sums row receives exactly one sample per view).
