@@ -407,12 +407,14 @@ impl FusionAccumulator {
                 ),
             ));
         }
-        let seen = (0..n).filter_map(|i| {
-            let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-            let wt = weights.map_or(1.0, |wts| wts[i]);
-            (r >= 0 && c >= 0 && wt != 0.0).then_some((i, [r as usize, c as usize], wt))
-        });
-        self.in_pool(|acc| acc.add_samples(seen, scale, features, sampling))
+        let seen: Vec<(usize, [usize; 2], f32)> = (0..n)
+            .filter_map(|i| {
+                let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
+                let wt = weights.map_or(1.0, |wts| wts[i]);
+                (r >= 0 && c >= 0 && wt != 0.0).then_some((i, [r as usize, c as usize], wt))
+            })
+            .collect();
+        self.in_pool(|acc| acc.add_samples(seen.len(), |k| seen[k], scale, features, sampling))
     }
 
     /// [`Self::add_view`] of the points `points` (`(N, 3)` world metres) seen by `camera`, with
@@ -442,8 +444,8 @@ impl FusionAccumulator {
         let scale = self.check_features(features, camera.image_size)?;
         self.in_pool(|acc| {
             let seen = visible_pixels(points, camera, depth, border)?;
-            let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
-            acc.add_samples(samples, scale, features, sampling)
+            let sample = |k: usize| (seen[k].0, seen[k].1, 1.0);
+            acc.add_samples(seen.len(), sample, scale, features, sampling)
         })
     }
 
@@ -480,8 +482,8 @@ impl FusionAccumulator {
         let scale = self.check_features(features, camera.image_size)?;
         self.in_pool(|acc| {
             let seen = visible_pixels_in_blocks(blocks, camera, depth, border)?;
-            let samples = seen.into_iter().map(|(i, pixel)| (i, pixel, 1.0));
-            acc.add_samples(samples, scale, features, sampling)
+            let sample = |k: usize| (seen[k].0, seen[k].1, 1.0);
+            acc.add_samples(seen.len(), sample, scale, features, sampling)
         })
     }
 
@@ -532,17 +534,19 @@ impl FusionAccumulator {
         Ok([sy, sx])
     }
 
-    /// Adds the samples `seen` — `(point, [row, col] at the projection resolution, weight > 0)`
-    /// in ascending point order, checked — of one view: the two passes of the module docs.
+    /// Adds the `count` samples `sample(k)` — `(point, [row, col] at the projection resolution,
+    /// weight > 0)` in ascending point order, checked — of one view (see the module docs).
     fn add_samples(
         &mut self,
-        seen: impl Iterator<Item = (usize, [usize; 2], f32)>,
+        count: usize,
+        sample: impl Fn(usize) -> (usize, [usize; 2], f32) + Sync,
         scale: [f64; 2],
         features: &FeatureMap<'_>,
         sampling: Sampling,
     ) -> Result<()> {
         let mut samples = std::mem::take(&mut self.samples);
-        samples.fill(seen, scale, [features.height, features.width], sampling);
+        let size = [features.height, features.width];
+        samples.fill(count, sample, scale, size, sampling);
         let result = match features.layout {
             Layout::ChannelsFirst if self.staged => self.add_channels_first(&samples, features),
             Layout::ChannelsFirst => {
@@ -1214,11 +1218,12 @@ impl Samples {
         nearest.chain(bilinear)
     }
 
-    /// Refills with the feature-map taps of the samples `seen` of one view (see
-    /// [`FusionAccumulator::add_samples`]).
+    /// Refills with the feature-map taps of the `count` samples `sample(k)` of one view (see
+    /// [`FusionAccumulator::add_samples`]), in parallel over samples.
     fn fill(
         &mut self,
-        seen: impl Iterator<Item = (usize, [usize; 2], f32)>,
+        count: usize,
+        sample: impl Fn(usize) -> (usize, [usize; 2], f32) + Sync,
         scale: [f64; 2],
         size: [usize; 2],
         sampling: Sampling,
@@ -1228,40 +1233,45 @@ impl Samples {
         let coord = |x: usize, s: f64, len: usize| {
             ((x as f64 + 0.5) * s - 0.5).clamp(0.0, (len - 1) as f64)
         };
+        let nearest = |k: usize| {
+            let (_, [r, c], wt) = sample(k);
+            let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
+            // The nearest centre, halves going up: floor(x_f + 0.5) = floor((x + 0.5)·s) inside
+            // the map.
+            let (fy, fx) = ((y + 0.5).floor() as usize, (x + 0.5).floor() as usize);
+            (fy.min(h - 1) * w + fx.min(w - 1), k, wt)
+        };
+        let bilinear = |k: usize| {
+            let (_, [r, c], wt) = sample(k);
+            let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
+            let (y0, x0) = (y.floor() as usize, x.floor() as usize);
+            let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
+            let (ty, tx) = ((y - y0 as f64) as f32, (x - x0 as f64) as f32);
+            (
+                [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1],
+                k,
+                [
+                    wt * (1.0 - ty) * (1.0 - tx),
+                    wt * (1.0 - ty) * tx,
+                    wt * ty * (1.0 - tx),
+                    wt * ty * tx,
+                ],
+            )
+        };
         self.points.clear();
         self.view_weights.clear();
         self.nearest.clear();
         self.bilinear.clear();
-        for (i, [r, c], wt) in seen {
-            let (y, x) = (coord(r, scale[0], h), coord(c, scale[1], w));
-            let k = self.points.len();
-            self.points.push(i);
-            self.view_weights.push(wt);
+        // In parallel (each sample's entries depend on it alone), in sample order.
+        parallel::install(|| {
+            let all = || (0..count).into_par_iter().with_min_len(1024);
+            self.points.par_extend(all().map(|k| sample(k).0));
+            self.view_weights.par_extend(all().map(|k| sample(k).2));
             match sampling {
-                Sampling::Nearest => {
-                    // The nearest centre, halves going up: floor(x_f + 0.5) = floor((x + 0.5)·s)
-                    // inside the map.
-                    let (fy, fx) = ((y + 0.5).floor() as usize, (x + 0.5).floor() as usize);
-                    self.nearest
-                        .push((fy.min(h - 1) * w + fx.min(w - 1), k, wt));
-                }
-                Sampling::Bilinear => {
-                    let (y0, x0) = (y.floor() as usize, x.floor() as usize);
-                    let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
-                    let (ty, tx) = ((y - y0 as f64) as f32, (x - x0 as f64) as f32);
-                    self.bilinear.push((
-                        [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1],
-                        k,
-                        [
-                            wt * (1.0 - ty) * (1.0 - tx),
-                            wt * (1.0 - ty) * tx,
-                            wt * ty * (1.0 - tx),
-                            wt * ty * tx,
-                        ],
-                    ));
-                }
+                Sampling::Nearest => self.nearest.par_extend(all().map(nearest)),
+                Sampling::Bilinear => self.bilinear.par_extend(all().map(bilinear)),
             }
-        }
+        });
         // By pixel, ties in sample order (the order they were pushed in: the sort is stable).
         radix_sort(
             &mut self.nearest,
