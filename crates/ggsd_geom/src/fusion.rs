@@ -45,7 +45,11 @@
 //! stretch of the map) into a tile buffer that stays in its L2 cache, checks it, and adds it to
 //! the tile's sums rows. No `M × C` buffer goes through memory (measured: 12.8 → 11.7 ms/view,
 //! medians of alternating runs), but a non-finite sample is found after other tiles were added,
-//! so the accumulator is then closed.
+//! so the accumulator is then closed. On the benchmark the tiles' gathers read the maps at
+//! ~25 GB/s (the VM's 2-thread read rate) and their additions run at ~21 GB/s: together ~8 of
+//! the ~11 ms a view takes; projection, sample preparation and the per-scene sums and result
+//! the rest. Prefetching the next samples' lines, or the tile's sums rows during its gather,
+//! measured no better.
 //!
 //! A channels-last view needs no buffer: a sample's `C` values are contiguous in the map, so a
 //! check pass reads the sampled pixels' rows (non-finite values → error, nothing changed) and the
