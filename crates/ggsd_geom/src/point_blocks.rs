@@ -105,6 +105,9 @@ impl PointBlocks {
 
     /// Whether block `b` lies entirely outside the part of `camera`'s frustum that
     /// [`crate::project_points`] keeps with `border` (so that none of its points is visible).
+    ///
+    /// # Panics
+    /// If `b ≥ num_blocks()`.
     #[must_use]
     pub fn is_outside(&self, b: usize, camera: &Camera, border: usize) -> bool {
         let [x0, y0, z0, x1, y1, z1] = self.bounds[b];
@@ -123,9 +126,10 @@ impl PointBlocks {
             corners.iter().all(|c| {
                 let terms = [plane[0] * c[0], plane[1] * c[1], plane[2] * c[2]];
                 let value = terms[0] + terms[1] + terms[2];
-                // Strictly outside, beyond the rounding error of the evaluation.
+                // Strictly outside, beyond the rounding error of the evaluation (a corner on
+                // the plane, all terms 0, is not outside).
                 let scale = terms[0].abs() + terms[1].abs() + terms[2].abs();
-                value < -1e-9 * scale || (scale == 0.0 && value < 0.0)
+                value < -1e-9 * scale
             })
         })
     }
