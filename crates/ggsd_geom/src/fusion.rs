@@ -456,7 +456,7 @@ impl FusionAccumulator {
     /// Runs `work` (one view's projection and addition) on the crate's pool, entered once: the
     /// serial steps between the parallel ones then run on a pool thread, and the workers are
     /// not woken again for each of them (on the development VM a wake-up after a pause costs
-    /// 50–140 µs).
+    /// 36–136 µs).
     fn in_pool<R: Send>(&mut self, work: impl FnOnce(&mut Self) -> R + Send) -> R {
         parallel::install(|| work(self))
     }
