@@ -724,13 +724,7 @@ mod tests {
         // 20k points: a floor and walls of a 6 × 5 × 3 m room plus small clusters, in random
         // order; cameras inside and outside the room in random directions, with and without
         // depth, several borders. Culling must skip blocks and change nothing.
-        let mut state = 0x853c_49e6_748f_ea9b_u64;
-        let mut next = move || {
-            state = state
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            (state >> 11) as f64 / (1_u64 << 53) as f64
-        };
+        let mut next = crate::test_rng::unit(0x853c_49e6_748f_ea9b);
         let mut points = Vec::new();
         for i in 0..20_000 {
             let (u, v) = (next(), next());

@@ -1354,13 +1354,7 @@ mod tests {
         // 3000 points (three tiles of 1024 samples at 37 channels: full groups and a partial
         // one), nearest and bilinear, with weights; views of most and of few points.
         let (n, c, h, w) = (3000, 37, 9, 12);
-        let mut state = 0x2545_f491_4f6c_dd1d_u64;
-        let mut next = move |bound: u64| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state % bound
-        };
+        let mut next = crate::test_rng::below(0x2545_f491_4f6c_dd1d);
         for sampling in [Sampling::Nearest, Sampling::Bilinear] {
             let mut staged = FusionAccumulator::new(n, c).unwrap();
             let mut unstaged = FusionAccumulator::new(n, c).unwrap();
@@ -1439,13 +1433,7 @@ mod tests {
     fn taken_means_equal_finish_bitwise_in_place() {
         // Odd and even channel counts (halves straddling words), views that see every point
         // (each row converted onto itself or its neighbour) and views that see few.
-        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut next = move |bound: u64| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state % bound
-        };
+        let mut next = crate::test_rng::below(0x9e37_79b9_7f4a_7c15);
         // More points than one buffered take block (TAKE_ROWS), seen densely and sparsely.
         for (n, c, dense) in [
             (1, 1, true),

@@ -19,6 +19,8 @@ pub mod kernel_map;
 mod memory;
 pub mod parallel;
 mod sort;
+#[cfg(test)]
+mod test_rng;
 pub mod types;
 pub mod voxel;
 

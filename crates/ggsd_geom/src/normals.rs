@@ -259,13 +259,8 @@ mod tests {
 
     #[test]
     fn direct_eigenvector_matches_the_iterative_solver() {
-        let mut state = 0x9E37_79B9_7F4A_7C15u64;
-        let mut uniform = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        let mut unit = crate::test_rng::unit(0x9E37_79B9_7F4A_7C15);
+        let mut uniform = || unit() - 0.5;
         for trial in 0..2000 {
             // Flattened random clouds (plane-like, as voxel neighbourhoods are) and full ones,
             // far from the origin and at centimetre scale.

@@ -204,13 +204,7 @@ mod tests {
 
     #[test]
     fn blocks_hold_every_point_once_within_their_bounds() {
-        let mut state = 7_u64;
-        let mut next = move || {
-            state = state
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            (state >> 11) as f64 / (1_u64 << 53) as f64
-        };
+        let mut next = crate::test_rng::unit(7);
         let n = 1000;
         let points: Vec<f64> = (0..3 * n).map(|_| 4.0 * next() - 2.0).collect();
         let blocks = PointBlocks::new(&points).unwrap();
