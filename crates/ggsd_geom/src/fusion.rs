@@ -445,9 +445,24 @@ impl FusionAccumulator {
                 format!("{} values", points.len()),
             ));
         }
+        self.add_projected(camera, features, sampling, || {
+            visible_pixels(points, camera, depth, border)
+        })
+    }
+
+    /// Adds, without weights, the visible points `project()` lists (`(point, [row, col])` in
+    /// ascending point order) of a view of `camera` with `features`: the shared tail of
+    /// [`Self::add_view_from_camera`] and [`Self::add_view_from_blocks`].
+    fn add_projected(
+        &mut self,
+        camera: &Camera,
+        features: &FeatureMap<'_>,
+        sampling: Sampling,
+        project: impl FnOnce() -> Result<Vec<(usize, [usize; 2])>> + Send,
+    ) -> Result<()> {
         let scale = self.check_features(features, camera.image_size)?;
         self.in_pool(|acc| {
-            let seen = visible_pixels(points, camera, depth, border)?;
+            let seen = project()?;
             let sample = |k: usize| (seen[k].0, seen[k].1, 1.0);
             acc.add_samples(seen.len(), sample, scale, features, sampling)
         })
@@ -483,11 +498,8 @@ impl FusionAccumulator {
                 format!("({}, 3)", blocks.num_points()),
             ));
         }
-        let scale = self.check_features(features, camera.image_size)?;
-        self.in_pool(|acc| {
-            let seen = visible_pixels_in_blocks(blocks, camera, depth, border)?;
-            let sample = |k: usize| (seen[k].0, seen[k].1, 1.0);
-            acc.add_samples(seen.len(), sample, scale, features, sampling)
+        self.add_projected(camera, features, sampling, || {
+            visible_pixels_in_blocks(blocks, camera, depth, border)
         })
     }
 
