@@ -2,7 +2,7 @@
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: help build test test-rust test-python lint fmt bench ci
+.PHONY: help build test test-rust test-python test-slow test-gpu lint fmt bench ci
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -10,13 +10,20 @@ help:  ## list the targets
 build:  ## editable install with the test extras (rebuilds the Rust extension)
 	$(PYTHON) -m pip install -e ".[test]"
 
-test: test-rust test-python  ## the whole test suite: Rust core, then Python
+test: test-rust test-python  ## the fast test suite: Rust core, then Python (what the README shows)
 
 test-rust:  ## cargo tests of the pure-Rust core (no libpython)
 	$(CARGO) test --release --no-default-features -p ggsd_geom
 
 test-python:  ## pytest (slow/gpu/benchmark markers deselected; see pyproject.toml)
 	$(PYTHON) -m pytest
+
+# pytest exits 5 when it collects no test (no slow test left, no CUDA test selected): not a failure.
+test-slow:  ## the long tests (demo, multi-process training, big datasets)
+	$(PYTHON) -m pytest -m slow || [ $$? -eq 5 ]
+
+test-gpu:  ## the CUDA-only tests (they skip themselves without a CUDA device)
+	$(PYTHON) -m pytest -m gpu || [ $$? -eq 5 ]
 
 lint:  ## formatters and linters, as CI-strict checks
 	$(CARGO) fmt --all --check
@@ -34,4 +41,4 @@ fmt:  ## apply cargo fmt and ruff format
 bench:  ## print the benchmark tables
 	for b in benchmarks/bench_*.py; do $(PYTHON) $$b || exit 1; done
 
-ci: lint test  ## everything CI-like, locally
+ci: lint test test-slow  ## everything CI-like, locally
