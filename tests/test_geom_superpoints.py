@@ -283,11 +283,22 @@ class TestVccs:
         assert purity(linked.superpoint_ids, small_room.labels) > max(0.93, grid_purity)
 
     def test_points_at_z_zero_are_labelled(self, small_room):
-        # PCL silently drops points with z == 0.
+        # PCL silently drops points with z == 0. Here floor points put at z == 0 share the
+        # supervoxel of the other points of their voxel, mostly a floor one (0.84 of these
+        # points before they were flattened: at 4 cm, supervoxels at the walls mix classes).
         points = small_room.points.copy()
-        points[:500, 2] = 0.0
+        flat = np.zeros(len(points), bool)
+        flat[np.flatnonzero(small_room.labels == _rooms.FLOOR)[:500]] = True
+        points[flat, 2] = 0.0
         ids = geom.vccs(points, small_room.colors, voxel_size=0.04)
-        assert ids.min() == 0 and len(ids) == len(points)
+        voxel = geom.voxelize(points, 0.04).inverse
+        shared = np.isin(voxel, voxel[flat])
+        assert (shared & ~flat).sum() > 100  # the z == 0 points have voxel-mates off the plane
+        pairs = np.unique(np.stack([voxel[shared], ids[shared]], axis=1), axis=0)
+        assert len(pairs) == len(np.unique(voxel[shared]))  # one id per voxel
+        table = np.zeros((ids.max() + 1, small_room.labels.max() + 1), np.int64)
+        np.add.at(table, (ids, small_room.labels), 1)
+        assert (table.argmax(axis=1)[ids[flat]] == _rooms.FLOOR).mean() > 0.75
 
     def test_color_ranges_give_the_same_result(self, small_room):
         rgb = small_room.colors
