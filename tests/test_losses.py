@@ -104,3 +104,148 @@ def test_vote_superpoint_without_voters_is_ignored():
     sp = torch.tensor([0, 1, 1])
     valid = torch.tensor([False, True, False])
     assert losses.superpoint_vote(labels, sp, 2, valid=valid).tolist() == [-100, 1, 1]
+
+
+# --- bad input (issue #17) -------------------------------------------------------------------
+
+
+def test_vote_ignores_labels_equal_to_ignore_index():
+    # -1 used to count as class K-1 of the previous superpoint and flip superpoint 0 to 2.
+    labels = torch.tensor([1, 2, 0, -1, -1, 0])
+    sp = torch.tensor([0, 0, 0, 1, 1, 1])
+    voted = losses.superpoint_vote(labels, sp, 3, ignore_index=-1)
+    assert voted.tolist() == [0, 0, 0, 0, 0, 0]
+    # A superpoint whose only labels are ignored gets ignore_index.
+    voted = losses.superpoint_vote(torch.tensor([1, -1]), torch.tensor([0, 1]), 3, ignore_index=-1)
+    assert voted.tolist() == [1, -1]
+
+
+@pytest.mark.parametrize("bad", [3, -1, -7])
+def test_vote_refuses_labels_out_of_range(bad):
+    # A label equal to K used to empty the next superpoint.
+    labels = torch.tensor([0, bad, 1, 1])
+    with pytest.raises(
+        ValueError, match=rf"labels must be in 0\.\.2 or ignore_index -100, got {bad}"
+    ):
+        losses.superpoint_vote(labels, torch.tensor([0, 0, 1, 1]), 3)
+
+
+def test_vote_handles_sparse_and_refuses_negative_ids():
+    labels = torch.tensor([1, 1, 0, 2])
+    dense = losses.superpoint_vote(labels, torch.tensor([0, 0, 1, 1]), 3)
+    sparse = losses.superpoint_vote(labels, torch.tensor([10**12, 10**12, 5, 5]), 3)
+    assert sparse.tolist() == dense.tolist()
+    with pytest.raises(ValueError, match="superpoint_ids must be >= 0"):
+        losses.superpoint_vote(labels, torch.tensor([0, -2, 1, 1]), 3)
+
+
+def test_superpoint_loss_with_huge_ids_needs_no_huge_buffer(batch):
+    f3d, f2d, mask, sp = batch
+    expected = losses.superpoint_loss(f3d, f2d, mask, sp)
+    # An id of 10^12 used to allocate a (10^12, C) buffer.
+    got = losses.superpoint_loss(f3d, f2d, mask, sp * 10**10 + 7)
+    assert got.item() == pytest.approx(expected.item(), rel=1e-12)
+
+
+@pytest.mark.parametrize("where", ["features_3d", "features_2d"])
+def test_nan_features_are_refused_when_asked(batch, where):
+    f3d, f2d, mask, sp = batch
+    f3d, f2d = f3d.detach().clone(), f2d.clone()
+    (f3d if where == "features_3d" else f2d)[3, 1] = float("nan")
+    with pytest.raises(ValueError, match=f"{where} must be finite, found NaN/inf in row 3"):
+        losses.pixel_point_loss(f3d, f2d, mask, check_finite=True)
+    with pytest.raises(ValueError, match=f"{where} must be finite"):
+        losses.superpoint_loss(f3d, f2d, mask, sp, check_finite=True)
+
+
+def test_nan_in_self_distillation_and_pseudo_labels_is_refused_when_asked():
+    f = torch.randn(6, 4)
+    f[2, 0] = float("inf")
+    t = torch.eye(4)
+    y = torch.zeros(6, dtype=torch.long)
+    with pytest.raises(ValueError, match=r"features_3d must be finite.*row 2"):
+        losses.self_distillation_loss(f, t, y, check_finite=True)
+    with pytest.raises(ValueError, match=r"features must be finite.*row 2"):
+        losses.pseudo_labels(f, t, check_finite=True)
+    t_bad = t.clone()
+    t_bad[1, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"text_embeddings must be finite.*row 1"):
+        losses.pseudo_labels(torch.randn(6, 4), t_bad, check_finite=True)
+
+
+def test_check_finite_environment_switch(monkeypatch, batch):
+    f3d, f2d, mask, _ = batch
+    f2d = f2d.clone()
+    f2d[0, 0] = float("nan")
+    assert torch.isnan(losses.pixel_point_loss(f3d, f2d, mask))  # unchecked by default
+    monkeypatch.setattr(losses, "CHECK_FINITE", True)
+    with pytest.raises(ValueError, match="features_2d must be finite"):
+        losses.pixel_point_loss(f3d, f2d, mask)
+
+
+@pytest.mark.parametrize("temperature", [0.0, -0.01, float("nan"), float("inf")])
+def test_temperature_must_be_finite_and_positive(temperature):
+    f, t = torch.randn(5, 3), torch.eye(3)
+    y = torch.zeros(5, dtype=torch.long)
+    with pytest.raises(ValueError, match="temperature must be finite and > 0"):
+        losses.self_distillation_loss(f, t, y, temperature)
+    with pytest.raises(ValueError, match="temperature must be finite and > 0"):
+        losses.text_logits(f, t, temperature)
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (
+            lambda f, m, s: losses.pixel_point_loss(f, torch.zeros(3, 5), m),
+            "features_2d must have 4",
+        ),
+        (
+            lambda f, m, s: losses.pixel_point_loss(f, torch.zeros(3, 4), m[:-1]),
+            r"mask must have shape \(10,\)",
+        ),
+        (
+            lambda f, m, s: losses.pixel_point_loss(f, torch.zeros(3, 4), m.long()),
+            "mask must be a bool",
+        ),
+        (
+            lambda f, m, s: losses.pixel_point_loss(f[0], torch.zeros(3, 4), m),
+            r"features_3d must have shape \(N, C\)",
+        ),
+        (
+            lambda f, m, s: losses.superpoint_loss(f, torch.zeros(3, 4), m, s[:5]),
+            r"superpoint_ids must have shape \(10,\)",
+        ),
+        (
+            lambda f, m, s: losses.superpoint_loss(f, torch.zeros(3, 4), m, s.float()),
+            "superpoint_ids must be an integer",
+        ),
+        (
+            lambda f, m, s: losses.superpoint_loss(f, torch.zeros(2, 4), m, s),
+            "features_2d has 2 rows but mask selects 3",
+        ),
+        (
+            lambda f, m, s: losses.self_distillation_loss(f, torch.eye(3), s),
+            "text_embeddings must have 4 channels",
+        ),
+        (
+            lambda f, m, s: losses.self_distillation_loss(f, torch.eye(4), s[:3]),
+            r"targets must have shape \(10,\)",
+        ),
+        (
+            lambda f, m, s: losses.self_distillation_loss(f, torch.eye(4), s + 4),
+            r"targets must be in 0\.\.3",
+        ),
+        (
+            lambda f, m, s: losses.self_distillation_loss(f.long(), torch.eye(4), s),
+            "features_3d must be a floating",
+        ),
+    ],
+)
+def test_shape_and_dtype_errors_name_the_argument(call, match):
+    f = torch.randn(10, 4)
+    m = torch.zeros(10, dtype=torch.bool)
+    m[:3] = True
+    s = torch.zeros(10, dtype=torch.long)
+    with pytest.raises((ValueError, TypeError), match=match):
+        call(f, m, s)
