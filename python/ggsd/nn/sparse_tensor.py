@@ -6,13 +6,14 @@ derived from the same input: the coordinates of every tensor stride, the kernel 
 them (one per :class:`MapKey`, reused by every layer with that key and by the backward pass) and
 the point → voxel inverse map. Everything is plain tensors and dataclasses, so a tensor built in a
 ``DataLoader`` worker (with :meth:`SparseTensor.precompute`) pickles to the main process, and
-:meth:`SparseTensor.to` moves the whole context with the batch.
+:meth:`SparseTensor.to` moves the whole context with the batch. Maps are built by the Rust core on
+the CPU, or with torch on the coordinates' device (:mod:`ggsd.nn.kernel_map`) when they are on
+CUDA, so a batch moved without maps builds them on the GPU (:attr:`SparseContext.map_backend`).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterable, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
@@ -21,6 +22,8 @@ import torch
 from ggsd import geom
 from ggsd._validate import float_array, int_array, positive
 from ggsd.errors import GeomError, ShapeError
+from ggsd.nn import kernel_map as torch_maps
+from ggsd.nn.kernel_map import TorchKernelMap
 
 
 class MapKey(NamedTuple):
@@ -44,76 +47,7 @@ class MapKey(NamedTuple):
         return self.tensor_stride * self.stride
 
 
-@dataclass(frozen=True)
-class TorchKernelMap:
-    """A :class:`ggsd.geom.KernelMap` as torch index tensors on one device.
-
-    ``out[out_rows[p]] += in[in_rows[p]] @ W[k]`` for ``starts[k] <= p < starts[k + 1]``.
-
-    Attributes:
-        in_rows: (P,) int64 input rows.
-        out_rows: (P,) int64 output rows.
-        starts: K + 1 offset boundaries, Python ints (slicing needs no device sync).
-        num_in: number of input sites M_in.
-        num_out: number of output sites M_out.
-        identity_offset: the offset whose pairs are exactly ``i → i`` for every site (the centre
-            of an odd submanifold kernel), computed as a plain matmul; -1 when there is none.
-    """
-
-    in_rows: torch.Tensor
-    out_rows: torch.Tensor
-    starts: tuple[int, ...]
-    num_in: int
-    num_out: int
-    identity_offset: int = -1
-
-    @property
-    def volume(self) -> int:
-        """Number of kernel offsets K."""
-        return len(self.starts) - 1
-
-    @property
-    def num_pairs(self) -> int:
-        """Total number of pairs P (the identity offset included)."""
-        return self.starts[-1]
-
-    def pairs(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(in_rows, out_rows)`` of offset ``k`` (views)."""
-        lo, hi = self.starts[k], self.starts[k + 1]
-        return self.in_rows[lo:hi], self.out_rows[lo:hi]
-
-    def to(self, device: Union[str, torch.device], non_blocking: bool = False) -> TorchKernelMap:
-        """A copy on ``device``."""
-        return self.apply(lambda t: t.to(device, non_blocking=non_blocking))
-
-    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> TorchKernelMap:
-        """A copy with ``fn`` applied to the index tensors (``.to``, ``.pin_memory``)."""
-        return replace(self, in_rows=fn(self.in_rows), out_rows=fn(self.out_rows))
-
-    @classmethod
-    def from_geom(cls, kmap: geom.KernelMap, num_in: int, submanifold: bool) -> TorchKernelMap:
-        """Converts a NumPy kernel map; ``submanifold`` = outputs are the input sites."""
-        starts = tuple(int(s) for s in kmap.starts)
-        identity = -1
-        k = kmap.volume
-        if submanifold and kmap.kernel_size % 2 == 1:
-            centre = k // 2  # offset (0, 0, 0) of an odd kernel, x fastest
-            lo, hi = starts[centre], starts[centre + 1]
-            rows = np.arange(num_in)
-            if (
-                hi - lo == num_in
-                and np.array_equal(kmap.in_rows[lo:hi], rows)
-                and np.array_equal(kmap.out_rows[lo:hi], rows)
-            ):
-                identity = centre
-        return cls(
-            torch.from_numpy(np.ascontiguousarray(kmap.in_rows, dtype=np.int64)),
-            torch.from_numpy(np.ascontiguousarray(kmap.out_rows, dtype=np.int64)),
-            starts,
-            num_in,
-            int(kmap.out_coords.shape[0]),
-            identity,
-        )
+MAP_BACKENDS = ("auto", "torch", "rust")
 
 
 class SparseContext:
@@ -130,7 +64,13 @@ class SparseContext:
         point_offsets: (B + 1,) scene boundaries in the input points (None if built from voxels).
         num_batches: number of scenes B.
         voxel_size: edge of a stride-1 voxel in metres (None if unknown).
-        map_seconds: wall time spent building kernel maps in this context (benchmarks).
+        map_backend: who builds missing maps: ``"auto"`` (torch, :mod:`ggsd.nn.kernel_map`, when
+            the coordinates are on a CUDA device; the Rust core on the CPU), ``"torch"`` or
+            ``"rust"`` (CPU maps, then moved to ``device``). Both give the same pairs.
+        time_maps: make :attr:`map_seconds` exact on CUDA by synchronizing the device before and
+            after each build (off by default: no extra syncs in a training step).
+        map_seconds: wall time spent building kernel maps in this context (benchmarks); on
+            CUDA without ``time_maps`` it omits the kernels still queued when a build returns.
     """
 
     def __init__(
@@ -141,6 +81,8 @@ class SparseContext:
         inverse: Optional[torch.Tensor] = None,
         point_offsets: Optional[tuple[int, ...]] = None,
         voxel_size: Optional[float] = None,
+        map_backend: str = "auto",
+        time_maps: bool = False,
     ) -> None:
         self.coords: dict[int, torch.Tensor] = {1: coords}
         self.maps: dict[MapKey, TorchKernelMap] = {}
@@ -148,6 +90,8 @@ class SparseContext:
         self.point_offsets = point_offsets
         self.num_batches = num_batches
         self.voxel_size = voxel_size
+        self.map_backend = _map_backend(map_backend)
+        self.time_maps = bool(time_maps)
         self.map_seconds = 0.0
 
     @property
@@ -166,30 +110,51 @@ class SparseContext:
         return self.apply(lambda t: t.to(device, non_blocking=non_blocking))
 
     def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> SparseContext:
-        """A new context with ``fn`` applied to every tensor (coordinates, maps, inverse)."""
+        """A new context with ``fn`` applied to every tensor (coordinates, maps, inverse).
+
+        A tensor shared by several maps (a transposed map holds its forward map's rows) is
+        converted once and stays shared.
+        """
+        done: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+        def once(t: torch.Tensor) -> torch.Tensor:
+            if id(t) not in done:
+                done[id(t)] = (t, fn(t))  # keeps t alive, so its id is not reused meanwhile
+            return done[id(t)][1]
+
         moved = SparseContext.__new__(SparseContext)
         moved.__dict__.update(self.__dict__)
-        moved.coords = {s: fn(c) for s, c in self.coords.items()}
-        moved.maps = {k: m.apply(fn) for k, m in self.maps.items()}
+        moved.coords = {s: once(c) for s, c in self.coords.items()}
+        moved.maps = {k: m.apply(once) for k, m in self.maps.items()}
         if self.inverse is not None:
-            moved.inverse = fn(self.inverse)
+            moved.inverse = once(self.inverse)
         return moved
 
+    def uses_torch_maps(self) -> bool:
+        """Whether missing maps are built with torch (on ``device``) rather than in Rust."""
+        backend = getattr(self, "map_backend", "auto")  # contexts pickled before the option
+        if backend == "auto":
+            return self.device.type == "cuda"
+        return backend == "torch"
+
     def kernel_map(self, key: MapKey) -> TorchKernelMap:
-        """The kernel map of ``key``, built with :func:`ggsd.geom.kernel_map` on first use.
+        """The kernel map of ``key``, built on first use by :attr:`map_backend`.
 
         A strided map also defines the coordinates at its output stride (unless another map
         already did: all maps to one stride share its coordinates). A transposed map needs the
-        coordinates of its output stride to exist (the encoder made them).
+        coordinates of its output stride to exist (the encoder made them); it is the forward
+        strided map's rows swapped when that map is cached.
         """
         found = self.maps.get(key)
         if found is not None:
             return found
+        timed = getattr(self, "time_maps", False) and self.device.type == "cuda"
+        if timed:
+            torch.cuda.synchronize(self.device)
         start = time.perf_counter()
         ts = key.tensor_stride
         if ts not in self.coords:
             raise GeomError(f"no coordinates at tensor stride {ts} (have {sorted(self.coords)})")
-        coords_in = self.coords[ts].cpu().numpy()
         out_ts = key.out_tensor_stride
         if key.transposed:
             if out_ts not in self.coords:
@@ -197,38 +162,76 @@ class SparseContext:
                     f"a transposed convolution from tensor stride {ts} needs coordinates at "
                     f"stride {out_ts}, which no encoder layer produced (have {sorted(self.coords)})"
                 )
-            kmap = geom.transposed_kernel_map(
-                coords_in,
-                self.coords[out_ts].cpu().numpy(),
-                kernel_size=key.kernel_size,
-                stride=key.stride,
-                dilation=key.dilation,
-                tensor_stride=ts,
-            )
+            forward = self.maps.get(MapKey(out_ts, key.kernel_size, key.stride, key.dilation))
+            if forward is not None and forward.num_out == self.coords[ts].shape[0]:
+                result = forward.transposed()
+            else:
+                result = self._build_transposed(key)
         else:
-            out = self.coords.get(out_ts) if key.stride > 1 else None
-            kmap = geom.kernel_map(
-                coords_in,
-                None if out is None else out.cpu().numpy(),
-                kernel_size=key.kernel_size,
-                stride=key.stride,
-                dilation=key.dilation,
-                tensor_stride=ts,
-            )
-            if out_ts not in self.coords:
-                self.coords[out_ts] = torch.from_numpy(kmap.out_coords).to(self.device)
-        submanifold = key.stride == 1 and not key.transposed
-        result = TorchKernelMap.from_geom(kmap, coords_in.shape[0], submanifold).to(self.device)
+            result = self._build(key)
         self.maps[key] = result
+        if timed:
+            torch.cuda.synchronize(self.device)
         self.map_seconds += time.perf_counter() - start
         return result
 
+    def _build(self, key: MapKey) -> TorchKernelMap:
+        ts, out_ts = key.tensor_stride, key.out_tensor_stride
+        out = self.coords.get(out_ts) if key.stride > 1 else None
+        args = dict(kernel_size=key.kernel_size, dilation=key.dilation, tensor_stride=ts)
+        if self.uses_torch_maps():
+            coords_in = self.coords[ts]
+            if key.stride > 1 and out is None:
+                out = torch_maps.downsample(coords_in, tensor_stride=ts, stride=key.stride)
+                self.coords[out_ts] = out
+            return torch_maps.build_kernel_map(coords_in, out, **args)
+        numpy_in = self.coords[ts].cpu().numpy()
+        kmap = geom.kernel_map(
+            numpy_in, None if out is None else out.cpu().numpy(), stride=key.stride, **args
+        )
+        if out_ts not in self.coords:
+            self.coords[out_ts] = torch.from_numpy(kmap.out_coords).to(self.device)
+        submanifold = key.stride == 1
+        return TorchKernelMap.from_geom(kmap, numpy_in.shape[0], submanifold).to(self.device)
 
-def _features(name: str, value: Any, rows: int) -> torch.Tensor:
+    def _build_transposed(self, key: MapKey) -> TorchKernelMap:
+        coarse, fine = self.coords[key.tensor_stride], self.coords[key.out_tensor_stride]
+        args = dict(
+            kernel_size=key.kernel_size,
+            stride=key.stride,
+            dilation=key.dilation,
+            tensor_stride=key.tensor_stride,
+        )
+        if self.uses_torch_maps():
+            return torch_maps.build_transposed_kernel_map(coarse, fine, **args)
+        kmap = geom.transposed_kernel_map(coarse.cpu().numpy(), fine.cpu().numpy(), **args)
+        return TorchKernelMap.from_geom(kmap, int(coarse.shape[0]), False).to(self.device)
+
+
+def _map_backend(value: Any) -> str:
+    if value not in MAP_BACKENDS:
+        raise ValueError(f"map_backend must be one of {MAP_BACKENDS}, got {value!r}")
+    return str(value)
+
+
+def _features(name: str, value: Any, rows: int, *, finite: bool = False) -> torch.Tensor:
+    """``value`` as a (rows, C) float tensor; ``finite``: refuse NaN/inf in a torch input too.
+
+    The torch check costs a device sync, so only user input asks for it, not the features every
+    layer passes on.
+    """
     if isinstance(value, torch.Tensor):
         if not value.is_floating_point():
             raise TypeError(f"{name} must be a floating-point tensor, got dtype {value.dtype}")
         tensor = value
+        if finite and tensor.numel():
+            bad = ~torch.isfinite(tensor.reshape(-1))
+            if bool(bad.any()):
+                at = int(torch.argmax(bad.to(torch.uint8)).item())
+                raise GeomError(
+                    f"{name} must be finite, found {tensor.reshape(-1)[at].item()} "
+                    f"at flat index {at}"
+                )
     else:
         tensor = torch.from_numpy(float_array(name, value, (None, None), np.float32))
     if tensor.ndim != 2:
@@ -330,7 +333,16 @@ class SparseTensor:
             The sparse tensor; its context keeps the point → voxel inverse map, so
             :meth:`to_points` returns per-point outputs in the input order (scenes
             concatenated, boundaries :attr:`point_offsets`).
+
+        Raises:
+            TypeError: ``voxel_size`` not a real number (a string or bool), non-float features.
+            ShapeError: points not (N, 3), features not one row per point.
+            GeomError: empty input, NaN/inf points or features (NumPy or torch), unsorted batch.
         """
+        if isinstance(voxel_size, bool) or not isinstance(
+            voxel_size, (int, float, np.integer, np.floating)
+        ):
+            raise TypeError(f"voxel_size must be a number, got {type(voxel_size).__name__}")
         size = positive("voxel_size", voxel_size)
         if reduce not in ("mean", "first"):
             raise ValueError(f'reduce must be "mean" or "first", got {reduce!r}')
@@ -351,7 +363,7 @@ class SparseTensor:
                         f"features has {len(features)} scenes but points has {len(arrays)}"
                     )
                 parts = [
-                    _features(f"features[{i}]", f, n)
+                    _features(f"features[{i}]", f, n, finite=True)
                     for i, (f, n) in enumerate(zip(features, sizes))
                 ]
                 features = torch.cat(parts, dim=0) if parts else None
@@ -376,7 +388,7 @@ class SparseTensor:
         if features is None:
             feats = torch.ones(n, 1)
         else:
-            feats = _features("features", features, n)
+            feats = _features("features", features, n, finite=True)
         vox = geom.voxelize(all_points, size, batch=batch_index)
         inverse = torch.from_numpy(vox.inverse)
         m = vox.num_voxels
@@ -459,7 +471,10 @@ class SparseTensor:
         )
 
     def precompute(self, keys: Union[Iterable[MapKey], Any]) -> SparseTensor:
-        """Builds the kernel maps ``keys`` now (e.g. in a DataLoader worker); returns ``self``.
+        """Builds the kernel maps ``keys`` now; returns ``self``.
+
+        In a DataLoader worker (CPU: Rust maps, shipped with the batch), or after
+        :meth:`to` on the training device (CUDA: torch maps built there, nothing shipped).
 
         Args:
             keys: :class:`MapKey` objects in build order, or a model with a
