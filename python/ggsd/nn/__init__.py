@@ -25,9 +25,16 @@ Typical use (training engine)::
     per_point = out.to_points()             # (N_0 + N_1, 512) in input point order
     # (== st.point_features(out)); scene i's points are rows st.point_offsets[i]:[i + 1].
 
-Maps not precomputed are built on first use (on the CPU, then moved), and every map is built once
-per batch and shared by all layers with the same (tensor stride, kernel, stride, dilation) and by
-the backward pass.
+Maps not precomputed are built on first use, and every map is built once per batch and shared by
+all layers with the same (tensor stride, kernel, stride, dilation) and by the backward pass. On
+CUDA coordinates they are built there with torch (:mod:`ggsd.nn.kernel_map`), so a batch can
+travel without maps and build them on the GPU::
+
+    st = SparseTensor.from_points(points, colors, voxel_size=0.02)   # in the worker: no maps
+    st = st.to("cuda", non_blocking=True).precompute(model)          # torch maps on the GPU
+
+``st.context.map_backend = "torch" | "rust" | "auto"`` picks the builder explicitly. Maps are
+:class:`TorchKernelMap` (int32 rows, identity offset implicit, half of a symmetric map stored).
 
 Modules: :class:`SparseConv3d`, :class:`SparseConvTranspose3d`, :class:`SparseBatchNorm`,
 :class:`SparseReLU`, :class:`BasicBlock`, :class:`MinkUNet` (:func:`build_backbone` with
@@ -36,6 +43,7 @@ Modules: :class:`SparseConv3d`, :class:`SparseConvTranspose3d`, :class:`SparseBa
 
 from ggsd.nn.conv import SparseConv3d, SparseConvTranspose3d
 from ggsd.nn.functional import count_flops, sparse_conv
+from ggsd.nn.kernel_map import build_kernel_map, build_transposed_kernel_map
 from ggsd.nn.layers import BasicBlock, SparseBatchNorm, SparseReLU
 from ggsd.nn.minkunet import CONFIGS, MinkUNet, MinkUNetConfig, build_backbone
 from ggsd.nn.sparse_tensor import MapKey, SparseContext, SparseTensor, TorchKernelMap, cat_features
@@ -54,6 +62,8 @@ __all__ = [
     "SparseTensor",
     "TorchKernelMap",
     "build_backbone",
+    "build_kernel_map",
+    "build_transposed_kernel_map",
     "cat_features",
     "count_flops",
     "sparse_conv",
