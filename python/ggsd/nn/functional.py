@@ -75,10 +75,9 @@ def _gather_mm_scatter(
     for k in range(kmap.volume):
         if k == identity:
             continue
-        lo, hi = kmap.starts[k], kmap.starts[k + 1]
-        if lo == hi:
+        src_rows, dst_rows = kmap.pairs(k)  # logical pairs (mirrored offsets swapped views)
+        if src_rows.numel() == 0:
             continue
-        src_rows, dst_rows = kmap.in_rows[lo:hi], kmap.out_rows[lo:hi]
         if transpose:
             src_rows, dst_rows = dst_rows, src_rows
         w = weight[k].t() if transpose else weight[k]
@@ -94,11 +93,11 @@ def _weight_grad(
         if k == kmap.identity_offset:
             torch.mm(features.t(), grad_out, out=grad[k])
             continue
-        lo, hi = kmap.starts[k], kmap.starts[k + 1]
-        if lo == hi:
+        in_rows, out_rows = kmap.pairs(k)
+        if in_rows.numel() == 0:
             continue
-        gathered = features.index_select(0, kmap.in_rows[lo:hi])
-        torch.mm(gathered.t(), grad_out.index_select(0, kmap.out_rows[lo:hi]), out=grad[k])
+        gathered = features.index_select(0, in_rows)
+        torch.mm(gathered.t(), grad_out.index_select(0, out_rows), out=grad[k])
     return grad
 
 
@@ -158,7 +157,7 @@ def sparse_conv(
         raise ValueError(f"features have {features.shape[0]} rows, the kernel map {kmap.num_in}")
     if _COUNTER is not None:
         for k in range(kmap.volume):
-            _add_flops(kmap.starts[k + 1] - kmap.starts[k], weight.shape[1], weight.shape[2])
+            _add_flops(kmap.pair_count(k), weight.shape[1], weight.shape[2])
     with torch.autocast(device_type, enabled=False):
         out = _SparseConv.apply(features.contiguous(), weight, kmap)
     if bias is not None:
