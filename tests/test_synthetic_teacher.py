@@ -44,9 +44,16 @@ def test_frames_see_the_room(encoder: MiniLMTextEncoder) -> None:
     for f in frames:
         assert f.color.shape == (60, 80, 3) and f.color.dtype == np.uint8
         assert (f.triangle_ids >= 0).mean() > 0.9  # inside a closed room almost every ray hits
-        # Depth agrees with projecting the room's points: visible points lie on the surface.
+        # Depth agrees with projecting the room's points. A point in the view lies on the surface
+        # its pixel sees (relative depth difference < 5 %) or behind it (occluded), never in front
+        # of it, but at depth edges, where its pixel's centre sees past the point's surface.
         proj = geom.project_points(scene.points, f.intrinsics, f.world_to_camera, (60, 80))
-        assert proj.visible.any()
+        rows, cols = proj.pixels[proj.visible].T
+        z = proj.depth[proj.visible]
+        behind = (z - f.depth[rows, cols]) / z  # > 0: occluded by a nearer surface
+        assert len(z) > 100
+        assert np.mean(behind > -0.05) > 0.97
+        assert np.mean(np.abs(behind) < 0.05) > 0.5
     teacher = SimulatedTeacher(encoder, CLEAN)
     feats = teacher(frames[0], scene, np.random.default_rng(0), np.arange(40))
     assert feats.shape == (teacher.channels, 30, 40)
@@ -75,7 +82,13 @@ def test_fused_teacher_is_above_chance_and_below_truth(tmp_path: Path, encoder) 
     assert 0.2 < noisy.coverage <= 1.0
     ds = OpenSceneDataset(tmp_path / "noisy", "synthetic", "val", "minilm", superpoints=True)
     scene = ds.load(0)
-    assert scene.superpoint_ids is not None and scene.feature_mask.sum() == len(scene.features)
+    assert scene.feature_mask is not None and scene.feature_mask.sum() == len(scene.features)
+    # The stored superpoints are VCCS on the generated room (val room 0 is room index 1, seed 1,
+    # without a ceiling) at the writer's 10 cm voxels and colour weight 1.
+    room = generate_indoor_scene(1, 4000, ceiling=False).to_scene()
+    np.testing.assert_array_equal(scene.points, room.points)
+    direct = geom.vccs(room.points, room.colors, room.normals, voxel_size=0.1, w_color=1.0)
+    np.testing.assert_array_equal(scene.superpoint_ids, direct)
     noisy_miou = _fusion_miou(tmp_path / "noisy", encoder)
     clean_miou = _fusion_miou(tmp_path / "clean", encoder)
     chance = 1 / 13  # ~13 classes present per room
