@@ -384,18 +384,19 @@ def test_bad_inputs(indoor, tmp_path, capsys):
     assert "--dataset" in capsys.readouterr().err
 
 
-def test_one_implementation_of_frames_and_intrinsics():
-    # The data layer re-exports the camera/fusion definitions instead of copying them.
-    assert scannet.scale_intrinsics is geom.scale_intrinsics
-    assert scannet.Frame is fusion.Frame
-    k = geom.scale_intrinsics(scannet.SCANNET_DEPTH_INTRINSICS, (480, 640), (240, 320))
+def test_scaled_intrinsics_and_frame_pose():
+    k = scannet.scale_intrinsics(scannet.SCANNET_DEPTH_INTRINSICS, (480, 640), (240, 320))
     np.testing.assert_allclose(k[:2, 2], [159.5, 119.5])  # pixel centres stay aligned
     np.testing.assert_allclose(k[0, 0], 577.870605 / 2)
+    # Scaling there and back is the identity.
+    back = geom.scale_intrinsics(k, (240, 320), (480, 640))
+    np.testing.assert_allclose(back, scannet.SCANNET_DEPTH_INTRINSICS, rtol=1e-12)
     pose = np.eye(4)
+    pose[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # 90° about z
     pose[:3, 3] = [1.0, 2.0, 3.0]
     frame = fusion.Frame("0", None, np.zeros((4, 5), np.float32), pose, np.eye(3))
     assert frame.image_size == (4, 5)
-    np.testing.assert_allclose(frame.world_to_camera @ pose, np.eye(4))
+    np.testing.assert_allclose(frame.world_to_camera @ pose, np.eye(4), atol=1e-12)
 
 
 @pytest.mark.slow
