@@ -314,8 +314,7 @@ def _prepare_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--features", help="precomputed maps <features>/<scene>/<frame>.npy|.pt")
     p.add_argument("--extractor", help="2D teacher as module:factory (returns a FeatureExtractor)")
     p.add_argument("--teacher", help="feature folder suffix: <dataset>_multiview_<teacher>")
-    p.add_argument("--frame-step", type=int, default=20, help="every k-th frame (ScanNet 20)")
-    p.add_argument("--depth-scale", type=float, default=1000.0, help="depth units per metre")
+    _prepare_fusion_args(p)
     p.add_argument("--chunk-points", type=int, help="split train features into ~N-point chunks")
     p.add_argument("--seed", type=int, default=0, help="seed of the feature chunks")
     p.add_argument("--shard", default="0/1", help="I/N: this machine's share of the scenes")
@@ -323,6 +322,44 @@ def _prepare_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="recompute finished scenes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_prepare)
+
+
+def _prepare_fusion_args(p: argparse.ArgumentParser) -> None:
+    from ggsd.prepare.options import FUSION_PRESETS, setting_parser
+
+    p.add_argument(
+        "--fusion-preset",
+        choices=sorted(FUSION_PRESETS),
+        help="fusion constants (default: the --dataset's: scannet, matterport, nuscenes; "
+        "scannet otherwise); the flags below override single values",
+    )
+    preset = " (default: the preset's)"
+    p.add_argument(
+        "--frame-step",
+        type=setting_parser("frame_step"),
+        help="every k-th frame: ScanNet 20, Matterport / nuScenes 1" + preset,
+    )
+    p.add_argument(
+        "--depth-scale",
+        type=setting_parser("depth_scale"),
+        help="depth units per metre: ScanNet 1000, Matterport 4000" + preset,
+    )
+    p.add_argument(
+        "--relative-depth-tolerance",
+        type=setting_parser("relative_depth_tolerance"),
+        help="occlusion tolerance, fraction of the depth: ScanNet 0.25 (OpenScene; "
+        "the paper says 0.2: --fusion-preset scannet_paper), Matterport 0.02" + preset,
+    )
+    p.add_argument(
+        "--border",
+        type=setting_parser("border"),
+        help="pixels cut at each image edge: 10, nuScenes 5" + preset,
+    )
+    p.add_argument(
+        "--use-depth",
+        action=argparse.BooleanOptionalAction,
+        help="occlusion test with the depth images (nuScenes: no)" + preset,
+    )
 
 
 def _run_prepare(args: argparse.Namespace) -> int:
@@ -336,8 +373,11 @@ def _run_prepare(args: argparse.Namespace) -> int:
         "adjacency_radius": args.adjacency_radius,
         "plane_threshold": args.plane_threshold,
         "cluster_radius": args.cluster_radius,
-        "frame_step": args.frame_step,
+        "frame_step": args.frame_step,  # fusion settings: None keeps the dataset's preset
         "depth_scale": args.depth_scale,
+        "relative_depth_tolerance": args.relative_depth_tolerance,
+        "border": args.border,
+        "use_depth": args.use_depth,
         "chunk_points": args.chunk_points,
         "seed": args.seed,
     }
@@ -347,6 +387,7 @@ def _run_prepare(args: argparse.Namespace) -> int:
         "extractor": args.extractor,
         "features": args.features,
         "teacher": args.teacher,
+        "fusion_preset": args.fusion_preset,
         "shard": shard,
         "workers": args.workers,
         "overwrite": args.overwrite,

@@ -13,12 +13,13 @@ the size of the files read, with intrinsics rescaled to it (:func:`ggsd.data.sca
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Callable, Optional, Union
 
 from ggsd._types import PathLike
 from ggsd.errors import ConfigError, DataError
@@ -185,6 +186,32 @@ def resolve_preset(dataset: str, preset: Optional[str] = None, **overrides: Any)
         )
     given = {k: v for k, v in overrides.items() if v is not None}
     return dataclasses.replace(FUSION_PRESETS[name], **given)
+
+
+def setting_parser(key: str) -> Callable[[str], Any]:
+    """An ``argparse`` ``type=`` for the preset field ``key``: parses and range-checks the text.
+
+    A bad value becomes ``argparse.ArgumentTypeError``, so the message names the flag
+    (``argument --border: border must be an int >= 0, got -1``).
+    """
+    if key not in PRESET_KEYS or key == "use_depth":
+        raise ConfigError(f"no command-line parser for {key!r}; valid: {PRESET_KEYS[:-1]}")
+    template = FUSION_PRESETS["scannet"]
+
+    def parse(text: str) -> Any:
+        try:
+            value = int(text) if isinstance(getattr(template, key), int) else float(text)
+        except ValueError:
+            kind = "an int" if isinstance(getattr(template, key), int) else "a number"
+            raise argparse.ArgumentTypeError(f"{key} must be {kind}, got {text!r}") from None
+        try:
+            dataclasses.replace(template, **{key: value})
+        except ConfigError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+        return value
+
+    parse.__name__ = key
+    return parse
 
 
 @dataclass(frozen=True)
@@ -365,5 +392,6 @@ __all__ = [
     "parse_shard",
     "preset_for_dataset",
     "resolve_preset",
+    "setting_parser",
     "split_options",
 ]
