@@ -12,6 +12,7 @@ import torch
 from ggsd.data import openscene as O
 from ggsd.data.scene import Scene
 from ggsd.errors import DataError
+from ggsd.io import CHECKSUM_KEY
 
 
 def _scene(rng: np.random.Generator, n: int = 500, colors: bool = True) -> Scene:
@@ -131,7 +132,8 @@ def test_fused_features_round_trip(tmp_path: Path, rng: np.random.Generator) -> 
     feat = rng.normal(size=(int(mask.sum()), 16)).astype(np.float32)
     path = O.write_fused_features(tmp_path / "s_0.pt", feat, mask)
     raw = O.safe_load(path)
-    assert set(raw) == {"feat", "mask_full"} and raw["feat"].dtype == torch.float16
+    # OpenScene's two keys, plus the checksum ggsd adds (OpenScene's loader ignores it).
+    assert set(raw) == {"feat", "mask_full", CHECKSUM_KEY} and raw["feat"].dtype == torch.float16
     back = O.read_fused_features(path, num_points=300)
     np.testing.assert_array_equal(back.mask, mask)
     np.testing.assert_array_equal(back.features, feat.astype(np.float16))
@@ -268,3 +270,104 @@ def test_features_round_trip_property(n: int, c: int, p: float, seed: int) -> No
     dense = scene.dense_features()
     np.testing.assert_array_equal(dense[~mask], 0)
     np.testing.assert_array_equal(dense[mask], feat.astype(np.float16).astype(np.float32))
+
+
+# --- bad values in files (issue #17) ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_fused_features_with_nan_or_inf_are_refused(tmp_path: Path, bad: float) -> None:
+    mask = np.array([True, False, True, True])
+    feat = np.ones((3, 4), np.float16)
+    feat[2, 1] = bad
+    path = tmp_path / "s_0.pt"
+    torch.save({"feat": torch.from_numpy(feat), "mask_full": torch.from_numpy(mask)}, path)
+    with pytest.raises(DataError, match=r"s_0\.pt: feat must be finite.*row 2"):
+        O.read_fused_features(path)
+
+
+@pytest.mark.parametrize("bad", [-7, -2, 5])
+def test_superpoint_ids_out_of_range_are_refused(tmp_path: Path, bad: int) -> None:
+    ids = np.array([0, 1, -1, bad, 0], np.int64)  # -1 (no superpoint) is valid
+    path = tmp_path / "s.pt"
+    torch.save({"superpoint_ids": torch.from_numpy(ids), "params": "{}"}, path)
+    with pytest.raises(
+        DataError, match=rf"s\.pt: superpoint_ids must be in -1\.\.4.*got {bad} at point 3"
+    ):
+        O.read_superpoints(path)
+    ids[3] = -1
+    torch.save({"superpoint_ids": torch.from_numpy(ids), "params": "{}"}, path)
+    assert O.read_superpoints(path).superpoint_ids.tolist() == [0, 1, -1, -1, 0]
+
+
+def test_empty_arrays_are_valid_or_reported_as_empty(tmp_path: Path) -> None:
+    # Empty NumPy arrays pickle their data through a GLOBAL ``bytes`` call, which used to be
+    # reported as "not plain data".
+    path = tmp_path / "s.pt"
+    torch.save({"superpoint_ids": np.zeros(0, np.int64), "params": "{}"}, path)
+    assert O.read_superpoints(path, num_points=0).superpoint_ids.shape == (0,)
+    scene = tmp_path / "empty.pth"
+    torch.save((np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)), scene)
+    with pytest.raises(DataError, match=r"empty\.pth: the scene is empty"):
+        O.read_scene_3d(scene)
+    features = tmp_path / "f_0.pt"
+    torch.save({"feat": np.zeros((0, 8), np.float16), "mask_full": np.zeros(5, bool)}, features)
+    assert O.read_fused_features(features, 5).features.shape == (0, 8)
+
+
+def test_coordinates_that_overflow_float32_name_the_file(tmp_path: Path) -> None:
+    coords = np.zeros((4, 3))
+    coords[1, 2] = 1e39  # finite in float64, inf in float32
+    path = tmp_path / "huge.pth"
+    torch.save((coords, np.zeros((4, 3)), np.zeros(4, np.int64)), path)
+    with pytest.raises(DataError, match=r"huge\.pth: coords must be finite.*row 1"):
+        O.read_scene_3d(path)
+
+
+def test_nan_colors_are_refused(tmp_path: Path) -> None:
+    colors = np.zeros((4, 3))
+    colors[2, 0] = np.nan  # clipping keeps NaN
+    path = tmp_path / "c.pth"
+    torch.save((np.zeros((4, 3)), colors, np.zeros(4, np.int64)), path)
+    with pytest.raises(DataError, match=r"c\.pth: colors must be finite.*row 2"):
+        O.read_scene_3d(path)
+
+
+def _damage(path: Path, offset_fraction: float = 0.5, size: int = 4096) -> None:
+    data = bytearray(path.read_bytes())
+    start = max(0, int(len(data) * offset_fraction) - size // 2)
+    end = min(len(data), start + size)
+    data[start:end] = bytes((b ^ 0x5A) for b in data[start:end])
+    path.write_bytes(bytes(data))
+
+
+def test_damaged_files_written_by_ggsd_are_detected(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    mask = rng.random(20000) < 0.5
+    feat = rng.normal(size=(int(mask.sum()), 32)).astype(np.float32)
+    path = O.write_fused_features(tmp_path / "s_0.pt", feat, mask)
+    _damage(path)
+    with pytest.raises(DataError, match=r"s_0\.pt: (checksum mismatch|cannot read)"):
+        O.read_fused_features(path)
+    sp = O.write_superpoints(tmp_path / "sp.pt", rng.integers(0, 100, 50000), {"a": 1})
+    _damage(sp)
+    with pytest.raises(DataError, match=r"sp\.pt: (checksum mismatch|cannot read)"):
+        O.read_superpoints(sp)
+
+
+def test_any_torch_load_failure_becomes_data_error(tmp_path: Path) -> None:
+    path = tmp_path / "junk.pt"
+    path.write_bytes(b"PK\x03\x04" + bytes(range(256)) * 8)
+    with pytest.raises(DataError, match=r"junk\.pt"):
+        O.safe_load(path)
+
+
+def test_precomputed_feature_map_with_code_is_a_data_error(tmp_path: Path) -> None:
+    from ggsd.fusion import PrecomputedFeatures
+
+    marker = tmp_path / "ran"
+    torch.save(_Evil(marker), tmp_path / "0.pt")  # an UnpicklingError used to escape
+    with pytest.raises(DataError, match=r"0\.pt.*not plain data"):
+        PrecomputedFeatures(tmp_path)
+    assert not marker.exists()

@@ -4,6 +4,8 @@
 * :class:`ShapeError` (a :class:`GeomError`): an array argument has the wrong shape.
 * :class:`ConfigError` (a ``ValueError``): an invalid configuration key or value.
 * :class:`DataError` (a ``RuntimeError``): a dataset file is missing, malformed or inconsistent.
+* :class:`TrainingError` (a ``RuntimeError``): a run diverged (non-finite loss or weights) and
+  was stopped.
 
 Wrong dtypes raise the built-in ``TypeError``.
 """
@@ -19,4 +21,8 @@ class DataError(RuntimeError):
     """A dataset file is missing, malformed, or inconsistent with its scene."""
 
 
-__all__ = ["ConfigError", "DataError", "GeomError", "ShapeError"]
+class TrainingError(RuntimeError):
+    """Training stopped: the loss or the weights became NaN/inf (the message says where)."""
+
+
+__all__ = ["ConfigError", "DataError", "GeomError", "ShapeError", "TrainingError"]

@@ -3,11 +3,16 @@
 A killed run never leaves a truncated checkpoint, feature file or cache behind: data goes to a
 temporary file in the destination folder, is flushed to disk, and is renamed over the target
 (``os.replace`` is atomic on POSIX and Windows).
+
+Files that only ggsd writes (checkpoints, caches) can carry a SHA-256 of their content
+(:func:`torch_save` with ``checksum=True``, :func:`verify_checksum` after loading), so a file
+damaged on disk is reported instead of being read as wrong numbers.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -52,17 +57,126 @@ def atomic_write_text(path: PathLike, text: str) -> None:
         handle.write(text)
 
 
-def atomic_save(path: PathLike, writer: Callable[[IO[bytes]], None]) -> None:
+def atomic_save(path: PathLike, writer: Callable[[IO[bytes]], None]) -> Path:
     """Calls ``writer(file)`` on a temporary binary file, then renames it to ``path``.
 
-    Example: ``atomic_save(p, lambda f: torch.save(obj, f))``.
+    Example: ``atomic_save(p, lambda f: np.save(f, array))``; :func:`torch_save` for torch.
+
+    Returns:
+        ``path`` as a :class:`Path`.
     """
     with atomic_open(path, "wb") as handle:
         writer(handle)
+    return Path(path)
 
 
-def torch_save(obj: Any, path: PathLike) -> None:
-    """``torch.save(obj, path)``, atomically."""
+# --- checksums -------------------------------------------------------------------------------
+
+#: The key under which :func:`torch_save` stores the SHA-256 of a dict payload.
+CHECKSUM_KEY = "ggsd_sha256"
+
+
+def _feed(hasher: Any, value: Any) -> None:
+    """Feeds a canonical encoding of ``value`` (type tag, then content) to ``hasher``.
+
+    The encoding depends only on what ``torch.load`` gives back (dict order included: pickle keeps
+    insertion order), so the digest of a loaded payload equals the digest computed when saving.
+    """
+    import numpy as np
     import torch
 
-    atomic_save(path, lambda handle: torch.save(obj, handle))
+    if isinstance(value, torch.Tensor):
+        t = value.detach()
+        hasher.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        if t.numel():
+            raw = t.to("cpu").contiguous().reshape(-1).view(torch.uint8)
+            hasher.update(memoryview(raw.numpy()))
+    elif isinstance(value, np.ndarray):
+        if value.dtype.hasobject:
+            raise TypeError("cannot checksum an object array")
+        hasher.update(f"A{value.dtype.str}{value.shape}".encode())
+        hasher.update(memoryview(np.ascontiguousarray(value).reshape(-1).view(np.uint8)))
+    elif isinstance(value, dict):
+        hasher.update(f"D{len(value)}".encode())
+        for key, item in value.items():
+            _feed(hasher, key)
+            _feed(hasher, item)
+    elif isinstance(value, (list, tuple)):
+        hasher.update(f"{'L' if isinstance(value, list) else 'U'}{len(value)}".encode())
+        for item in value:
+            _feed(hasher, item)
+    elif isinstance(value, (bytes, bytearray)):
+        hasher.update(f"B{len(value)}".encode())
+        hasher.update(value)
+    elif value is None or isinstance(value, (bool, int, float, str, np.generic)):
+        text = repr(value.item() if isinstance(value, np.generic) else value)
+        hasher.update(f"S{type(value).__name__}{len(text)}:{text}".encode())
+    else:
+        raise TypeError(f"cannot checksum a {type(value).__name__} (only plain data and arrays)")
+
+
+def payload_digest(payload: Any) -> str:
+    """Hex SHA-256 of a plain-data payload (tensors, arrays, dicts, lists, numbers, strings)."""
+    hasher = hashlib.sha256()
+    _feed(hasher, payload)
+    return hasher.hexdigest()
+
+
+def with_checksum(payload: dict[str, Any]) -> dict[str, Any]:
+    """``payload`` plus :data:`CHECKSUM_KEY` = its :func:`payload_digest` (a new dict)."""
+    if not isinstance(payload, dict):
+        raise TypeError(f"only a dict payload can carry a checksum, got {type(payload).__name__}")
+    if CHECKSUM_KEY in payload:
+        raise ValueError(f"payload already has a {CHECKSUM_KEY!r} entry")
+    return {**payload, CHECKSUM_KEY: payload_digest(payload)}
+
+
+def verify_checksum(data: Any, path: PathLike, *, required: bool = False) -> Any:
+    """Checks and strips the checksum :func:`torch_save` stored in a loaded dict.
+
+    Args:
+        data: what ``torch.load`` returned.
+        path: the file it came from (named in errors).
+        required: refuse a dict without a checksum (files only ggsd writes).
+
+    Returns:
+        ``data`` without :data:`CHECKSUM_KEY` (unchanged when it has none).
+
+    Raises:
+        DataError: the stored digest differs from the content (the file is damaged), or a
+            required checksum is missing.
+    """
+    from ggsd.errors import DataError
+
+    if not isinstance(data, dict) or CHECKSUM_KEY not in data:
+        if required:
+            raise DataError(f"{path}: has no {CHECKSUM_KEY} checksum (not written by ggsd?)")
+        return data
+    stored = data[CHECKSUM_KEY]
+    payload = {k: v for k, v in data.items() if k != CHECKSUM_KEY}
+    try:
+        actual = payload_digest(payload)
+    except TypeError as err:
+        raise DataError(f"{path}: unexpected content: {err}") from None
+    if stored != actual:
+        raise DataError(
+            f"{path}: checksum mismatch, the file is damaged (stored {str(stored)[:16]}…, "
+            f"content {actual[:16]}…); delete it and recompute it or restore a copy"
+        )
+    return payload
+
+
+def torch_save(obj: Any, path: PathLike, *, checksum: bool = False) -> Path:
+    """``torch.save(obj, path)``, atomically; returns ``path`` as a :class:`Path`.
+
+    Args:
+        obj: what to save.
+        path: the destination.
+        checksum: store the SHA-256 of ``obj`` (a dict) under :data:`CHECKSUM_KEY`;
+            :func:`verify_checksum` checks it after loading. ``torch.load`` checks no CRC, so
+            without it a damaged file loads as wrong numbers.
+    """
+    import torch
+
+    payload = with_checksum(obj) if checksum else obj
+    return atomic_save(path, lambda handle: torch.save(payload, handle))

@@ -25,8 +25,9 @@ import torch
 
 from ggsd._types import PathLike
 from ggsd.data.labels import PROMPT_TEMPLATE
-from ggsd.data.openscene import atomic_save, safe_load
+from ggsd.data.openscene import load_verified, safe_load
 from ggsd.errors import ConfigError, DataError
+from ggsd.io import torch_save
 
 
 @runtime_checkable
@@ -349,7 +350,7 @@ class EmbeddingFile:
                     raise DataError(f"{p}: names needed: pass names= or write {side.name}")
                 names = [line.strip() for line in side.read_text().splitlines() if line.strip()]
         else:
-            data = safe_load(p)
+            data = load_verified(p)
             if not isinstance(data, dict) or "embeddings" not in data:
                 raise DataError(f"{p}: expected a dict with 'names' and 'embeddings'")
             value = data["embeddings"]
@@ -406,7 +407,7 @@ def write_embedding_file(
     data: dict[str, Any] = {"names": names, "embeddings": emb}
     if template is not None:
         data["template"] = template
-    return atomic_save(data, path)
+    return torch_save(data, path, checksum=True)
 
 
 class EmbeddingCache:
@@ -438,7 +439,7 @@ class EmbeddingCache:
         path = None if self.directory is None else self.directory / f"{self._digest(key)}.pt"
         if path is not None and path.is_file():
             try:
-                data = safe_load(path)
+                data = load_verified(path)
             except DataError:
                 data = None  # a damaged cache file is recomputed and overwritten
             if (
@@ -453,7 +454,8 @@ class EmbeddingCache:
         emb = encoder.embed(list(key[2]), template)
         self._memory[key] = emb
         if path is not None:
-            atomic_save({"key": [key[0], key[1], list(key[2])], "embeddings": emb}, path)
+            entry = {"key": [key[0], key[1], list(key[2])], "embeddings": emb}
+            torch_save(entry, path, checksum=True)
         return emb.clone()
 
 

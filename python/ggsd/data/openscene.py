@@ -28,7 +28,7 @@ from ggsd.data.labels import IGNORE_INDEX
 from ggsd.data.scene import Scene
 from ggsd.errors import DataError
 from ggsd.fusion import FusedFeatures
-from ggsd.io import torch_save
+from ggsd.io import torch_save, verify_checksum
 
 #: ScanNet's OpenScene 3D files carry this suffix after the scene name.
 SCANNET_SUFFIX = "_vh_clean_2"
@@ -44,7 +44,9 @@ def _numpy_globals() -> list[Any]:
         from numpy._core import multiarray
     except ImportError:  # NumPy 1.x
         from numpy.core import multiarray  # type: ignore[no-redef]
-    out: list[Any] = [np.ndarray, np.dtype]
+    # ``bytes``: NumPy pickles the data of an empty array as ``bytes()`` (a GLOBAL call);
+    # constructing bytes runs no code.
+    out: list[Any] = [np.ndarray, np.dtype, bytes]
     for name in ("_reconstruct", "scalar"):
         obj = getattr(multiarray, name)
         out.append((obj, f"numpy.core.multiarray.{name}"))
@@ -88,20 +90,32 @@ def safe_load(path: PathLike) -> Any:
             f"{p}: refused to load: the file is not plain data (weights_only): "
             f"{detail or type(err).__name__}"
         ) from None
-    except (RuntimeError, EOFError, OSError, ValueError, KeyError, AttributeError) as err:
-        raise DataError(f"{p}: cannot read torch file: {err}") from None
+    except Exception as err:  # torch.load of a damaged file raises many exception types
+        raise DataError(f"{p}: cannot read torch file ({type(err).__name__}: {err})") from None
 
 
-def atomic_save(obj: Any, path: PathLike) -> Path:
-    """``torch.save`` of ``obj`` to ``path``, atomically (:func:`ggsd.io.torch_save`).
+def load_verified(path: PathLike) -> Any:
+    """:func:`safe_load`, then the check of the checksum ggsd writes into its files.
 
-    Readers never see a partial file; a crash leaves at most a ``.tmp`` file beside it.
+    Files without a checksum (OpenScene's published files) load as they are.
 
-    Returns:
-        ``path`` as a :class:`Path`.
+    Raises:
+        DataError: unreadable (see :func:`safe_load`) or damaged (checksum mismatch).
     """
-    torch_save(obj, path)
-    return Path(path)
+    return verify_checksum(safe_load(path), path)
+
+
+def _check_finite(path: Path, key: str, array: np.ndarray) -> None:
+    """Raises :class:`DataError` naming the file and the first row with a NaN or inf."""
+    finite = np.isfinite(array)
+    if not finite.all():
+        rows = finite.reshape(array.shape[0], -1).all(axis=1) if array.ndim else finite
+        row = int(np.flatnonzero(~rows)[0]) if array.ndim else 0
+        value = array.reshape(array.shape[0], -1)[row] if array.ndim else array
+        raise DataError(
+            f"{path}: {key} must be finite (no NaN/inf); row {row} holds {value[~np.isfinite(value)][0]} "
+            f"({int((~rows).sum())} bad row(s) of {array.shape[0]})"
+        )
 
 
 def _as_numpy(value: Any, path: Path, key: str) -> np.ndarray:
@@ -161,10 +175,17 @@ def read_scene_3d(path: PathLike, name: Optional[str] = None) -> Scene:
             f"{p}: expected a (coords, colors, labels) tuple, got {type(data).__name__}"
         )
     coords = _as_numpy(data[0], p, "coords")
-    if coords.ndim != 2 or coords.shape[1] != 3 or coords.shape[0] == 0:
-        raise DataError(f"{p}: coords must have shape (N, 3), N > 0, got {coords.shape}")
-    if not np.isfinite(coords).all():
-        raise DataError(f"{p}: coords contain NaN or inf")
+    if coords.ndim != 2 or coords.shape[1] != 3:
+        raise DataError(f"{p}: coords must have shape (N, 3), got {coords.shape}")
+    if coords.shape[0] == 0:
+        raise DataError(f"{p}: the scene is empty (coords has 0 points)")
+    if not (np.issubdtype(coords.dtype, np.floating) or np.issubdtype(coords.dtype, np.integer)):
+        raise DataError(f"{p}: coords must be numbers, got dtype {coords.dtype}")
+    # The check runs on the float32 values the scene keeps: a float64 coordinate beyond
+    # ±3.4e38 is finite in the file but inf after the conversion.
+    with np.errstate(over="ignore"):
+        coords = coords.astype(np.float32)
+    _check_finite(p, "coords", coords)
     n = coords.shape[0]
     colors_raw = data[1]
     colors: Optional[np.ndarray] = None
@@ -172,6 +193,7 @@ def read_scene_3d(path: PathLike, name: Optional[str] = None) -> Scene:
         c = _as_numpy(colors_raw, p, "colors").astype(np.float32)
         if c.shape != (n, 3):
             raise DataError(f"{p}: colors must have shape ({n}, 3) like coords, got {c.shape}")
+        _check_finite(p, "colors", c)
         colors = np.clip((c + 1.0) * 0.5, 0.0, 1.0)
     labels: Optional[np.ndarray] = None
     if data[2] is not None:
@@ -187,7 +209,7 @@ def read_scene_3d(path: PathLike, name: Optional[str] = None) -> Scene:
             raise DataError(f"{p}: labels must be in 0..255, got {lab.min()}..{lab.max()}")
         labels = lab
     return Scene(
-        coords.astype(np.float32),
+        coords,
         colors,
         labels=labels,
         name=name or scene_name_from_path(p),
@@ -205,7 +227,7 @@ def write_scene_3d(path: PathLike, scene: Scene) -> Path:
     labels = (
         np.full(scene.num_points, IGNORE_INDEX, np.int64) if scene.labels is None else scene.labels
     )
-    return atomic_save((coords, colors, labels), path)
+    return torch_save((coords, colors, labels), path)
 
 
 # --- fused features --------------------------------------------------------------------------
@@ -233,7 +255,7 @@ def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> Fus
             ``num_points``; the message names the file.
     """
     p = Path(path)
-    data = safe_load(p)
+    data = load_verified(p)
     if not isinstance(data, dict) or "feat" not in data or "mask_full" not in data:
         keys = sorted(data) if isinstance(data, dict) else type(data).__name__
         raise DataError(f"{p}: expected a dict with 'feat' and 'mask_full', got {keys}")
@@ -242,6 +264,7 @@ def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> Fus
         feat = feat[..., 0]
     if feat.ndim != 2 or not np.issubdtype(feat.dtype, np.floating):
         raise DataError(f"{p}: feat must be a float (M, C) array, got {feat.dtype} {feat.shape}")
+    _check_finite(p, "feat", feat)
     mask_full = _as_numpy(data["mask_full"], p, "mask_full")
     if mask_full.ndim != 1 or mask_full.dtype != np.bool_:
         raise DataError(
@@ -285,12 +308,14 @@ def write_fused_features(path: PathLike, features: Any, feature_mask: Any) -> Pa
         raise DataError(
             f"features must have shape ({int(mask.sum())}, C) for this mask, got {feat.shape}"
         )
-    return atomic_save(
+    # The extra checksum entry is ignored by OpenScene's loader, which reads the two keys.
+    return torch_save(
         {
             "feat": torch.from_numpy(np.ascontiguousarray(feat, dtype=np.float16)),
             "mask_full": torch.from_numpy(np.ascontiguousarray(mask)),
         },
         path,
+        checksum=True,
     )
 
 
@@ -339,22 +364,43 @@ def write_superpoints(path: PathLike, superpoint_ids: Any, params: dict[str, Any
         text = json.dumps(params, sort_keys=True)
     except TypeError as err:
         raise DataError(f"superpoint params must be JSON-serialisable: {err}") from None
-    return atomic_save(
-        {"superpoint_ids": torch.from_numpy(ids.astype(np.int64)), "params": text}, path
+    return torch_save(
+        {"superpoint_ids": torch.from_numpy(ids.astype(np.int64)), "params": text},
+        path,
+        checksum=True,
     )
 
 
 def read_superpoints(path: PathLike, num_points: Optional[int] = None) -> SuperpointFile:
-    """Reads a superpoint cache file written by :func:`write_superpoints`."""
+    """Reads a superpoint cache file written by :func:`write_superpoints`.
+
+    Args:
+        path: the file.
+        num_points: N of the scene, checked when given.
+
+    Raises:
+        DataError: unreadable or damaged file, ids that are not an (N,) integer array in
+            -1..N-1, or a point count different from ``num_points``.
+    """
     p = Path(path)
-    data = safe_load(p)
+    data = load_verified(p)
     if not isinstance(data, dict) or "superpoint_ids" not in data:
         raise DataError(f"{p}: expected a dict with 'superpoint_ids'")
     ids = _as_numpy(data["superpoint_ids"], p, "superpoint_ids")
     if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
-        raise DataError(f"{p}: superpoint_ids must be an integer (N,) array, got {ids.shape}")
+        raise DataError(
+            f"{p}: superpoint_ids must be an integer (N,) array, got {ids.dtype} {ids.shape}"
+        )
     if num_points is not None and ids.shape[0] != num_points:
         raise DataError(f"{p}: {ids.shape[0]} superpoint ids but the scene has {num_points}")
+    # Ids are 0..K-1 with K <= N (every superpoint has a point); -1 = no superpoint (Euclidean
+    # clusters below min_size).
+    if ids.size and (ids.min() < -1 or ids.max() >= ids.shape[0]):
+        bad = int(np.flatnonzero((ids < -1) | (ids >= ids.shape[0]))[0])
+        raise DataError(
+            f"{p}: superpoint_ids must be in -1..{ids.shape[0] - 1} (-1 = none), "
+            f"got {ids[bad]} at point {bad}"
+        )
     try:
         params = json.loads(data.get("params", "{}"))
     except (TypeError, json.JSONDecodeError) as err:
@@ -484,9 +530,9 @@ __all__ = [
     "FusedFeatures",
     "OpenSceneDataset",
     "SuperpointFile",
-    "atomic_save",
     "features_path",
     "fused_feature_paths",
+    "load_verified",
     "read_fused_features",
     "read_scene_3d",
     "read_superpoints",
