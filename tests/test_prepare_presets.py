@@ -270,3 +270,28 @@ def test_resume_with_other_superpoint_parameters_refuses(tmp_path):
     summary = prepare_dataset(root, "custom", voxel_size=0.1, overwrite=True, **options)
     assert summary.count("done") == 1
     assert superpoints_path(root, "custom", NAME).is_file()
+
+
+def test_cli_nuscenes_fuses_without_depth(tmp_path, spy):
+    frames, maps = make_dataset(tmp_path, "nuscenes")
+    assert main(cli_args(tmp_path, "nuscenes", frames, maps)) == 0
+    (reading,), (call,) = spy["iter_frames"], spy["fuse_scene"]
+    assert reading["every"] == 1
+    assert call["border"] == 5 and call["depths"] == [False] * 4
+    # No occlusion test: every point in front of a camera inside its image is kept.
+    with_depth = direct_fusion(
+        tmp_path, "nuscenes", frames, maps, frame_step=1, depth_scale=1000.0,
+        relative_depth_tolerance=0.25, border=5,
+    )  # fmt: skip
+    assert stored_features(tmp_path, "nuscenes").mask.sum() > with_depth.mask.sum()
+    assert record(tmp_path, "nuscenes")["use_depth"] is False
+
+
+def test_stale_temporary_of_a_fusion_record_removed(tmp_path):
+    frames, maps = make_dataset(tmp_path, "scannet")
+    folder = features_path(tmp_path / "data", "scannet", "toy", NAME).parent
+    folder.mkdir(parents=True)
+    stale = folder / f".{NAME}.fusion.json.abc123_x.tmp"
+    stale.write_text("{")
+    assert main([*cli_args(tmp_path, "scannet", frames, maps), "--frame-step", "1"]) == 0
+    assert not stale.exists()

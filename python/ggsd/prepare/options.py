@@ -197,15 +197,16 @@ def setting_parser(key: str) -> Callable[[str], Any]:
     if key not in PRESET_KEYS or key == "use_depth":
         raise ConfigError(f"no command-line parser for {key!r}; valid: {PRESET_KEYS[:-1]}")
     template = FUSION_PRESETS["scannet"]
+    integral = isinstance(getattr(template, key), int)
 
     def parse(text: str) -> Any:
         try:
-            value = int(text) if isinstance(getattr(template, key), int) else float(text)
+            value: Any = int(text) if integral else float(text)
         except ValueError:
-            kind = "an int" if isinstance(getattr(template, key), int) else "a number"
+            kind = "an int" if integral else "a number"
             raise argparse.ArgumentTypeError(f"{key} must be {kind}, got {text!r}") from None
         try:
-            dataclasses.replace(template, **{key: value})
+            resolve_preset("scannet", **{key: value})  # the preset's own range checks
         except ConfigError as err:
             raise argparse.ArgumentTypeError(str(err)) from None
         return value
