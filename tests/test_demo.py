@@ -1,0 +1,106 @@
+"""``ggsd demo``'s run bookkeeping, fast: which runs a resumed demo keeps and which it retrains.
+
+Training, evaluation, the data writer and the text encoder are replaced by recorders, so this
+checks only :func:`ggsd.demo.run_demo`'s decisions; the slow test in ``test_eval_predict.py``
+runs the same sequence with the real engine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+import ggsd.data.synthetic_teacher
+import ggsd.text
+import ggsd.train.checkpoint
+from ggsd import demo
+from ggsd.config import to_toml
+
+STAGE1 = ["pixel_point", "geometry_guided"]
+STAGE2 = ["ggsd", "stage2_control"]
+
+
+@pytest.fixture
+def recorded(monkeypatch: pytest.MonkeyPatch) -> SimpleNamespace:
+    calls = SimpleNamespace(trained=[], datasets=0)
+
+    def train(config, resume: bool = False, progress: bool = False) -> None:
+        # As the engine: a resumed run whose last checkpoint has all its epochs does nothing;
+        # otherwise it trains and leaves the resolved config and a last checkpoint behind.
+        out = Path(config.experiment.output_dir)
+        last = demo.ckpt.last_path(out)
+        epochs = config.train.stage1_epochs + config.train.stage2_epochs
+        if resume and last.is_file() and json.loads(last.read_text())["epochs"] == epochs:
+            return
+        calls.trained.append(out.name)
+        last.parent.mkdir(parents=True, exist_ok=True)
+        (out / "config.toml").write_text(to_toml(config))
+        last.write_text(json.dumps({"run": f"{out.name} {len(calls.trained)}", "epochs": epochs}))
+
+    def write_dataset(root, encoder, **kw) -> SimpleNamespace:
+        calls.datasets += 1
+        Path(root).mkdir(parents=True, exist_ok=True)
+        return SimpleNamespace(train=("a",) * kw["train_scenes"], val=("b",), coverage=0.9)
+
+    def evaluate(model, config, **kw) -> SimpleNamespace:
+        scores = SimpleNamespace(miou=0.5, macc=0.6)
+        return SimpleNamespace(scores=scores, coverage=0.9 if kw.get("mode") == "fusion" else 1.0)
+
+    monkeypatch.setattr(demo, "train", train)
+    monkeypatch.setattr(demo, "evaluate", evaluate)
+    monkeypatch.setattr(demo, "_pictures", lambda *a: ())
+    monkeypatch.setattr(ggsd.data.synthetic_teacher, "write_synthetic_dataset", write_dataset)
+    monkeypatch.setattr(ggsd.text, "MiniLMTextEncoder", lambda: None)
+    monkeypatch.setattr(ggsd.train.checkpoint, "load_model", lambda path: (None, None))
+    return calls
+
+
+def test_resume_keeps_the_runs_of_the_same_config(tmp_path: Path, recorded) -> None:
+    size = demo.SIZES["smoke"]
+
+    def run(size: demo.DemoSize, resume: bool) -> list[str]:
+        before = len(recorded.trained)
+        demo.run_demo(tmp_path, size, progress=False, parallel=False, resume=resume)
+        return recorded.trained[before:]
+
+    assert run(size, resume=False) == STAGE1 + STAGE2
+    assert recorded.datasets == 1
+    assert run(size, resume=True) == []  # nothing retrained, the data reused
+    # Another stage-2 length: the stage-1 rows are kept, the stage-2 runs start again from the
+    # stage-1 model.
+    longer = dataclasses.replace(size, stage2_epochs=size.stage2_epochs + 1)
+    assert run(longer, resume=True) == STAGE2
+    stage1 = demo.ckpt.last_path(tmp_path / "runs" / "geometry_guided").read_text()
+    assert json.loads(stage1)["run"] == "geometry_guided 2"
+    # Without resume every run trains afresh.
+    assert run(longer, resume=False) == STAGE1 + STAGE2
+    assert recorded.datasets == 1
+    # Data of another size is written afresh, and no run of the old data is kept.
+    more_val = dataclasses.replace(longer, val_scenes=size.val_scenes + 1)
+    assert run(more_val, resume=True) == STAGE1 + STAGE2
+    assert recorded.datasets == 2
+
+
+def test_stage2_runs_start_from_the_stage1_checkpoint(
+    tmp_path: Path, recorded, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    demo.run_demo(tmp_path, demo.SIZES["smoke"], progress=False, parallel=False)
+    copied = []
+    real_train = demo.train
+
+    def train(config, resume: bool = False, progress: bool = False) -> None:
+        out = Path(config.experiment.output_dir)
+        if out.name in STAGE2:
+            copied.append((out.name, json.loads(demo.ckpt.last_path(out).read_text()), resume))
+        real_train(config, resume=resume, progress=progress)
+
+    monkeypatch.setattr(demo, "train", train)
+    longer = dataclasses.replace(demo.SIZES["smoke"], stage2_epochs=2)
+    demo.run_demo(tmp_path, longer, progress=False, parallel=False, resume=True)
+    # Each stage-2 run continues (resume=True) from a copy of the kept geometry-guided model.
+    stage1 = {"run": "geometry_guided 2", "epochs": demo.SIZES["smoke"].stage1_epochs}
+    assert copied == [(name, stage1, True) for name in STAGE2]
