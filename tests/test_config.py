@@ -33,6 +33,20 @@ def test_overrides_parse_as_toml():
         ("train.lr_decay_fraction=0", r"lr_decay_fraction must be in \(0, 1\]"),
         ("train.lr_schedule=cosine", "must be one of constant, poly, poly_per_stage"),
         ("noequals", "section.key=value"),
+        # issue #17: every float option finite and in its range
+        ("train.lr=inf", "train.lr must be a finite number, got inf"),
+        ("train.lr=nan", "train.lr must be a finite number, got nan"),
+        ("train.temperature=-inf", "train.temperature must be a finite number"),
+        ("data.voxel_size=nan", "data.voxel_size must be a finite number"),
+        ("train.ema_momentum=nan", "train.ema_momentum must be a finite number"),
+        ("train.weight_decay=-0.1", "train.weight_decay must be >= 0"),
+        ("train.weight_superpoint=-1", "train.weight_superpoint must be >= 0"),
+        ("data.augment.color_jitter=-0.05", "data.augment.color_jitter must be >= 0"),
+        ("data.augment.scale_min=0", "data.augment.scale_min must be > 0"),
+        ("data.num_workers=-1", "data.num_workers must be >= 0"),
+        ("model.out_channels=0", "model.out_channels must be > 0"),
+        ("train.chunk_points=-5", "train.chunk_points must be >= 0"),
+        ("train.stage2_epochs=-1", "train.stage2_epochs must be >= 0"),
     ],
 )
 def test_bad_values(override, match):

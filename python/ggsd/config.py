@@ -10,6 +10,7 @@ reproduced from its output folder alone.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import typing
 from dataclasses import dataclass, field
@@ -179,6 +180,8 @@ def _coerce(path: str, value: Any, kind: Any) -> Any:
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{path} must be a finite number, got {value!r}")
         return float(value)
     if kind is str:
         if not isinstance(value, str):
@@ -208,23 +211,44 @@ def _build(cls: type, table: dict[str, Any], prefix: str = "") -> Any:
     return config
 
 
+#: Options that must be > 0 and options that must be >= 0, per section (floats are also finite,
+#: checked by ``_coerce``).
+_POSITIVE: dict[str, tuple[str, ...]] = {
+    "data": ("voxel_size",),
+    "data.augment": ("scale_min", "scale_max"),
+    "model": ("out_channels",),
+    "train": ("batch_size", "lr", "temperature", "stage2_lr_scale", "log_every"),
+    "eval": ("tta",),
+}
+_NON_NEGATIVE: dict[str, tuple[str, ...]] = {
+    "data": ("num_workers", "max_scenes"),
+    "data.augment": ("color_jitter",),
+    "train": (
+        "stage1_epochs",
+        "stage2_epochs",
+        "weight_decay",
+        "weight_pixel",
+        "weight_superpoint",
+        "weight_self_distillation",
+        "chunk_points",
+        "eval_every",
+    ),
+}
+
+
 def _check_ranges(prefix: str, config: Any) -> None:
-    positive = {
-        "data": ("voxel_size",),
-        "train": ("batch_size", "lr", "temperature", "stage2_lr_scale"),
-        "eval": ("tta",),
-    }.get(prefix, ())
-    for name in positive:
+    for name in _POSITIVE.get(prefix, ()):
         if getattr(config, name) <= 0:
             raise ConfigError(f"{prefix}.{name} must be > 0, got {getattr(config, name)}")
+    for name in _NON_NEGATIVE.get(prefix, ()):
+        if getattr(config, name) < 0:
+            raise ConfigError(f"{prefix}.{name} must be >= 0, got {getattr(config, name)}")
     if prefix == "train":
         for name in ("lr_decay_fraction", "stage2_lr_decay_fraction"):
             if not 0.0 < getattr(config, name) <= 1.0:
                 raise ConfigError(f"train.{name} must be in (0, 1], got {getattr(config, name)}")
         if not 0.0 <= config.ema_momentum < 1.0:
             raise ConfigError(f"train.ema_momentum must be in [0, 1), got {config.ema_momentum}")
-        if config.stage1_epochs < 0 or config.stage2_epochs < 0:
-            raise ConfigError("train.stage1_epochs and train.stage2_epochs must be >= 0")
     if prefix == "data" and config.augment.scale_min > config.augment.scale_max:
         raise ConfigError("data.augment.scale_min must be <= data.augment.scale_max")
 
