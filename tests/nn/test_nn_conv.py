@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import pytest
 import torch
@@ -13,7 +15,9 @@ from ggsd.nn import (
     SparseConv3d,
     SparseConvTranspose3d,
     SparseTensor,
+    TorchKernelMap,
     count_flops,
+    functional,
     sparse_conv,
 )
 
@@ -193,3 +197,308 @@ def test_device(device, rng):
     got = conv.to(device)(moved).features
     assert got.device.type == device
     torch.testing.assert_close(got.cpu(), expected, rtol=1e-4, atol=1e-4)
+
+
+# -- the grouped and loop strategies against a per-offset reference ------------------------------
+
+
+class Int64Map:
+    """A duck-typed kernel map in the full (every offset stored, int64) format.
+
+    ``sparse_conv`` reads only ``volume``, ``identity_offset``, ``num_in``, ``num_out``,
+    ``in_rows`` (its device) and ``pairs(k)``; this stands for any map whose indices are int64.
+    """
+
+    def __init__(self, kmap):
+        offsets = [kmap.pairs(k) for k in range(kmap.volume)]
+        self.identity_offset = kmap.identity_offset
+        self.num_in, self.num_out = kmap.num_in, kmap.num_out
+        self.in_rows = torch.cat([i for i, _ in offsets]).long()
+        self.out_rows = torch.cat([o for _, o in offsets]).long()
+        starts = [0]
+        for i, _ in offsets:
+            starts.append(starts[-1] + len(i))
+        self.starts = tuple(starts)
+
+    @property
+    def volume(self):
+        return len(self.starts) - 1
+
+    def pairs(self, k):
+        lo, hi = self.starts[k], self.starts[k + 1]
+        return self.in_rows[lo:hi], self.out_rows[lo:hi]
+
+
+def reference_conv(features, weight, kmap):
+    """The per-offset loop: ``out[o] += features[i] @ W[k]`` over every logical pair."""
+    out = features.new_zeros(kmap.num_out, weight.shape[2])
+    for k in range(kmap.volume):
+        in_rows, out_rows = kmap.pairs(k)
+        out.index_add_(0, out_rows.long(), features[in_rows.long()] @ weight[k])
+    return out
+
+
+def conv_maps(rng):
+    """Maps of every convolution type on one small random cloud: name → map."""
+    coords = random_sites(rng, 300, 7, 2)
+    x = SparseTensor(torch.zeros(len(coords), 1), coords)
+    ctx = x.context
+    keys = {
+        "submanifold k3": MapKey(1, 3),
+        "submanifold k5": MapKey(1, 5),
+        "dilated k3": MapKey(1, 3, 1, 2),
+        "submanifold k2": MapKey(1, 2),
+        "strided k2 s2": MapKey(1, 2, 2),
+        "strided k3 s2": MapKey(1, 3, 2),
+        "transposed k2 s2": MapKey(2, 2, 2, 1, True),
+    }
+    return {name: ctx.kernel_map(key) for name, key in keys.items()}
+
+
+@pytest.fixture
+def small_groups(monkeypatch):
+    """Groups of at most 64 padded rows and no padding allowed: many groups per map."""
+    monkeypatch.setattr(functional, "_MAX_GROUP_ROWS", 64)
+    monkeypatch.setattr(functional, "_MAX_PADDING", 0.0)
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+@pytest.mark.parametrize("backend", ["grouped", "loop"])
+def test_backends_equal_reference(rng, backend, deterministic):
+    torch.manual_seed(2)
+    for name, kmap in conv_maps(rng).items():
+        features = torch.randn(kmap.num_in, 4, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(kmap.volume, 4, 3, dtype=torch.float64, requires_grad=True)
+        grad = torch.randn(kmap.num_out, 3, dtype=torch.float64)
+        out = sparse_conv(features, weight, kmap, backend=backend, deterministic=deterministic)
+        expected = reference_conv(features, weight, kmap)
+        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=name)
+        got = torch.autograd.grad(out, (features, weight), grad)
+        want = torch.autograd.grad(expected, (features, weight), grad)
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
+
+
+def test_grouped_with_many_small_groups(rng, small_groups):
+    torch.manual_seed(3)
+    for name, kmap in conv_maps(rng).items():
+        plan = functional._plan(kmap)
+        groups = functional._groups(plan, kmap)
+        if len(plan.pairs) > 1:
+            assert len(groups) > 1, name
+        assert sorted(k for g in groups for k in g.offsets) == [k for k, _, _ in plan.pairs]
+        features = torch.randn(kmap.num_in, 2, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(kmap.volume, 2, 5, dtype=torch.float64, requires_grad=True)
+        out = sparse_conv(features, weight, kmap, backend="grouped")
+        expected = reference_conv(features, weight, kmap)
+        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=name)
+        got = torch.autograd.grad(out.square().sum(), (features, weight))
+        want = torch.autograd.grad(expected.square().sum(), (features, weight))
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
+
+
+def test_grouping_bounds_the_padding(rng):
+    kmap = conv_maps(rng)["submanifold k5"]
+    plan = functional._plan(kmap)
+    groups = functional._groups(plan, kmap)
+    for group in groups:
+        padded = group.in_rows.numel()
+        assert sum(group.counts) >= (1 - functional._MAX_PADDING) * padded
+        assert list(group.offsets) == sorted(group.offsets)
+        for i, (k, n) in enumerate(zip(group.offsets, group.counts)):
+            in_rows, out_rows = kmap.pairs(k)
+            assert torch.equal(group.in_rows[i, :n], in_rows)
+            assert torch.equal(group.out_rows[i, :n], out_rows)
+            assert bool((group.in_rows[i, n:] == kmap.num_in).all())
+            assert bool((group.out_rows[i, n:] == kmap.num_out).all())
+    assert functional._groups(plan, kmap) is groups  # built once per map
+    assert functional._plan(kmap) is plan
+
+
+@pytest.mark.parametrize("backend", ["grouped", "loop"])
+@pytest.mark.parametrize("kernel_size", [3, 5])
+def test_gradcheck_submanifold_backends(rng, backend, kernel_size, small_groups):
+    coords = random_sites(rng, 30, 4, 1)
+    x = SparseTensor(torch.zeros(len(coords), 1, dtype=torch.float64), coords)
+    kmap = x.context.kernel_map(MapKey(1, kernel_size))
+    features = torch.randn(kmap.num_in, 2, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(kmap.volume, 2, 1, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda f, w: sparse_conv(f, w, kmap, backend=backend), (features, weight)
+    )
+
+
+@pytest.mark.parametrize("backend", ["grouped", "loop"])
+def test_int32_and_int64_maps_agree(rng, backend):
+    torch.manual_seed(4)
+    for name, kmap in conv_maps(rng).items():
+        wide = Int64Map(kmap)
+        assert wide.in_rows.dtype == torch.int64
+        features = torch.randn(kmap.num_in, 3, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(kmap.volume, 3, 2, dtype=torch.float64, requires_grad=True)
+        a = sparse_conv(features, weight, kmap, backend=backend)
+        b = sparse_conv(features, weight, wide, backend=backend)
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, msg=name)
+        ga = torch.autograd.grad(a.sum(), (features, weight))
+        gb = torch.autograd.grad(b.sum(), (features, weight))
+        for g, h in zip(ga, gb):
+            torch.testing.assert_close(g, h, rtol=1e-12, atol=1e-12, msg=name)
+
+
+def hand_map(pairs_per_offset, num_in, num_out):
+    """A full int32 TorchKernelMap from per-offset lists of (in, out) pairs."""
+    ins = [i for pairs in pairs_per_offset for i, _ in pairs]
+    outs = [o for pairs in pairs_per_offset for _, o in pairs]
+    starts = [0]
+    for pairs in pairs_per_offset:
+        starts.append(starts[-1] + len(pairs))
+    return TorchKernelMap(
+        torch.tensor(ins, dtype=torch.int32),
+        torch.tensor(outs, dtype=torch.int32),
+        tuple(starts),
+        num_in,
+        num_out,
+    )
+
+
+@pytest.mark.parametrize("backend", ["grouped", "loop"])
+def test_empty_offsets_and_empty_maps(backend):
+    torch.manual_seed(5)
+    # Offsets 0, 2, 3, 7 have no pairs; offset 5 has one.
+    pairs = [[], [(0, 1), (2, 0), (3, 3)], [], [], [(1, 1), (3, 0)], [(2, 2)], [(0, 0)], []]
+    maps = {"some empty": hand_map(pairs, 4, 5), "no pairs": hand_map([[]] * 8, 4, 5)}
+    maps["no rows"] = hand_map([[]] * 8, 0, 0)
+    for name, kmap in maps.items():
+        features = torch.randn(kmap.num_in, 3, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(8, 3, 2, dtype=torch.float64, requires_grad=True)
+        bias = torch.randn(2, dtype=torch.float64, requires_grad=True)
+        out = sparse_conv(features, weight, kmap, bias, backend=backend)
+        expected = reference_conv(features, weight, kmap) + bias
+        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=name)
+        grads = torch.autograd.grad(out.sum(), (features, weight, bias), allow_unused=True)
+        wants = torch.autograd.grad(expected.sum(), (features, weight, bias), allow_unused=True)
+        for g, w in zip(grads, wants):
+            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
+        with count_flops() as flops:
+            sparse_conv(features, weight, kmap, backend=backend)
+        logical = sum(len(p) for p in pairs) if name == "some empty" else 0
+        assert flops.flops == 2 * logical * 3 * 2
+
+
+@pytest.mark.parametrize("backend", ["grouped", "loop"])
+def test_autocast_bfloat16_accumulates_in_float32(backend):
+    # A dense 5³ block: its centre row sums 125 products (k5 submanifold). The identity's product
+    # is 1; each of the 124 others is 2⁻⁹, below half a bfloat16 ulp of 1 (2⁻⁸): a bfloat16
+    # accumulator starting from 1 would stay at 1, a float32 one reaches 1 + 124·2⁻⁹, which
+    # bfloat16 represents exactly.
+    axis = np.arange(5)
+    cells = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    coords = np.concatenate([np.zeros((125, 1), np.int32), cells.astype(np.int32)], axis=1)
+    x = SparseTensor(torch.ones(125, 1), coords)
+    kmap = x.context.kernel_map(MapKey(1, 5))
+    assert kmap.identity_offset == 62
+    weight = torch.full((125, 1, 1), 2.0**-9, requires_grad=True)
+    with torch.no_grad():
+        weight[62] = 1.0
+    features = torch.ones(125, 1, requires_grad=True)
+    centre = int(np.flatnonzero((cells == 2).all(axis=1))[0])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = sparse_conv(features, weight, kmap, backend=backend)
+    assert out.dtype == torch.bfloat16
+    assert float(out[centre].detach()) == 1 + 124 * 2.0**-9
+    (grad,) = torch.autograd.grad(out.sum(), features)
+    assert grad.dtype == torch.float32
+    assert float(grad[centre]) == 1 + 124 * 2.0**-9  # the backward accumulates in float32 too
+
+
+def test_deterministic_scatter_is_collision_free_and_repeatable(rng, monkeypatch):
+    kmap = conv_maps(rng)["submanifold k3"]
+    torch.manual_seed(6)
+    features = torch.randn(kmap.num_in, 8, requires_grad=True)
+    weight = torch.randn(kmap.volume, 8, 8, requires_grad=True)
+    default = sparse_conv(features, weight, kmap, backend="grouped", deterministic=False)
+    calls = []
+    original = torch.Tensor.index_add_
+
+    def spy(self, dim, index, source, **kwargs):
+        calls.append(bool(torch.unique(index).numel() == index.numel()))
+        return original(self, dim, index, source, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "index_add_", spy)
+    runs = []
+    for _ in range(2):
+        out = sparse_conv(features, weight, kmap, backend="grouped", deterministic=True)
+        grads = torch.autograd.grad(out.square().sum(), (features, weight))
+        runs.append((out.detach(), *grads))
+    assert calls and all(calls)  # every scatter had distinct destination rows
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(runs[0][0], default.detach(), rtol=1e-5, atol=1e-5)
+    calls.clear()
+    torch.use_deterministic_algorithms(True)
+    try:
+        follows = sparse_conv(features, weight, kmap, backend="grouped")
+    finally:
+        torch.use_deterministic_algorithms(False)
+    assert calls and all(calls) and torch.equal(follows, runs[0][0])
+    calls.clear()
+    sparse_conv(features, weight, kmap, backend="grouped", deterministic=False)
+    assert not all(calls)  # the default scatters a whole group at once
+
+
+def test_plan_is_cached_per_map_and_dropped_with_it(rng):
+    coords = random_sites(rng, 200, 6, 1)
+    x = SparseTensor(torch.randn(len(coords), 4), coords)
+    kmap = x.context.kernel_map(MapKey(1, 3))
+    plan = functional._plan(kmap)
+    assert functional._plan(kmap) is plan
+    key = id(kmap)
+    del x, kmap
+    gc.collect()
+    assert key not in functional._PLANS
+
+
+def test_sparse_conv_rejects_bad_arguments(rng):
+    kmap = conv_maps(rng)["submanifold k3"]
+    features = torch.randn(kmap.num_in, 4)
+    weight = torch.randn(27, 4, 2)
+    with pytest.raises(ValueError, match="backend"):
+        sparse_conv(features, weight, kmap, backend="cuda")
+    with pytest.raises(ValueError, match="C_in = 3"):
+        sparse_conv(features, torch.randn(27, 3, 2), kmap)
+    with pytest.raises(ValueError, match="offsets"):
+        sparse_conv(features, torch.randn(8, 4, 2), kmap)
+    with pytest.raises(ValueError, match="rows"):
+        sparse_conv(features[1:], weight, kmap)
+    with pytest.raises(ValueError, match="bias"):
+        sparse_conv(features, weight, kmap, torch.zeros(3))
+    with pytest.raises(TypeError, match="floating-point"):
+        sparse_conv(features.long(), weight, kmap)
+    with pytest.raises(TypeError, match="dtype"):
+        sparse_conv(features.double(), weight, kmap)
+
+
+def test_use_implementation_selects_what_auto_runs(rng, monkeypatch):
+    kmap = conv_maps(rng)["submanifold k3"]
+    features, weight = torch.randn(kmap.num_in, 2), torch.randn(27, 2, 2)
+    used = []
+    for name in ("_sum_loop", "_sum_grouped"):
+        original = getattr(functional, name)
+
+        def spy(*args, _name=name, _original=original):
+            used.append(_name)
+            return _original(*args)
+
+        monkeypatch.setattr(functional, name, spy)
+    sparse_conv(features, weight, kmap)
+    with functional.use_implementation("loop"):
+        sparse_conv(features, weight, kmap)
+        sparse_conv(features, weight, kmap, backend="grouped")  # an explicit choice wins
+        with functional.use_implementation("auto"):
+            sparse_conv(features, weight, kmap)
+    sparse_conv(features, weight, kmap)
+    assert used == ["_sum_grouped", "_sum_loop", "_sum_grouped", "_sum_loop", "_sum_grouped"]
+    with pytest.raises(ValueError, match="implementation"):
+        with functional.use_implementation("fast"):
+            pass

@@ -1,34 +1,76 @@
-"""Sparse convolution as gather → matmul per kernel offset → scatter-add, with its own backward.
+"""Sparse convolution as gather → matmul → scatter-add over a kernel map, with its own backward.
 
 :func:`sparse_conv` is the one compute kernel of :mod:`ggsd.nn`. Its autograd function reuses the
 kernel map in the backward pass instead of saving the gathered inputs (the memory of a k³
 kernel's gathers would be k³ times the input's):
 
+* ``out[out_rows_k] += in[in_rows_k] @ W[k]``
 * ``grad_in[in_rows_k] += grad_out[out_rows_k] @ W[k]ᵀ``
 * ``grad_W[k] = in[in_rows_k]ᵀ @ grad_out[out_rows_k]``
 
-The offset whose pairs are the identity (the centre of an odd submanifold kernel) is one plain
-matmul over all rows, without gather or scatter.
+Two strategies compute these sums over the *logical* pairs of every offset (``kmap.pairs(k)``,
+so a symmetric map's mirrored offsets reuse the stored pairs with in/out swapped):
+
+``"grouped"`` (the default)
+    The offsets are grouped by pair count (:class:`_Plan`, built once per map and cached beside
+    it); each group is one gather into a padded ``(G, P_max, C)`` buffer, one ``torch.bmm`` with
+    the group's ``(G, C_in, C_out)`` weights and one scatter-add of all its rows, so a layer costs
+    a few launches per group instead of three per offset. Padding rows gather an appended zero
+    row and scatter into an appended dump row, so they add exactly nothing.
+``"loop"``
+    One ``index_select`` → ``mm`` → ``index_add_`` per offset, no padding: the reference the
+    grouped sums are tested against. Even on a CPU, where launches are cheap, it is the slower
+    (many small matmuls and scatters instead of a few large ones; ``benchmarks/bench_sparse.py
+    --backend``), so ``"auto"`` picks the grouped strategy on every device.
+
+Either way the offset whose pairs are the identity (the centre of an odd submanifold kernel) is
+one plain matmul over all rows, without gather or scatter.
+
+Precision: with float16/bfloat16 operands (``torch.autocast``) the matmuls run in that dtype and
+the scatter-add accumulates in a float32 buffer, cast to the operands' dtype once at the end;
+float32/float64 operands are computed and accumulated in their own dtype.
+
+Determinism: CUDA's floating-point ``index_add_`` is atomic, so a destination row hit by several
+offsets in one launch sums in a run-dependent order. With ``deterministic`` the grouped strategy
+scatters each offset of a group separately (the bmm is still grouped): within one offset every
+destination row occurs at most once (a kernel map pairs an output site with at most one input
+site per offset, and vice versa), so every launch is collision-free and the offsets add in a
+fixed order — bitwise reproducible. The loop strategy is deterministic by the same argument.
 """
 
 from __future__ import annotations
 
 import contextlib
+import weakref
+from dataclasses import dataclass, field
 from typing import Any, Iterator, Optional
 
 import torch
 
 from ggsd.nn.sparse_tensor import TorchKernelMap
 
+# A group of offsets is padded to its largest pair count P_max; an offset joins a group only if
+# its count is >= (1 - _MAX_PADDING) · P_max, so at most this fraction of a group's rows (and of
+# its gather/bmm/scatter work) is padding.
+_MAX_PADDING = 0.25
+# Upper bound on a group's padded rows G · P_max (a single offset above it forms its own group):
+# bounds the transient (G, P_max, C) buffers, e.g. 4M rows · 96 channels · (2 + 4) bytes ≈ 2.4 GB
+# for a bfloat16 product and its float32 copy, whatever the kernel volume.
+_MAX_GROUP_ROWS = 1 << 22
+
+_BACKENDS = ("auto", "grouped", "loop")
+# What backend="auto" runs (set by use_implementation, for benchmarks comparing strategies).
+_AUTO = "grouped"
+
 
 class FlopCounter:
     """Matmul work of the sparse convolutions run inside :func:`count_flops`.
 
     Attributes:
-        flops: multiply-add FLOPs, 2·rows·C_in·C_out per matmul, forward only (a backward pass
-            does twice as many).
-        matmuls: ``(rows, C_in, C_out)`` of every forward matmul, in order (one per non-empty
-            kernel offset).
+        flops: multiply-add FLOPs, 2·rows·C_in·C_out per matmul over the logical pairs (padding
+            excluded), forward only (a backward pass does twice as many).
+        matmuls: ``(rows, C_in, C_out)`` of every forward matmul, in order: one per kernel offset
+            with pairs (logical pair count; the identity offset counts every input row).
     """
 
     def __init__(self) -> None:
@@ -56,71 +98,358 @@ def _add_flops(rows: int, c_in: int, c_out: int) -> None:
         _COUNTER.matmuls.append((rows, c_in, c_out))
 
 
-def _gather_mm_scatter(
+@contextlib.contextmanager
+def use_implementation(name: str) -> Iterator[None]:
+    """Runs the block with ``backend="auto"`` meaning ``name`` (``"grouped"`` or ``"loop"``).
+
+    For benchmarks comparing the strategies on a whole network; ``"auto"`` keeps the default.
+    Process-wide (not thread-local): do not run two such blocks concurrently.
+    """
+    global _AUTO
+    if name not in _BACKENDS:
+        raise ValueError(f"implementation must be one of {_BACKENDS}, got {name!r}")
+    previous = _AUTO
+    _AUTO = previous if name == "auto" else name
+    try:
+        yield
+    finally:
+        _AUTO = previous
+
+
+# -- the per-map plan ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Group:
+    """Offsets of similar pair count, padded to one length P.
+
+    Attributes:
+        offsets: (G,) kernel offsets, ascending (the order their products are added in).
+        counts: (G,) logical pair count of each offset (<= P).
+        offset_index: (G,) int64 ``offsets`` on the map's device (selects the group's weights).
+        in_rows: (G, P) input rows in the map's index dtype, padded with ``num_in``.
+        out_rows: (G, P) output rows in the map's index dtype, padded with ``num_out``.
+    """
+
+    offsets: tuple[int, ...]
+    counts: tuple[int, ...]
+    offset_index: torch.Tensor
+    in_rows: torch.Tensor
+    out_rows: torch.Tensor
+
+
+@dataclass
+class _Plan:
+    """What :func:`sparse_conv` derives from one kernel map, once.
+
+    Attributes:
+        counts: (K,) logical pairs per offset (the identity offset: ``num_in``).
+        pairs: ``(k, in_rows, out_rows)`` of every non-empty offset but the identity (views of the
+            map's tensors; a mirrored offset's are its partner's, swapped).
+        params: the grouping constants the groups were built with.
+        groups: the grouped strategy's padded index tensors, built on first use.
+    """
+
+    counts: tuple[int, ...]
+    pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
+    params: tuple[float, int] = (0.0, 0)
+    groups: Optional[list[_Group]] = field(default=None)
+
+
+# id(kmap) → plan; an entry is dropped when its map is garbage-collected (weakref.finalize), so a
+# recycled id never finds a stale plan. The maps are frozen dataclasses shared by every layer
+# with the same key, so a training step builds each plan once per batch, not once per layer.
+_PLANS: dict[int, _Plan] = {}
+
+
+def _plan(kmap: TorchKernelMap) -> _Plan:
+    key = id(kmap)
+    found = _PLANS.get(key)
+    if found is not None:
+        return found
+    identity = kmap.identity_offset
+    counts = []
+    pairs = []
+    for k in range(kmap.volume):
+        if k == identity:
+            counts.append(kmap.num_in)
+            continue
+        in_rows, out_rows = kmap.pairs(k)
+        counts.append(int(in_rows.shape[0]))
+        if in_rows.shape[0]:
+            pairs.append((k, in_rows, out_rows))
+    plan = _Plan(tuple(counts), pairs)
+    try:
+        weakref.finalize(kmap, _PLANS.pop, key, None)
+    except TypeError:  # not weak-referenceable (e.g. a __slots__ subclass): recompute per call
+        return plan
+    _PLANS[key] = plan
+    return plan
+
+
+def _groups(plan: _Plan, kmap: TorchKernelMap) -> list[_Group]:
+    """The plan's groups for the current ``_MAX_PADDING`` / ``_MAX_GROUP_ROWS``."""
+    params = (_MAX_PADDING, _MAX_GROUP_ROWS)
+    if plan.groups is not None and plan.params == params:
+        return plan.groups
+    by_size = sorted(plan.pairs, key=lambda p: (-p[1].shape[0], p[0]))
+    groups = []
+    i = 0
+    while i < len(by_size):
+        size = int(by_size[i][1].shape[0])
+        j = i + 1
+        while (
+            j < len(by_size)
+            and by_size[j][1].shape[0] >= (1.0 - _MAX_PADDING) * size
+            and (j - i + 1) * size <= _MAX_GROUP_ROWS
+        ):
+            j += 1
+        groups.append(_make_group(sorted(by_size[i:j], key=lambda p: p[0]), size, kmap))
+        i = j
+    plan.groups, plan.params = groups, params
+    return groups
+
+
+def _make_group(
+    members: list[tuple[int, torch.Tensor, torch.Tensor]], size: int, kmap: TorchKernelMap
+) -> _Group:
+    counts = tuple(int(p[1].shape[0]) for p in members)
+    first = members[0][1]
+    pad_in = torch.full((size,), kmap.num_in, dtype=first.dtype, device=first.device)
+    pad_out = torch.full((size,), kmap.num_out, dtype=first.dtype, device=first.device)
+    parts_in, parts_out = [], []
+    for (_, in_rows, out_rows), n in zip(members, counts):
+        parts_in += [in_rows, pad_in[: size - n]]
+        parts_out += [out_rows.to(first.dtype), pad_out[: size - n]]
+    offsets = tuple(p[0] for p in members)
+    return _Group(
+        offsets,
+        counts,
+        torch.tensor(offsets, dtype=torch.int64, device=first.device),
+        torch.cat(parts_in).view(len(members), size),
+        torch.cat(parts_out).view(len(members), size),
+    )
+
+
+# -- the sums -----------------------------------------------------------------------------------
+
+
+def _accumulator_dtype(dtype: torch.dtype) -> torch.dtype:
+    """float32 for 16-bit operands (the scatter's many additions), else the operands' dtype."""
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
+def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
+    """(M + 1, C): ``x`` and a zero row at index M (what padding rows gather)."""
+    return torch.cat([x, x.new_zeros(1, x.shape[1])])
+
+
+def _identity_start(
+    source: torch.Tensor, weight: torch.Tensor, kmap: TorchKernelMap, rows: int, transpose: bool
+) -> torch.Tensor:
+    """(rows + 1, C_out) accumulator holding the identity offset's product (or zeros)."""
+    c_out = weight.shape[1] if transpose else weight.shape[2]
+    acc = _accumulator_dtype(source.dtype)
+    identity = kmap.identity_offset
+    if identity < 0:
+        return source.new_zeros((rows + 1, c_out), dtype=acc)
+    out = source.new_empty((rows + 1, c_out), dtype=acc)
+    out[rows:].zero_()
+    w = weight[identity].t() if transpose else weight[identity]
+    if acc == source.dtype:
+        torch.mm(source, w, out=out[:rows])  # every site pairs with itself: no gather, no scatter
+    else:
+        out[:rows].copy_(source @ w)
+    return out
+
+
+def _sum_loop(
     source: torch.Tensor,
     weight: torch.Tensor,
     kmap: TorchKernelMap,
-    num_rows: int,
-    *,
+    plan: _Plan,
+    rows: int,
     transpose: bool,
 ) -> torch.Tensor:
-    """``out[o] += source[i] @ W[k]`` over all pairs (``transpose``: the adjoint, i ↔ o, Wᵀ)."""
-    c_out = weight.shape[1] if transpose else weight.shape[2]
-    identity = kmap.identity_offset
-    if identity >= 0:
-        w = weight[identity].t() if transpose else weight[identity]
-        out = source @ w  # every site pairs with itself: no gather, no scatter
-    else:
-        out = source.new_zeros(num_rows, c_out)
-    for k in range(kmap.volume):
-        if k == identity:
-            continue
-        src_rows, dst_rows = kmap.pairs(k)  # logical pairs (mirrored offsets swapped views)
-        if src_rows.numel() == 0:
-            continue
-        if transpose:
-            src_rows, dst_rows = dst_rows, src_rows
+    """``out[o] += source[i] @ W[k]`` offset by offset (``transpose``: i ↔ o and Wᵀ).
+
+    Returns the (rows + 1, C_out) accumulator; its last (dump) row is not part of the result.
+    """
+    out = _identity_start(source, weight, kmap, rows, transpose)
+    acc = out.dtype
+    for k, in_rows, out_rows in plan.pairs:
+        src_rows, dst_rows = (out_rows, in_rows) if transpose else (in_rows, out_rows)
         w = weight[k].t() if transpose else weight[k]
-        out.index_add_(0, dst_rows, source.index_select(0, src_rows) @ w)
+        out.index_add_(0, dst_rows, (source.index_select(0, src_rows) @ w).to(acc))
+    return out
+
+
+def _sum_grouped(
+    source: torch.Tensor,
+    weight: torch.Tensor,
+    kmap: TorchKernelMap,
+    plan: _Plan,
+    rows: int,
+    transpose: bool,
+    deterministic: bool,
+) -> torch.Tensor:
+    """As :func:`_sum_loop`, one gather, bmm and scatter per group of offsets."""
+    out = _identity_start(source, weight, kmap, rows, transpose)
+    acc = out.dtype
+    groups = _groups(plan, kmap)
+    if not groups:
+        return out
+    padded = _with_zero_row(source)
+    c_in = source.shape[1]
+    for group in groups:
+        src, dst = (group.out_rows, group.in_rows) if transpose else (group.in_rows, group.out_rows)
+        g, p = src.shape
+        w = weight.index_select(0, group.offset_index)
+        if transpose:
+            w = w.transpose(1, 2)
+        gathered = padded.index_select(0, src.reshape(-1)).view(g, p, c_in)
+        products = torch.bmm(gathered, w).to(acc)
+        if deterministic:
+            # One collision-free index_add_ per offset (see the module docstring), fixed order.
+            for i, n in enumerate(group.counts):
+                out.index_add_(0, dst[i, :n], products[i, :n])
+        else:
+            out.index_add_(0, dst.reshape(-1), products.view(g * p, -1))
     return out
 
 
 def _weight_grad(
-    features: torch.Tensor, grad_out: torch.Tensor, kmap: TorchKernelMap, weight: torch.Tensor
+    features: torch.Tensor,
+    grad_out: torch.Tensor,
+    weight: torch.Tensor,
+    kmap: TorchKernelMap,
+    plan: _Plan,
+    grouped: bool,
 ) -> torch.Tensor:
+    """(K, C_in, C_out) ``grad_W[k] = features[in_rows_k]ᵀ @ grad_out[out_rows_k]``."""
     grad = torch.zeros_like(weight)
-    for k in range(kmap.volume):
-        if k == kmap.identity_offset:
-            torch.mm(features.t(), grad_out, out=grad[k])
-            continue
-        in_rows, out_rows = kmap.pairs(k)
-        if in_rows.numel() == 0:
-            continue
-        gathered = features.index_select(0, in_rows)
-        torch.mm(gathered.t(), grad_out.index_select(0, out_rows), out=grad[k])
+    if kmap.identity_offset >= 0:
+        torch.mm(features.t(), grad_out, out=grad[kmap.identity_offset])
+    if not grouped:
+        for k, in_rows, out_rows in plan.pairs:
+            gathered = features.index_select(0, in_rows)
+            torch.mm(gathered.t(), grad_out.index_select(0, out_rows), out=grad[k])
+        return grad
+    groups = _groups(plan, kmap)
+    if not groups:
+        return grad
+    padded_in, padded_out = _with_zero_row(features), _with_zero_row(grad_out)
+    for group in groups:
+        g, p = group.in_rows.shape
+        a = padded_in.index_select(0, group.in_rows.reshape(-1)).view(g, p, -1)
+        b = padded_out.index_select(0, group.out_rows.reshape(-1)).view(g, p, -1)
+        # Padding rows are zero on both sides: they add nothing to any offset's gradient.
+        grad.index_copy_(0, group.offset_index, torch.bmm(a.transpose(1, 2), b))
     return grad
+
+
+def _apply(
+    source: torch.Tensor,
+    weight: torch.Tensor,
+    kmap: TorchKernelMap,
+    plan: _Plan,
+    rows: int,
+    *,
+    transpose: bool,
+    grouped: bool,
+    deterministic: bool,
+) -> torch.Tensor:
+    if grouped:
+        out = _sum_grouped(source, weight, kmap, plan, rows, transpose, deterministic)
+    else:
+        out = _sum_loop(source, weight, kmap, plan, rows, transpose)
+    # Drop the dump row in place (a contiguous buffer's first rows): the result must not be a
+    # view, or autograd would forbid the caller's in-place bias addition.
+    return out.resize_(rows, out.shape[1]).to(source.dtype)
 
 
 class _SparseConv(torch.autograd.Function):
     @staticmethod
     def forward(
-        ctx: Any, features: torch.Tensor, weight: torch.Tensor, kmap: TorchKernelMap
+        ctx: Any,
+        features: torch.Tensor,
+        weight: torch.Tensor,
+        kmap: TorchKernelMap,
+        grouped: bool,
+        deterministic: bool,
     ) -> torch.Tensor:
+        plan = _plan(kmap)
         ctx.save_for_backward(features, weight)
-        ctx.kmap = kmap
-        return _gather_mm_scatter(features, weight, kmap, kmap.num_out, transpose=False)
+        ctx.kmap, ctx.plan, ctx.grouped, ctx.deterministic = kmap, plan, grouped, deterministic
+        return _apply(
+            features,
+            weight,
+            kmap,
+            plan,
+            kmap.num_out,
+            transpose=False,
+            grouped=grouped,
+            deterministic=deterministic,
+        )
 
     @staticmethod
     def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[Any, ...]:
         features, weight = ctx.saved_tensors
         kmap: TorchKernelMap = ctx.kmap
-        grad_out = grad_out.contiguous()
+        grad_out = grad_out.contiguous().to(features.dtype)
         grad_in = grad_w = None
         if ctx.needs_input_grad[0]:
-            grad_in = _gather_mm_scatter(grad_out, weight, kmap, kmap.num_in, transpose=True)
+            grad_in = _apply(
+                grad_out,
+                weight,
+                kmap,
+                ctx.plan,
+                kmap.num_in,
+                transpose=True,
+                grouped=ctx.grouped,
+                deterministic=ctx.deterministic,
+            )
         if ctx.needs_input_grad[1]:
-            grad_w = _weight_grad(features, grad_out, kmap, weight)
-        return grad_in, grad_w, None
+            grad_w = _weight_grad(features, grad_out, weight, kmap, ctx.plan, ctx.grouped)
+        return grad_in, grad_w, None, None, None
+
+
+def _check(
+    features: torch.Tensor,
+    weight: torch.Tensor,
+    kmap: TorchKernelMap,
+    bias: Optional[torch.Tensor],
+    backend: str,
+) -> None:
+    if backend not in _BACKENDS:
+        raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
+    if not isinstance(features, torch.Tensor) or not features.is_floating_point():
+        raise TypeError(f"features must be a floating-point tensor, got {_describe(features)}")
+    if not isinstance(weight, torch.Tensor) or not weight.is_floating_point():
+        raise TypeError(f"weight must be a floating-point tensor, got {_describe(weight)}")
+    if features.ndim != 2:
+        raise ValueError(f"features must have shape (M_in, C_in), got {tuple(features.shape)}")
+    if weight.ndim != 3:
+        raise ValueError(f"weight must have shape (K, C_in, C_out), got {tuple(weight.shape)}")
+    if weight.shape[0] != kmap.volume:
+        raise ValueError(f"weight has {weight.shape[0]} offsets, the kernel map {kmap.volume}")
+    if features.shape[0] != kmap.num_in:
+        raise ValueError(f"features have {features.shape[0]} rows, the kernel map {kmap.num_in}")
+    if weight.shape[1] != features.shape[1]:
+        raise ValueError(
+            f"weight has C_in = {weight.shape[1]} but features have {features.shape[1]} channels"
+        )
+    if bias is not None and tuple(bias.shape) != (weight.shape[2],):
+        raise ValueError(f"bias must have shape ({weight.shape[2]},), got {tuple(bias.shape)}")
+    for name, tensor in (("weight", weight), ("kernel map", kmap.in_rows)):
+        if tensor.device != features.device:
+            raise ValueError(f"{name} is on {tensor.device} but the features on {features.device}")
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, torch.Tensor):
+        return f"a tensor of dtype {value.dtype}"
+    return type(value).__name__
 
 
 def sparse_conv(
@@ -128,19 +457,34 @@ def sparse_conv(
     weight: torch.Tensor,
     kmap: TorchKernelMap,
     bias: Optional[torch.Tensor] = None,
+    *,
+    backend: str = "auto",
+    deterministic: Optional[bool] = None,
 ) -> torch.Tensor:
     """Sparse convolution of ``features`` over the pairs of ``kmap``.
 
     Args:
         features: (M_in, C_in) float input features (rows of the map's input coordinates).
         weight: (K, C_in, C_out) kernel, K = the map's offset count (MinkowskiEngine layout).
-        kmap: the kernel map, on the features' device.
+        kmap: the kernel map, on the features' device (int32 or int64 indices).
         bias: optional (C_out,) bias.
+        backend: ``"grouped"`` (offsets grouped by pair count: one gather, bmm and scatter per
+            group), ``"loop"`` (one of each per offset), or ``"auto"`` (grouped, the faster on
+            both CPU and CUDA; see the module docstring).
+        deterministic: bitwise reproducible sums (see the module docstring); None follows
+            ``torch.are_deterministic_algorithms_enabled()``.
 
     Returns:
-        (M_out, C_out) output features. Under ``torch.autocast`` the inputs are cast to the
-        autocast dtype (float16/bfloat16) and the matmuls run in it; accumulation is in that dtype.
+        (M_out, C_out) output features in the operands' dtype: under ``torch.autocast`` the
+        autocast dtype (float16/bfloat16; the matmuls run in it, the scatter-add accumulates in
+        float32), else the features' dtype.
+
+    Raises:
+        TypeError: non-float features or weight, or their dtypes differ outside autocast.
+        ValueError: shapes that do not match each other or the map, an unknown backend, or
+            tensors on different devices.
     """
+    _check(features, weight, kmap, bias, backend)
     device_type = features.device.type
     if torch.is_autocast_enabled(device_type):
         dtype = torch.get_autocast_dtype(device_type)
@@ -151,15 +495,14 @@ def sparse_conv(
             f"features dtype {features.dtype} differs from the weight's {weight.dtype} "
             "(cast the model or the features, or use torch.autocast)"
         )
-    if weight.shape[0] != kmap.volume:
-        raise ValueError(f"weight has {weight.shape[0]} offsets, the kernel map {kmap.volume}")
-    if features.shape[0] != kmap.num_in:
-        raise ValueError(f"features have {features.shape[0]} rows, the kernel map {kmap.num_in}")
+    if deterministic is None:
+        deterministic = torch.are_deterministic_algorithms_enabled()
+    grouped = (_AUTO if backend == "auto" else backend) == "grouped"
     if _COUNTER is not None:
-        for k in range(kmap.volume):
-            _add_flops(kmap.pair_count(k), weight.shape[1], weight.shape[2])
+        for rows in _plan(kmap).counts:
+            _add_flops(rows, weight.shape[1], weight.shape[2])
     with torch.autocast(device_type, enabled=False):
-        out = _SparseConv.apply(features.contiguous(), weight, kmap)
+        out = _SparseConv.apply(features.contiguous(), weight, kmap, grouped, bool(deterministic))
     if bias is not None:
         out = out.add_(bias)  # in place: the sum's backward needs neither operand
     return out
@@ -175,4 +518,4 @@ def linear(
     return torch.addmm(bias, features, weight[0])  # the bias inside the GEMM: one pass
 
 
-__all__ = ["FlopCounter", "count_flops", "linear", "sparse_conv"]
+__all__ = ["FlopCounter", "count_flops", "linear", "sparse_conv", "use_implementation"]
