@@ -179,3 +179,34 @@ def test_stage2_lr_scale_applies_from_the_first_stage2_step() -> None:
     assert late(99) == pytest.approx((1 - 9 / 10) ** 0.9)
     mixed = lr_lambda("poly_per_stage", 100, stage1_steps=60, decay_fraction=0.25)
     assert mixed(45) == 1.0 and mixed(61) == pytest.approx((1 - 1 / 40) ** 0.9)
+
+
+class _Asked(Exception):
+    pass
+
+
+def test_train_and_eval_embed_the_same_texts(tiny: Path, tmp_path: Path, monkeypatch) -> None:
+    # Training used to embed the class names ("otherfurniture") and evaluation the prompt names
+    # ("other"): a model trained against one text was scored against another.
+    import ggsd.eval.evaluate as evaluate_module
+    import ggsd.train.engine as engine_module
+    from ggsd.builders import label_set
+
+    asked: dict[str, list[str]] = {}
+
+    def recorder(who: str):
+        def record(config, names, **kwargs):
+            asked[who] = list(names)
+            raise _Asked
+
+        return record
+
+    monkeypatch.setattr(engine_module, "class_embeddings", recorder("train"))
+    monkeypatch.setattr(evaluate_module, "class_embeddings", recorder("eval"))
+    config = _config(tiny, tmp_path / "run")
+    with pytest.raises(_Asked):
+        train(config, progress=False)
+    with pytest.raises(_Asked):
+        evaluate_module.evaluate(None, config, mode="fusion", progress=False)
+    assert asked["train"] == asked["eval"] == list(label_set(config).prompt_names)
+    assert "other" in asked["train"] and "otherfurniture" not in asked["train"]

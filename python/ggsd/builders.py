@@ -104,6 +104,18 @@ def label_set(config: Config) -> LabelSet:
     return get_label_set(config.data.label_set)
 
 
+def label_texts(config: Config) -> tuple[str, ...]:
+    """The names a run embeds for its label set: the P prompt names (P >= K classes).
+
+    Training (the stage-2 pseudo-labels and ``L_sd``), evaluation and the demo's predictions all
+    embed these, so a model is scored against the texts it was trained with (OpenScene and the
+    paper evaluate over the prompt names, e.g. ScanNet20's "other" for class "otherfurniture",
+    nuScenes' 43 names for 16 classes); ``LabelSet.prompt_to_class`` maps a prompt index to its
+    class.
+    """
+    return label_set(config).prompt_names
+
+
 def class_embeddings(
     config: Config,
     names: Sequence[str],

@@ -320,14 +320,19 @@ def _device_is_cpu(config: Config) -> bool:
 
 
 def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:
-    from ggsd.builders import build_source, label_set
-    from ggsd.predict import Segmenter, save_heatmap, save_segmentation
+    from ggsd.builders import build_source, label_set, label_texts
+    from ggsd.predict import Segmentation, Segmenter, save_heatmap, save_segmentation
     from ggsd.render import palette, render_labels_png
 
     labels = label_set(config)
     seg = Segmenter.from_checkpoint(ckpt.last_path(config.experiment.output_dir), encoder=encoder)
     scene = build_source(config, config.data.val_split, teacher=False, superpoints=False).load(0)
-    result = seg.segment(scene.points, list(labels.class_names), colors=scene.colors)
+    # The texts the model was trained and is scored with; the picture's legend lists the classes
+    # (as the ground truth's does).
+    by_prompt = seg.segment(scene.points, list(label_texts(config)), colors=scene.colors)
+    result = Segmentation(
+        labels.prompt_to_class_labels(by_prompt.labels), by_prompt.scores, labels.class_names
+    )
     written = list(save_segmentation(folder / f"{scene.name}_ggsd", scene.points, result))
     if scene.labels is None:
         raise ValueError(f"validation scene {scene.name} has no labels")

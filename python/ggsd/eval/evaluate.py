@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ggsd.builders import build_source, class_embeddings, label_set
+from ggsd.builders import build_source, class_embeddings, label_set, label_texts
 from ggsd.config import Config
 from ggsd.data.labels import LabelSet
 from ggsd.data.scene import Scene
@@ -196,7 +196,7 @@ def evaluate(
     if unseen not in ("miss", "skip"):
         raise ValueError(f"unseen must be 'miss' or 'skip', got {unseen!r}")
     labels = label_set(config)
-    prompts = class_embeddings(config, labels.prompt_names, encoder=encoder, cache_dir=cache_dir)
+    prompts = class_embeddings(config, label_texts(config), encoder=encoder, cache_dir=cache_dir)
     if model is not None:
         prompts = prompts.to(next(model.parameters()).device)
         model.eval()
