@@ -295,3 +295,23 @@ def test_stale_temporary_of_a_fusion_record_removed(tmp_path):
     stale.write_text("{")
     assert main([*cli_args(tmp_path, "scannet", frames, maps), "--frame-step", "1"]) == 0
     assert not stale.exists()
+
+
+def test_superpoint_defaults_come_from_geom():
+    # One source for the paper's VCCS / outdoor parameters: the geometry layer's signatures.
+    import inspect
+
+    from ggsd.cli import build_parser
+    from ggsd.prepare import SuperpointOptions
+
+    options = SuperpointOptions()
+    vccs = inspect.signature(geom.supervoxels).parameters
+    for key in ("voxel_size", "seed_spacing", "search_radius", "w_color", "w_spatial"):
+        assert getattr(options, key) == vccs[key].default
+    outdoor = inspect.signature(geom.outdoor_superpoints).parameters
+    assert options.plane_threshold == outdoor["plane_threshold"].default
+    assert (options.ransac_iterations, options.ransac_seed) == (1000, 0)
+    args = build_parser().parse_args(["prepare", "x"])
+    for key in ("voxel_size", "seed_spacing", "search_radius", "plane_threshold"):
+        assert getattr(args, key) == getattr(options, key)
+    assert (args.frame_step, args.depth_scale, args.border) == (None, None, None)

@@ -13,6 +13,17 @@ import numpy as np
 import ggsd
 
 
+def _positive_int(text: str) -> int:
+    """An int >= 1, for argparse (which names the option in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def _demo_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
@@ -84,11 +95,14 @@ def _synthetic_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("kind", choices=("indoor", "outdoor"))
     p.add_argument("output", help="dataset root to write")
-    p.add_argument("--train-scenes", type=int, default=16)
-    p.add_argument("--val-scenes", type=int, default=4)
-    p.add_argument("--points", type=int, default=20_000, help="indoor: points per room")
+    p.add_argument("--train-scenes", type=_positive_int, default=16)
+    p.add_argument("--val-scenes", type=_positive_int, default=4)
+    p.add_argument("--points", type=_positive_int, default=20_000, help="indoor: points per room")
     p.add_argument(
-        "--azimuth-steps", type=int, default=1080, help="outdoor: LiDAR firings per revolution"
+        "--azimuth-steps",
+        type=_positive_int,
+        default=1080,
+        help="outdoor: LiDAR firings per revolution",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -195,7 +209,9 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
     _config_args(p, required=False)
     p.add_argument("--mode", choices=("distill", "fusion", "ensemble"), help="default: eval.mode")
     p.add_argument("--split", help="default: eval.split")
-    p.add_argument("--tta", type=int, help="test-time augmentation passes (default: eval.tta)")
+    p.add_argument(
+        "--tta", type=_positive_int, help="test-time augmentation passes >= 1 (default: eval.tta)"
+    )
     p.add_argument(
         "--unseen",
         choices=("miss", "skip"),
@@ -241,7 +257,7 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--labels", required=True, help='comma-separated words, e.g. "chair,table,lamp"')
     p.add_argument("--output", help="output stem (default: next to INPUT)")
-    p.add_argument("--tta", type=int, default=1)
+    p.add_argument("--tta", type=_positive_int, default=1, help="test-time augmentation passes")
     p.add_argument("--weights", choices=("model", "ema"), default="model")
     p.add_argument("input", help="point cloud or mesh (.ply; other formats through Open3D)")
     p.set_defaults(run=_run_predict)
@@ -304,12 +320,18 @@ def _prepare_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="train", help="split of user scans")
     p.add_argument("--output", help="output root (default: the dataset root; required for scans)")
     p.add_argument("--superpoints", choices=("vccs", "outdoor", "none"), default="vccs")
-    p.add_argument("--voxel-size", type=float, default=0.02, help="VCCS voxel, m (paper 0.02)")
-    p.add_argument("--seed-spacing", type=float, default=0.5, help="VCCS seeds, m (paper 0.5)")
-    p.add_argument("--search-radius", type=float, default=0.5, help="VCCS radius, m (paper 0.5)")
+    from ggsd.prepare.options import SuperpointOptions  # its defaults: geom's, the paper's
+
+    for flag, what in (
+        ("voxel-size", "VCCS voxel"),
+        ("seed-spacing", "VCCS seeds"),
+        ("search-radius", "VCCS radius"),
+        ("plane-threshold", "outdoor RANSAC"),
+        ("cluster-radius", "outdoor clusters"),
+    ):
+        default = getattr(SuperpointOptions, flag.replace("-", "_"))
+        p.add_argument(f"--{flag}", type=float, default=default, help=f"{what}, m ({default})")
     p.add_argument("--adjacency-radius", type=float, help="VCCS centroid links, m (default 26-nbr)")
-    p.add_argument("--plane-threshold", type=float, default=0.2, help="outdoor RANSAC, m")
-    p.add_argument("--cluster-radius", type=float, default=0.2, help="outdoor clusters, m")
     p.add_argument("--frames", help="RGB-D frames: <frames>/<scene>/{color,depth,pose}")
     p.add_argument("--features", help="precomputed maps <features>/<scene>/<frame>.npy|.pt")
     p.add_argument("--extractor", help="2D teacher as module:factory (returns a FeatureExtractor)")

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Optional, Union
 
+from ggsd import geom
 from ggsd._types import PathLike
 from ggsd.errors import ConfigError, DataError
 
@@ -29,9 +31,22 @@ from ggsd.errors import ConfigError, DataError
 ExtractorSpec = Union[str, Any]
 
 
+def _vccs_default(name: str) -> Any:
+    """The default of :func:`ggsd.geom.supervoxels`'s ``name`` (the paper's, in one place)."""
+    return inspect.signature(geom.supervoxels).parameters[name].default
+
+
+def _outdoor_default(name: str) -> Any:
+    """The default of :func:`ggsd.geom.outdoor_superpoints`'s ``name`` (the supplement's)."""
+    return inspect.signature(geom.outdoor_superpoints).parameters[name].default
+
+
 @dataclass(frozen=True)
 class SuperpointOptions:
     """How superpoints are computed (recorded in each superpoint file).
+
+    The defaults are those of :func:`ggsd.geom.supervoxels` and
+    :func:`ggsd.geom.outdoor_superpoints` (read from their signatures, so they cannot drift).
 
     Attributes:
         method: ``"vccs"`` (indoor scans, paper §3.2), ``"outdoor"`` (RANSAC ground plane +
@@ -52,18 +67,18 @@ class SuperpointOptions:
     """
 
     method: str = "vccs"
-    voxel_size: float = 0.02
-    seed_spacing: float = 0.5
-    search_radius: float = 0.5
-    w_color: float = 0.2
-    w_spatial: float = 0.4
-    w_normal: float = 1.0
-    normal_radius: Optional[float] = None
-    adjacency_radius: Optional[float] = None
-    plane_threshold: float = 0.2
-    cluster_radius: float = 0.2
-    ransac_iterations: int = 1000
-    ransac_seed: int = 0
+    voxel_size: float = _vccs_default("voxel_size")
+    seed_spacing: float = _vccs_default("seed_spacing")
+    search_radius: float = _vccs_default("search_radius")
+    w_color: float = _vccs_default("w_color")
+    w_spatial: float = _vccs_default("w_spatial")
+    w_normal: float = _vccs_default("w_normal")
+    normal_radius: Optional[float] = _vccs_default("normal_radius")
+    adjacency_radius: Optional[float] = _vccs_default("adjacency_radius")
+    plane_threshold: float = _outdoor_default("plane_threshold")
+    cluster_radius: float = _outdoor_default("cluster_radius")
+    ransac_iterations: int = _outdoor_default("iterations")
+    ransac_seed: int = _outdoor_default("seed")
 
     def __post_init__(self) -> None:
         if self.method not in ("vccs", "outdoor", "none"):
