@@ -168,3 +168,26 @@ def test_demo_resume_keeps_the_runs_of_the_same_config(tmp_path: Path) -> None:
     run_demo(tmp_path, more_val, progress=False, parallel=False, resume=True)
     assert len(list((tmp_path / "data" / "synthetic_3d" / "val").glob("*.pth"))) == 3
     assert all(stamps()[k] != fresh[k] for k in fresh)
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "two"])
+@pytest.mark.parametrize("command", ["predict", "eval"])
+def test_cli_tta_must_be_a_positive_integer(command: str, value: str, capsys) -> None:
+    # --tta 0 and --tta -3 used to run silently as 1.
+    argv = {
+        "predict": ["predict", "--checkpoint", "x.pt", "--labels", "a", "--tta", value, "x.ply"],
+        "eval": ["eval", "--checkpoint", "x.pt", "--tta", value],
+    }[command]
+    with pytest.raises(SystemExit) as exited:
+        main(argv)
+    assert exited.value.code == 2
+    assert "argument --tta:" in capsys.readouterr().err
+
+
+def test_api_tta_must_be_positive() -> None:
+    from ggsd.builders import build_model
+
+    config = load_config(None, ["model.backbone=MinkUNet14A", "model.out_channels=16"])
+    seg = Segmenter(build_model(config), config)
+    with pytest.raises(ValueError, match="tta must be in 1"):
+        seg.segment(np.zeros((10, 3), np.float32), ["a"], tta=0)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ggsd._validate import float_array
+from ggsd._validate import float_array, positive_int
 from ggsd.builders import build_text_encoder
 from ggsd.config import Config
 from ggsd.data.scene import Scene
@@ -140,6 +140,7 @@ class Segmenter:
         """
         if not names:
             raise ValueError("names must not be empty")
+        tta = positive_int("tta", tta)
         text = self.embed(names)
         logits = point_logits_3d(
             self.model, self._scene(points, colors), text, self.config, tta=tta

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ggsd._validate import positive_int
 from ggsd.builders import build_source, class_embeddings, label_set, label_texts
 from ggsd.config import Config
 from ggsd.data.labels import LabelSet
@@ -117,7 +118,8 @@ def point_logits_3d(
     tta: int = 1,
     seed: int = 0,
 ) -> torch.Tensor:
-    """(N, P) cosine logits of the 3D network for every point, summed over ``tta`` passes."""
+    """(N, P) cosine logits of the 3D network for every point, summed over ``tta`` >= 1 passes."""
+    tta = positive_int("tta", tta)
     device = next(model.parameters()).device
     augment = Compose((RandomRotateZ(), RandomScale(0.9, 1.1)))
     rng = np.random.default_rng(seed)
@@ -191,7 +193,7 @@ def evaluate(
     """Scores ``model`` (or the fused teacher, ``mode="fusion"``) on a split of the data."""
     mode = mode or config.eval.mode
     split = split or config.eval.split
-    tta = config.eval.tta if tta is None else tta
+    tta = positive_int("tta", config.eval.tta if tta is None else tta)
     unseen = unseen or config.eval.unseen
     if unseen not in ("miss", "skip"):
         raise ValueError(f"unseen must be 'miss' or 'skip', got {unseen!r}")
