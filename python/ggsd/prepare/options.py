@@ -155,7 +155,10 @@ PRESET_KEYS = tuple(f.name for f in dataclasses.fields(FusionPreset) if f.name !
 #: 0.25``), which produced the published features the paper's baseline trains on; the paper's
 #: supplement writes 0.2·D, available as ``scannet_paper``. Matterport's frame step and border
 #: and nuScenes' border are OpenScene's (``matterport_openseg.py``: every view, 10 px;
-#: ``nuscenes_openseg.py``: the 6 cameras of each sample, 5 px, no depth).
+#: ``nuscenes_openseg.py``: the 6 cameras of each sample, 5 px, no depth). Frames are read in
+#: the ScanNet layout (:func:`ggsd.data.scannet.iter_frames`, which needs ``depth/``); with
+#: ``use_depth=False`` the depth images are only dropped, so nuScenes' own 2D layout (per-camera
+#: ``K/``, ``pose/`` ``.npy``) must be converted first.
 FUSION_PRESETS: dict[str, FusionPreset] = {
     "scannet": FusionPreset("scannet", 20, 1000.0, 0.25, 10),
     "scannet_paper": FusionPreset("scannet_paper", 20, 1000.0, 0.2, 10),
