@@ -387,11 +387,12 @@ def test_empty_offsets_and_empty_maps(backend):
 
 
 @pytest.mark.parametrize("backend", ["grouped", "loop"])
-def test_autocast_bfloat16_accumulates_in_float32(backend):
+def test_autocast_bfloat16_accumulates_in_float32(backend, small_groups):
     # A dense 5³ block: its centre row sums 125 products (k5 submanifold). The identity's product
     # is 1; each of the 124 others is 2⁻⁹, below half a bfloat16 ulp of 1 (2⁻⁸): a bfloat16
     # accumulator starting from 1 would stay at 1, a float32 one reaches 1 + 124·2⁻⁹, which
-    # bfloat16 represents exactly.
+    # bfloat16 represents exactly. Small groups: the CPU's index_add_ may sum one call's rows for
+    # a destination in float32 before adding them, so each offset must be its own scatter.
     axis = np.arange(5)
     cells = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
     coords = np.concatenate([np.zeros((125, 1), np.int32), cells.astype(np.int32)], axis=1)
