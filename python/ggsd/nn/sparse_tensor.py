@@ -60,7 +60,7 @@ class SparseContext:
         coords: tensor stride → (M_s, 4) int32 ``[batch, x, y, z]`` on ``device``, sorted
             lexicographically (``ggsd.geom`` order), x, y, z multiples of the stride.
         maps: :class:`MapKey` → :class:`TorchKernelMap` on ``device``.
-        inverse: (N,) int64, the stride-1 row of every input point (None if built from voxels).
+        inverse: (N,) int32, the stride-1 row of every input point (None if built from voxels).
         point_offsets: (B + 1,) scene boundaries in the input points (None if built from voxels).
         num_batches: number of scenes B.
         voxel_size: edge of a stride-1 voxel in metres (None if unknown).
@@ -406,7 +406,7 @@ class SparseTensor:
         context = SparseContext(
             torch.from_numpy(vox.batch_coords).to(feats.device),
             num_batches,
-            inverse=index,
+            inverse=index.to(torch.int32),
             point_offsets=tuple(int(e) for e in edges),
             voxel_size=size,
         )
