@@ -225,6 +225,19 @@ class TestBadInputs:
         with pytest.raises(TypeError, match="expects a SparseTensor"):
             model(torch.zeros(2, 3))
 
+    def test_non_finite_torch_features_and_non_number_voxel_size(self):
+        points = np.zeros((3, 3))
+        bad = torch.tensor([[1.0], [float("nan")], [2.0]])
+        with pytest.raises(GeomError, match=r"features must be finite, found nan at flat index 1"):
+            SparseTensor.from_points(points, bad, voxel_size=0.1)
+        inf = torch.tensor([[1.0], [2.0], [float("inf")]])
+        with pytest.raises(GeomError, match=r"features\[1\] must be finite, found inf"):
+            SparseTensor.from_points([points, points], [torch.zeros(3, 1), inf], voxel_size=0.1)
+        for value in ("0.1", True, None, [0.1]):
+            with pytest.raises(TypeError, match="voxel_size must be a number"):
+                SparseTensor.from_points(points, voxel_size=value)
+        assert SparseTensor.from_points(points, voxel_size=np.float32(0.1)).num_sites == 1
+
 
 def test_autocast_minkunet(device):
     points, colors = generated_room(6, size=(1.0, 0.8, 0.6))
