@@ -284,10 +284,7 @@ def _train_side_by_side(
         c.train.stage2_epochs + (0 if from_stage1 else c.train.stage1_epochs) for c in configs
     )
     done = sum(_epochs_done(c) for c in configs)
-    # spawn: a fresh interpreter per run (forking a process that holds torch's thread pools is
-    # unsafe).
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(len(configs), mp_context=context) as pool:
+    with worker_pool(len(configs)) as pool:
         futures = [pool.submit(_train_worker, config, threads, resume) for config in configs]
         with tqdm(
             total=final, initial=done, desc="epochs", unit="epoch", disable=not progress
@@ -297,6 +294,61 @@ def _train_side_by_side(
                 bar.update(sum(_epochs_done(c) for c in configs) - bar.n)
         for future in futures:
             future.result()  # re-raises a worker's exception here
+
+
+def worker_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
+    """A pool of ``workers`` spawned processes that end when this process ends.
+
+    spawn: a fresh interpreter per run (forking a process that holds torch's thread pools is
+    unsafe). Each worker starts with :func:`end_with_parent`, so a demo killed with SIGKILL (no
+    cleanup runs in it) does not leave its training runs going on and writing checkpoints.
+    """
+    context = multiprocessing.get_context("spawn")
+    return concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=context, initializer=end_with_parent, initargs=(os.getpid(),)
+    )
+
+
+#: Seconds between the watchdog's checks that the parent process is alive.
+WATCHDOG_PERIOD = 0.5
+
+
+def end_with_parent(parent_pid: int, *, use_prctl: bool = True) -> None:
+    """Makes this (worker) process end when the process ``parent_pid`` ends.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGTERM)``, the kernel's signal when the parent dies. Every
+    platform (and the case where prctl is unavailable): a daemon thread that checks
+    ``os.getppid()`` every :data:`WATCHDOG_PERIOD` seconds; an orphan is re-parented (to init
+    or a subreaper), so a changed parent id means the parent is gone, and the thread ends the
+    process with ``os._exit`` (files ggsd writes are atomic: nothing is left half-written).
+
+    Args:
+        parent_pid: the parent's pid, read in the parent (if it has already died when this
+            runs, the worker exits at once).
+        use_prctl: use prctl where available (False: the watchdog alone, for tests).
+    """
+    import signal
+    import sys
+    import threading
+
+    if use_prctl and sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            pr_set_pdeathsig = 1
+            libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl in this libc: the watchdog remains
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WATCHDOG_PERIOD)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="ggsd-parent-watchdog", daemon=True).start()
 
 
 def _train_worker(config: Config, threads: int, resume: bool) -> None:
