@@ -320,12 +320,18 @@ def _prepare_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="train", help="split of user scans")
     p.add_argument("--output", help="output root (default: the dataset root; required for scans)")
     p.add_argument("--superpoints", choices=("vccs", "outdoor", "none"), default="vccs")
-    p.add_argument("--voxel-size", type=float, default=0.02, help="VCCS voxel, m (paper 0.02)")
-    p.add_argument("--seed-spacing", type=float, default=0.5, help="VCCS seeds, m (paper 0.5)")
-    p.add_argument("--search-radius", type=float, default=0.5, help="VCCS radius, m (paper 0.5)")
+    from ggsd.prepare.options import SuperpointOptions  # its defaults: geom's, the paper's
+
+    for flag, what in (
+        ("voxel-size", "VCCS voxel"),
+        ("seed-spacing", "VCCS seeds"),
+        ("search-radius", "VCCS radius"),
+        ("plane-threshold", "outdoor RANSAC"),
+        ("cluster-radius", "outdoor clusters"),
+    ):
+        default = getattr(SuperpointOptions, flag.replace("-", "_"))
+        p.add_argument(f"--{flag}", type=float, default=default, help=f"{what}, m ({default})")
     p.add_argument("--adjacency-radius", type=float, help="VCCS centroid links, m (default 26-nbr)")
-    p.add_argument("--plane-threshold", type=float, default=0.2, help="outdoor RANSAC, m")
-    p.add_argument("--cluster-radius", type=float, default=0.2, help="outdoor clusters, m")
     p.add_argument("--frames", help="RGB-D frames: <frames>/<scene>/{color,depth,pose}")
     p.add_argument("--features", help="precomputed maps <features>/<scene>/<frame>.npy|.pt")
     p.add_argument("--extractor", help="2D teacher as module:factory (returns a FeatureExtractor)")
