@@ -503,3 +503,14 @@ def test_use_implementation_selects_what_auto_runs(rng, monkeypatch):
     with pytest.raises(ValueError, match="implementation"):
         with functional.use_implementation("fast"):
             pass
+
+
+def test_matmul_out_dtype_falls_back_where_refused(monkeypatch):
+    # The CPU has no out_dtype matmul: the first refusal clears the flag, the result is the cast.
+    monkeypatch.setattr(functional, "_OUT_DTYPE_MATMUL", {"cpu": True})
+    a, b = torch.randn(3, 5, 4).bfloat16(), torch.randn(3, 4, 2).bfloat16()
+    got = functional._matmul(a, b, torch.float32)
+    assert got.dtype == torch.float32 and torch.equal(got, torch.bmm(a, b).float())
+    assert functional._OUT_DTYPE_MATMUL == {"cpu": False}
+    got = functional._matmul(a[0], b[0], torch.float32)
+    assert torch.equal(got, (a[0] @ b[0]).float())

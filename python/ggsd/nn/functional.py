@@ -239,6 +239,22 @@ def _accumulator_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
+# Whether CUDA's matmuls take out_dtype (16-bit operands, a float32 result straight from cuBLAS's
+# float32 accumulator, without a 16-bit round trip and a cast); cleared on the first refusal.
+_OUT_DTYPE_MATMUL = {"cuda": True}
+
+
+def _matmul(a: torch.Tensor, b: torch.Tensor, acc: torch.dtype) -> torch.Tensor:
+    """``a @ b`` (2-D mm or 3-D bmm) as ``acc``: the accumulator's dtype."""
+    matmul = torch.bmm if a.ndim == 3 else torch.mm
+    if acc != a.dtype and _OUT_DTYPE_MATMUL.get(a.device.type, False):
+        try:
+            return matmul(a, b, out_dtype=acc)
+        except (RuntimeError, TypeError, NotImplementedError):
+            _OUT_DTYPE_MATMUL[a.device.type] = False
+    return matmul(a, b).to(acc)
+
+
 def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
     """(M + 1, C): ``x`` and a zero row at index M (what padding rows gather)."""
     return torch.cat([x, x.new_zeros(1, x.shape[1])])
@@ -259,7 +275,7 @@ def _identity_start(
     if acc == source.dtype:
         torch.mm(source, w, out=out[:rows])  # every site pairs with itself: no gather, no scatter
     else:
-        out[:rows].copy_(source @ w)
+        out[:rows].copy_(_matmul(source, w, acc))
     return out
 
 
@@ -280,7 +296,7 @@ def _sum_loop(
     for k, in_rows, out_rows in plan.pairs:
         src_rows, dst_rows = (out_rows, in_rows) if transpose else (in_rows, out_rows)
         w = weight[k].t() if transpose else weight[k]
-        out.index_add_(0, dst_rows, (source.index_select(0, src_rows) @ w).to(acc))
+        out.index_add_(0, dst_rows, _matmul(source.index_select(0, src_rows), w, acc))
     return out
 
 
@@ -308,7 +324,7 @@ def _sum_grouped(
         if transpose:
             w = w.transpose(1, 2)
         gathered = padded.index_select(0, src.reshape(-1)).view(g, p, c_in)
-        products = torch.bmm(gathered, w).to(acc)
+        products = _matmul(gathered, w, acc)
         if deterministic:
             # One collision-free index_add_ per offset (see the module docstring), fixed order.
             for i, n in enumerate(group.counts):
@@ -344,7 +360,8 @@ def _weight_grad(
         a = padded_in.index_select(0, group.in_rows.reshape(-1)).view(g, p, -1)
         b = padded_out.index_select(0, group.out_rows.reshape(-1)).view(g, p, -1)
         # Padding rows are zero on both sides: they add nothing to any offset's gradient.
-        grad.index_copy_(0, group.offset_index, torch.bmm(a.transpose(1, 2), b))
+        # index_put_ without accumulation: deterministic on every device (the offsets are distinct).
+        grad.index_put_((group.offset_index,), torch.bmm(a.transpose(1, 2), b))
     return grad
 
 
