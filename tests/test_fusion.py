@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -465,7 +467,7 @@ class TestFuseScene:
         # lie on the floor surface and are seen from above too.
         assert fused.mask[:60].mean() > 0.5
         stored = torch.load(out, weights_only=True)
-        assert set(stored) == {"feat", "mask_full"}
+        assert {"feat", "mask_full"} <= set(stored)
         assert stored["feat"].dtype == torch.float16 and stored["mask_full"].dtype == torch.bool
         assert stored["feat"].shape == (int(fused.mask.sum()), 8)
         np.testing.assert_array_equal(stored["feat"].numpy(), fused.features)
@@ -502,7 +504,77 @@ class TestFuseScene:
             fusion.PrecomputedFeatures(tmp_path / "nothing")
 
 
+_HUGE_ACCUMULATOR = """
+import sys
+from ggsd import fusion
+try:
+    fusion.FusionAccumulator(int(sys.argv[1]), 1)
+except Exception as err:  # MemoryError expected; a PanicException would escape this
+    print(type(err).__name__, err)
+"""
+
+
 class TestFusionAccumulator:
+    @pytest.mark.parametrize("num_points", [2**36, 2**40, 2**61])
+    def test_impossible_sizes_raise_memory_error(self, num_points):
+        # In a subprocess: a regression (an abort on the failed allocation) must not kill pytest.
+        run = subprocess.run(
+            [sys.executable, "-c", _HUGE_ACCUMULATOR, str(num_points)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert run.stdout.startswith("MemoryError num_points: cannot allocate"), run.stdout
+
+    def test_add_honours_visible_and_refuses_visible_pixels_outside(self, scene):
+        points, views = scene
+        view = views[0]
+        p = geom.project_points(
+            points, view.intrinsics, view.world_to_camera, view.image_size, depth=view.depth
+        )
+        assert p.num_visible > 10
+        acc = fusion.FusionAccumulator(len(points), 5)
+        acc.add(dataclasses.replace(p, visible=np.zeros(len(points), bool)), view.features)
+        assert acc.num_views == 1 and not acc.result(np.float32).mask.any()
+        # Half of the visible points hidden: exactly those are not fused; their pixels (still
+        # inside the image) do not matter.
+        hidden = p.visible.copy()
+        hidden[np.flatnonzero(p.visible)[::2]] = False
+        acc = fusion.FusionAccumulator(len(points), 5)
+        acc.add(dataclasses.replace(p, visible=hidden), view.features)
+        np.testing.assert_array_equal(acc.result(np.float32).mask, hidden)
+        # A visible point at a pixel outside the image is an error naming it.
+        first = int(np.flatnonzero(p.visible)[0])
+        for pixel in [(-5, 3), (3, -1), (SIZE[0], 0), (0, SIZE[1])]:
+            pixels = p.pixels.copy()
+            pixels[first] = pixel
+            bad = dataclasses.replace(p, pixels=pixels)
+            with pytest.raises(GeomError, match=rf"row {first} = \({pixel[0]}, {pixel[1]}\)"):
+                acc.add(bad, view.features)
+        assert acc.num_views == 1
+        with pytest.raises(TypeError, match="visible must be a bool array"):
+            acc.add(dataclasses.replace(p, visible=p.visible.astype(np.int8)), view.features)
+        with pytest.raises(ShapeError, match="visible"):
+            acc.add(dataclasses.replace(p, visible=p.visible[:-1]), view.features)
+
+    def test_options_are_type_checked(self, scene):
+        points, _ = scene
+        with pytest.raises(TypeError, match="staged must be a bool"):
+            fusion.FusionAccumulator(len(points), 5, staged=1)
+        with pytest.raises(TypeError, match="channels must be an int"):
+            fusion.FusionAccumulator(len(points), True)
+        # fuse checks its options before reading any view.
+        for name, value, error in [
+            ("relative_depth_tolerance", "abc", TypeError),
+            ("absolute_depth_tolerance", None, TypeError),
+            ("depth_scale", True, TypeError),
+            ("relative_depth_tolerance", float("nan"), GeomError),
+            ("border", 1.0, TypeError),
+        ]:
+            with pytest.raises(error, match=name):
+                fusion.fuse(points, iter(()), **{name: value})
+
     def test_streaming_equals_fuse_and_errors_leave_it_unchanged(self, scene):
         points, views = scene
         acc = fusion.FusionAccumulator(len(points), 5)

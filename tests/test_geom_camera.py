@@ -90,7 +90,7 @@ class TestProjectPoints:
         got = assert_same(points, k, pose, (240, 320), depth=raw, border=10)
         assert got.num_visible > 100
         metres = raw.astype(np.float32) / 1000
-        metres[rng.random(raw.shape) < 0.05] = np.nan  # NaN = no depth
+        metres[rng.random(raw.shape) < 0.05] = 0.0  # 0 = no depth (NaN is refused)
         assert_same(
             points,
             k,
@@ -102,6 +102,47 @@ class TestProjectPoints:
         )
         # Any integer dtype is raw depth; Matterport's scale.
         assert_same(points, k, pose, (240, 320), depth=raw.astype(np.int32), depth_scale=4000.0)
+
+    def test_depth_pixels_must_be_finite_and_non_negative(self):
+        points = np.array([[0.0, 0.0, 1.0]])
+        k = (2.0, 2.0, 2.0, 2.0)
+        for bad in (-1.0, -1e-30, np.nan, np.inf, -np.inf):
+            depth = np.ones((4, 5), np.float32)
+            depth[2, 1] = bad
+            depth[3, 4] = -1.0  # a later bad pixel: the first one is named
+            with pytest.raises(GeomError, match=r"depth must be finite and >= 0.*row 2, col 1"):
+                geom.project_points(points, k, np.eye(4), (4, 5), depth=depth)
+        # 0 is "no depth", not an error; float64 and integer images go through the same checks.
+        depth = np.zeros((4, 5))
+        assert not geom.project_points(points, k, np.eye(4), (4, 5), depth=depth).visible.any()
+        with pytest.raises(GeomError, match="depth values must fit uint16"):
+            geom.project_points(points, k, np.eye(4), (4, 5), depth=np.full((4, 5), -1))
+
+    def test_scalar_options_are_numbers(self):
+        points = np.zeros((1, 3))
+        for name, value, error in [
+            ("relative_depth_tolerance", "abc", TypeError),
+            ("relative_depth_tolerance", np.nan, GeomError),
+            ("absolute_depth_tolerance", None, TypeError),
+            ("absolute_depth_tolerance", np.inf, GeomError),
+            ("depth_scale", True, TypeError),
+            ("border", True, TypeError),
+            ("border", 1.5, TypeError),
+        ]:
+            with pytest.raises(error, match=name):
+                geom.project_points(points, K_SCANNET, np.eye(4), (480, 640), **{name: value})
+        for name, value, error, message in [
+            ("cx", np.nan, GeomError, "cx must be finite"),
+            ("cy", np.inf, GeomError, "cy must be finite"),
+            ("cx", None, TypeError, "cx must be a number, got NoneType"),
+            ("cy", "1", TypeError, "cy must be a number, got str"),
+            ("fx", True, TypeError, "fx must be a number, got bool"),
+            ("fy", np.nan, GeomError, "fy must be finite"),
+        ]:
+            values = {"fx": 1.0, "fy": 1.0, "cx": 0.0, "cy": 0.0, name: value}
+            with pytest.raises(error, match=message):
+                geom.intrinsics_matrix(**values)
+        assert geom.intrinsics_matrix(np.float32(2), 3, np.int64(1), 0.5)[0, 2] == 1.0
 
     def test_points_exactly_on_the_border(self):
         # fx = fy = 1, c = 0, z = 1, identity pose: u = x, v = y exactly.
@@ -384,6 +425,18 @@ class TestRenderDepth:
             geom.render_depth(vertices, faces.astype(np.float64), k, np.eye(4), (8, 8))
         with pytest.raises(GeomError, match="invertible"):
             geom.render_depth(vertices, faces, k, np.zeros((4, 4)) + np.eye(4)[3], (8, 8))
+        # An image too large to allocate is a MemoryError naming image_size, not an abort.
+        with pytest.raises(MemoryError, match="image_size"):
+            geom.render_depth(vertices, faces, k, np.eye(4), (2**31 - 1, 2**31 - 1))
+        # float32 ray casting squares coordinates: vertices beyond 1e18 are refused (a triangle
+        # of half-width 1e20 was silently never hit).
+        huge = np.array([[-1e20, -1e20, 3], [1e20, -1e20, 3], [0, 1e20, 3]], np.float32)
+        with pytest.raises(GeomError, match=r"vertices must have \|values\| <= 1e\+?18.*row 0"):
+            geom.MeshRaycaster(huge, [[0, 1, 2]])
+        edge = np.float32(1e18)  # the largest half-width accepted: hit
+        limit = np.array([[-edge, -edge, 3], [edge, -edge, 3], [0, edge, 3]], np.float32)
+        wide = geom.MeshRaycaster(limit, [[0, 1, 2]])
+        assert wide.cast_rays(np.zeros(3), [[0, 0, 1]]).distances[0] == pytest.approx(3.0)
 
 
 def reference_cast(vertices, faces, origins, directions):
@@ -468,3 +521,23 @@ class TestCastRays:
                 mesh.cast_rays(np.zeros(3), d, max_distance=bad)
         with pytest.raises(TypeError):
             mesh.cast_rays(np.zeros(3), d.astype(bool))
+        for bad in ("x", None, True):
+            with pytest.raises(TypeError, match="max_distance must be a number"):
+                mesh.cast_rays(np.zeros(3), d, max_distance=bad)
+        with pytest.raises(GeomError, match="origins must have"):
+            mesh.cast_rays([0, 0, 1e19], d)
+
+    def test_any_finite_direction_length(self):
+        # Directions are normalised in float64: tiny and huge norms hit like unit ones, and t
+        # stays in units of the given direction.
+        vertices, faces = two_planes()
+        mesh = geom.MeshRaycaster(vertices, faces)
+        unit = mesh.cast_rays(np.zeros(3), [[0, 0, 1]])
+        assert unit.hit[0] and unit.distances[0] == pytest.approx(2.0)
+        for norm in (1e-7, 1e-30, 1e30, 1e38, 3e38):
+            hits = mesh.cast_rays(np.zeros(3), np.array([[0, 0, norm]], np.float32))
+            assert hits.triangle_ids[0] == unit.triangle_ids[0], norm
+            assert hits.distances[0] == pytest.approx(2.0 / np.float32(norm), rel=1e-6), norm
+            # max_distance is in the same units.
+            limit = float(hits.distances[0]) * 0.9
+            assert not mesh.cast_rays(np.zeros(3), [[0, 0, norm]], max_distance=limit).hit[0]

@@ -147,6 +147,20 @@ class TestVoxelize:
         with pytest.raises(TypeError, match="batch"):
             geom.voxelize(np.zeros((2, 3)), 0.1, batch=np.array([0.0, 1.0]))
 
+    def test_options_and_sequences(self):
+        for bad in (True, False, np.bool_(True), "0.1", None):
+            with pytest.raises(TypeError, match="voxel_size must be a number"):
+                geom.voxelize(np.zeros((2, 3)), bad)
+        with pytest.raises(ShapeError, match=r"points must be an \(N, 3\) array, got a ragged"):
+            geom.voxelize([[0, 0, 0], [1, 2]], 0.1)
+        with pytest.raises(ShapeError, match=r"batch must be an \(2,\) array, got a ragged"):
+            geom.voxelize(np.zeros((2, 3)), 0.1, batch=[0, [1]])
+        for name in ("tensor_stride", "stride"):
+            with pytest.raises(TypeError, match=f"{name} must be an int"):
+                geom.downsample(np.zeros((1, 4), np.int32), **{name: True})
+        with pytest.raises(TypeError, match="kernel_size must be an int"):
+            geom.kernel_map(np.zeros((1, 4), np.int32), kernel_size=3.0)
+
     def test_errors_are_value_errors_not_panics(self):
         with pytest.raises(ValueError):
             geom.voxelize(np.full((1, 3), 1e300), 1e-300)
@@ -238,6 +252,30 @@ class TestKernelMap:
         second = geom.kernel_map(coords)
         np.testing.assert_array_equal(first.in_rows, second.in_rows)
         np.testing.assert_array_equal(first.out_rows, second.out_rows)
+
+    def test_duplicate_rows_are_refused(self, rng):
+        # With repeated rows no map is right (a brute-force map pairs every copy; a hash lookup
+        # finds one): refused, naming the first repeat, for either side of either map.
+        coords = random_sites(rng, 100, 4)
+        repeated = np.concatenate([coords, coords[[7, 3, 7]]])
+        first = len(coords)  # row 100 repeats row 7
+        for call in (
+            lambda: geom.kernel_map(repeated),
+            lambda: geom.kernel_map(repeated, coords),
+            lambda: geom.kernel_map(repeated, kernel_size=2),
+        ):
+            with pytest.raises(
+                GeomError, match=rf"in_coords .*duplicate rows, row {first} .* row 7"
+            ):
+                call()
+        with pytest.raises(GeomError, match=rf"out_coords .*duplicate rows, row {first} "):
+            geom.kernel_map(coords, repeated)
+        fine = random_sites(rng, 200, 6)
+        coarse = geom.downsample(fine)
+        with pytest.raises(GeomError, match=r"out_coords .*duplicate rows"):
+            geom.transposed_kernel_map(coarse, np.concatenate([fine, fine[:1]]))
+        with pytest.raises(GeomError, match=r"in_coords .*duplicate rows"):
+            geom.transposed_kernel_map(np.concatenate([coarse, coarse[:1]]), fine)
 
     def test_bad_input(self):
         coords = np.zeros((2, 4), np.int32)

@@ -7,6 +7,7 @@ was expected and what was given.
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, Optional
 
 import numpy as np
@@ -26,15 +27,32 @@ def to_numpy(value: Any) -> np.ndarray:
     return np.asarray(value)
 
 
+def _spelled(shape: tuple[Optional[int], ...]) -> str:
+    """``(N, 3)``-style spelling of a shape (``None`` = ``N``)."""
+    spelled = "(" + ", ".join("N" if s is None else str(s) for s in shape)
+    return spelled + (",)" if len(shape) == 1 else ")")
+
+
 def check_shape(name: str, array: np.ndarray, shape: tuple[Optional[int], ...]) -> None:
     """Raises :class:`ShapeError` unless ``array.shape`` matches ``shape`` (``None`` = any)."""
     ok = array.ndim == len(shape) and all(
         want is None or want == got for want, got in zip(shape, array.shape)
     )
     if not ok:
-        spelled = "(" + ", ".join("N" if s is None else str(s) for s in shape)
-        spelled += ",)" if len(shape) == 1 else ")"
-        raise ShapeError(f"{name} must have shape {spelled}, got {tuple(array.shape)}")
+        raise ShapeError(f"{name} must have shape {_spelled(shape)}, got {tuple(array.shape)}")
+
+
+def _array(name: str, value: Any, shape: tuple[Optional[int], ...]) -> np.ndarray:
+    """:func:`to_numpy`, with a ragged nested sequence reported as such (not NumPy's message)."""
+    try:
+        array = to_numpy(value)
+    except ValueError:
+        raise ShapeError(
+            f"{name} must be an {_spelled(shape)} array, got a ragged sequence"
+        ) from None
+    if array.dtype == object:
+        raise TypeError(f"{name} must be an {_spelled(shape)} numeric array, got dtype object")
+    return array
 
 
 def float_array(
@@ -46,7 +64,7 @@ def float_array(
     finite: bool = True,
 ) -> np.ndarray:
     """A C-contiguous float array of ``dtype``; accepts any real floating or integer input."""
-    array = to_numpy(value)
+    array = _array(name, value, shape)
     check_shape(name, array, shape)
     if array.dtype == np.bool_ or not (
         np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)
@@ -68,7 +86,7 @@ def int_array(
     dtype: type = np.int64,
 ) -> np.ndarray:
     """A C-contiguous integer array of ``dtype``; floats are rejected, values range-checked."""
-    array = to_numpy(value)
+    array = _array(name, value, shape)
     check_shape(name, array, shape)
     if not np.issubdtype(array.dtype, np.integer) or array.dtype == np.bool_:
         raise TypeError(f"{name} must be an integer array, got dtype {array.dtype}")
@@ -81,32 +99,96 @@ def int_array(
     return np.ascontiguousarray(array, dtype=dtype)
 
 
-def positive(name: str, value: Any) -> float:
-    """``value`` as a finite float > 0."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}") from None
-    if not (np.isfinite(number) and number > 0):
-        raise GeomError(f"{name} must be > 0, got {value}")
+def check_finite_tensor(name: str, tensor: Any) -> None:
+    """Raises :class:`GeomError` unless every value of a torch tensor (or array) is finite.
+
+    The first non-finite value and its flat index are named; the check runs on the tensor's
+    device (no copy to the host unless a value is bad).
+    """
+    if hasattr(tensor, "isfinite") and hasattr(tensor, "detach"):  # torch, without importing it
+        bad = ~tensor.detach().isfinite()
+        if bool(bad.any()):
+            index = int(bad.reshape(-1).nonzero()[0, 0])
+            value = float(tensor.detach().reshape(-1)[index])
+            raise GeomError(f"{name} must be finite, found {value} at flat index {index}")
+        return
+    array = to_numpy(tensor)
+    if array.size and not np.isfinite(array).all():
+        index = int(np.flatnonzero(~np.isfinite(array.reshape(-1)))[0])
+        raise GeomError(
+            f"{name} must be finite, found {array.reshape(-1)[index]} at flat index {index}"
+        )
+
+
+def boolean(name: str, value: Any) -> bool:
+    """``value`` as a bool: only ``True``/``False`` (or NumPy bools) are accepted, not 0/1."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+    return bool(value)
+
+
+def real(
+    name: str,
+    value: Any,
+    *,
+    low: Optional[float] = None,
+    high: Optional[float] = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    infinite: bool = False,
+) -> float:
+    """``value`` as a float in a range: the one check of every scalar option.
+
+    Args:
+        name: the argument's name, for the messages.
+        value: a real number (Python or NumPy int/float); bools, strings, None and arrays are
+            a ``TypeError``.
+        low: the lower bound (``None``: unbounded below).
+        high: the upper bound (``None``: unbounded above).
+        low_open: whether ``low`` itself is excluded (``> low`` rather than ``>= low``).
+        high_open: whether ``high`` itself is excluded.
+        infinite: whether ``±inf`` is accepted (within the bounds); NaN never is.
+
+    Raises:
+        TypeError: not a real number. GeomError: NaN, inf (unless ``infinite``), out of range.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    number = float(value)
+    if np.isnan(number) or (np.isinf(number) and not infinite):
+        raise GeomError(f"{name} must be finite, got {value}")
+    too_low = low is not None and (number <= low if low_open else number < low)
+    too_high = high is not None and (number >= high if high_open else number > high)
+    if too_low or too_high:
+        if high is None:
+            wanted = f"{'>' if low_open else '>='} {low:g}"
+        elif low is None:
+            wanted = f"{'<' if high_open else '<='} {high:g}"
+        else:
+            wanted = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        raise GeomError(f"{name} must be {wanted}, got {value}")
     return number
 
 
-def positive_int(name: str, value: Any, *, minimum: int = 1, maximum: int = INT32_MAX) -> int:
-    """``value`` as an int in ``minimum..=maximum``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+def positive(name: str, value: Any) -> float:
+    """``value`` as a finite float > 0 (:func:`real`)."""
+    return real(name, value, low=0.0, low_open=True)
+
+
+def non_negative(name: str, value: Any) -> float:
+    """``value`` as a finite float ≥ 0 (:func:`real`)."""
+    return real(name, value, low=0.0)
+
+
+def integer(name: str, value: Any, *, minimum: int, maximum: int) -> int:
+    """``value`` as an int in ``minimum..=maximum``; bools and floats are a ``TypeError``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if not minimum <= int(value) <= maximum:
         raise GeomError(f"{name} must be in {minimum}..{maximum}, got {value}")
     return int(value)
 
 
-def non_negative(name: str, value: Any) -> float:
-    """``value`` as a finite float ≥ 0."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}") from None
-    if not (np.isfinite(number) and number >= 0):
-        raise GeomError(f"{name} must be finite and >= 0, got {value}")
-    return number
+def positive_int(name: str, value: Any, *, minimum: int = 1, maximum: int = INT32_MAX) -> int:
+    """``value`` as an int in ``minimum..=maximum`` (:func:`integer`; default 1..INT32_MAX)."""
+    return integer(name, value, minimum=minimum, maximum=maximum)

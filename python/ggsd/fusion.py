@@ -44,7 +44,16 @@ import numpy as np
 
 from ggsd import _geom
 from ggsd._types import PathLike
-from ggsd._validate import check_shape, float_array, int_array, positive_int, to_numpy
+from ggsd._validate import (
+    boolean,
+    check_shape,
+    float_array,
+    int_array,
+    non_negative,
+    positive,
+    positive_int,
+    to_numpy,
+)
 from ggsd.errors import DataError, GeomError, ShapeError
 from ggsd.geom.camera import (
     VIEW_WEIGHTINGS,
@@ -187,12 +196,11 @@ class FusionAccumulator:
     """
 
     def __init__(self, num_points: int, channels: int, *, staged: bool = True) -> None:
-        if not isinstance(staged, bool):
-            raise TypeError(f"staged must be a bool, got {type(staged).__name__}")
+        # Sizes beyond memory raise MemoryError (from the native allocation, never an abort).
         self._native = _geom.FusionAccumulator(
             positive_int("num_points", num_points, minimum=0, maximum=2**62),
             positive_int("channels", channels),
-            staged=staged,
+            staged=boolean("staged", staged),
         )
 
     @property
@@ -216,7 +224,10 @@ class FusionAccumulator:
         """Adds one view (the GIL is released while it runs).
 
         Args:
-            projection: the view's :func:`ggsd.geom.project_points` result for the N points.
+            projection: the view's :func:`ggsd.geom.project_points` result for the N points:
+                the points where ``projection.visible`` is true are added at their
+                ``projection.pixels``, which must lie inside ``projection.image_size``; the
+                other points' pixels are ignored.
             features: (C, h, w) float features of the view, covering ``projection.image_size``'s
                 field of view (same aspect ratio within 2%).
             sampling: ``"nearest"`` or ``"bilinear"`` (see :func:`fuse`).
@@ -224,13 +235,22 @@ class FusionAccumulator:
 
         Raises:
             ShapeError: wrong channels, aspect ratio or number of points.
-            GeomError: a non-finite feature at a sampled pixel, negative weights. The
-                accumulator is unchanged after an error (unstaged: see the class docs).
+            GeomError: a visible point's pixel outside the image, a non-finite feature at a
+                sampled pixel, negative weights. The accumulator is unchanged after an error
+                (unstaged: see the class docs).
+            TypeError: ``projection.visible`` is not a bool array.
         """
         if sampling not in ("nearest", "bilinear"):
             raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
         n = int(self._native.num_points)
-        pixels = int_array("pixels", projection.pixels, (n, 2))
+        pixels = int_array("projection.pixels", projection.pixels, (n, 2))
+        visible = to_numpy(projection.visible)
+        check_shape("projection.visible", visible, (n,))
+        if visible.dtype != np.bool_:
+            raise TypeError(f"projection.visible must be a bool array, got dtype {visible.dtype}")
+        # The native call takes (-1, -1) as "not seen": that, and only that, for the points not
+        # visible; a visible point's pixel is checked against the image there.
+        pixels = np.where(visible[:, None], pixels, -1)
         w = None if weights is None else float_array("weights", weights, (n,))
         native, channels_last = _native_map(_feature_map(features, int(self._native.channels)))
         self._native.add_view(
@@ -405,6 +425,12 @@ def fuse(
     """
     array = float_array("points", points, (None, 3), np.float64)
     out_dtype = _out_dtype(dtype)
+    # The scalar options are checked before the first view is read (a generator of views may be
+    # expensive), with the messages of project_points.
+    depth_scale = positive("depth_scale", depth_scale)
+    relative_depth_tolerance = non_negative("relative_depth_tolerance", relative_depth_tolerance)
+    absolute_depth_tolerance = non_negative("absolute_depth_tolerance", absolute_depth_tolerance)
+    border = positive_int("border", border, minimum=0)
     if sampling not in ("nearest", "bilinear"):
         raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
     if channels is not None:
@@ -621,9 +647,9 @@ class PrecomputedFeatures:
             if path.suffix == ".npy":
                 array = np.load(path, allow_pickle=False)
             else:
-                import torch
+                from ggsd.data.openscene import safe_load  # DataError for any unreadable file
 
-                array = to_numpy(torch.load(path, map_location="cpu", weights_only=True))
+                array = to_numpy(safe_load(path))
         except (OSError, ValueError, RuntimeError) as err:
             raise DataError(f"cannot read feature map {path}: {err}") from err
         if array.ndim != 3:

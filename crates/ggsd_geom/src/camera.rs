@@ -248,7 +248,7 @@ pub enum Depth<'a> {
         /// Raw units per metre (1000 for ScanNet, 4000 for Matterport), > 0.
         scale: f64,
     },
-    /// Depth in metres; 0 and non-finite values are invalid.
+    /// Depth in metres, finite and `>= 0` (checked by the projections); 0 = no depth.
     Metres(&'a [f32]),
 }
 
@@ -304,8 +304,9 @@ pub struct Projection {
 /// `border ≤ col < width − border` (OpenScene cuts a 10-pixel border), and, when `depth` is
 /// given, the depth image is valid (non-zero) at that pixel and passes [`DepthTest`].
 ///
-/// Errors: `points` not `(N, 3)` or non-finite, a depth image of the wrong size, negative
-/// tolerances or a non-positive depth scale.
+/// Errors: `points` not `(N, 3)` or non-finite, a depth image of the wrong size or with a
+/// negative or non-finite pixel (the first is named), negative tolerances or a non-positive depth
+/// scale.
 pub fn project_points(
     points: &[f64],
     camera: &Camera,
@@ -450,8 +451,24 @@ fn check_projection(
                 format!("{} values", test.depth.len()),
             ));
         }
-        if let Depth::Raw { scale, .. } = test.depth {
-            crate::error::check_positive("depth_scale", scale)?;
+        match test.depth {
+            Depth::Raw { scale, .. } => crate::error::check_positive("depth_scale", scale)?,
+            Depth::Metres(values) => {
+                // 0 marks a pixel without depth; anything else must be a real distance (a
+                // negative or NaN pixel is a corrupt image, not "no depth").
+                if let Some(i) = values.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
+                    return Err(GeomError::value(
+                        "depth",
+                        format!(
+                            "must be finite and >= 0 metres (0 = no depth), got {} at pixel \
+                             (row {}, col {})",
+                            values[i],
+                            i / width,
+                            i % width
+                        ),
+                    ));
+                }
+            }
         }
         for (name, value) in [
             ("relative_depth_tolerance", test.relative_tolerance),

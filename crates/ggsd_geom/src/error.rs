@@ -1,8 +1,9 @@
 //! The one error type of the geometry core.
 //!
 //! Every fallible entry point returns [`GeomError`]; the Python bindings map
-//! [`GeomError::Shape`] to `ggsd.errors.ShapeError` and everything else to
-//! `ggsd.errors.GeomError` (both `ValueError`s). Messages carry the offending values.
+//! [`GeomError::Shape`] to `ggsd.errors.ShapeError`, [`GeomError::Memory`] to `MemoryError` and
+//! everything else to `ggsd.errors.GeomError` (both `ValueError`s). Messages carry the offending
+//! values.
 
 use thiserror::Error;
 
@@ -27,6 +28,15 @@ pub enum GeomError {
         /// What is wrong, with the value, e.g. `must be > 0, got -0.02`.
         message: String,
     },
+    /// A buffer whose size follows from an argument cannot be allocated (or its size overflows
+    /// `usize`): reported instead of aborting the process.
+    #[error("{name}: cannot allocate {what}")]
+    Memory {
+        /// The argument the size comes from.
+        name: &'static str,
+        /// What was to be allocated, with its size, e.g. `2^40 × 1 f32 sums (4398046511104 bytes)`.
+        what: String,
+    },
 }
 
 impl GeomError {
@@ -35,6 +45,14 @@ impl GeomError {
         Self::Value {
             name,
             message: message.into(),
+        }
+    }
+
+    /// A [`GeomError::Memory`] for argument `name`.
+    pub fn memory(name: &'static str, what: impl Into<String>) -> Self {
+        Self::Memory {
+            name,
+            what: what.into(),
         }
     }
 

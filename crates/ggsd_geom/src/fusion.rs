@@ -288,15 +288,24 @@ impl FusionAccumulator {
         if channels == 0 {
             return Err(GeomError::value("channels", "must be > 0, got 0"));
         }
-        let len = num_points
-            .checked_mul(channels)
-            .ok_or_else(|| GeomError::value("channels", "points × channels overflows"))?;
+        let len = num_points.checked_mul(channels).ok_or_else(|| {
+            GeomError::memory(
+                "num_points",
+                format!("num_points × channels = {num_points} × {channels} sums (overflows usize)"),
+            )
+        })?;
+        // Fallible: sizes come from the caller, and an allocation failure must be an error, not
+        // an abort of the process. The small buffers first, so a failure wastes no page faults.
+        let weights = memory::try_filled("num_points", "the (N,) weight sums", num_points, 0.0)?;
+        let counts = memory::try_filled("num_points", "the (N,) view counts", num_points, 0)?;
+        let what = format!("the num_points × channels = {num_points} × {channels} f32 sums");
+        let sums = memory::zeroed_resident("num_points", &what, len)?;
         Ok(Self {
             num_points,
             channels,
-            sums: memory::zeroed_resident(len),
-            weights: vec![0.0; num_points],
-            counts: vec![0; num_points],
+            sums,
+            weights,
+            counts,
             views: 0,
             samples: Samples::default(),
             scratch: Vec::new(),
@@ -352,8 +361,8 @@ impl FusionAccumulator {
     /// Adds one view.
     ///
     /// * `pixels`: `(N, 2)` row-major `(row, col)` at the projection resolution `image_size`
-    ///   `(H, W)`; a negative row or column means the point is not seen (as
-    ///   [`crate::Projection::pixels`]).
+    ///   `(H, W)`; `(-1, -1)` means the point is not seen (as [`crate::Projection::pixels`]),
+    ///   any other pixel must lie inside the image.
     /// * `features`: the view's `(C, h, w)` teacher features covering the same field of view
     ///   (`h/H` and `w/W` may differ from 1, e.g. LSeg's 240×320 maps on 480×640 depth, but must
     ///   agree within 2%: a different aspect ratio means the map does not cover the image).
@@ -398,14 +407,18 @@ impl FusionAccumulator {
                 ));
             }
         }
+        // `(-1, -1)` is the one mark of a point not seen; any other pixel is a seen point and must
+        // lie in the image (a half-negative pixel is an error, not silently unseen).
+        let unseen = |r: i64, c: i64| r == -1 && c == -1;
         if let Some(i) = (0..n).find(|&i| {
             let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
-            r >= 0 && c >= 0 && (r as usize >= big_h || c as usize >= big_w)
+            !unseen(r, c) && (r < 0 || c < 0 || r as usize >= big_h || c as usize >= big_w)
         }) {
             return Err(GeomError::value(
                 "pixels",
                 format!(
-                    "row {i} = ({}, {}) is outside image_size {image_size:?}",
+                    "row {i} = ({}, {}) is outside image_size {image_size:?} (not-seen points \
+                     are (-1, -1))",
                     pixels[2 * i],
                     pixels[2 * i + 1]
                 ),
@@ -415,7 +428,7 @@ impl FusionAccumulator {
             .filter_map(|i| {
                 let (r, c) = (pixels[2 * i], pixels[2 * i + 1]);
                 let wt = weights.map_or(1.0, |wts| wts[i]);
-                (r >= 0 && c >= 0 && wt != 0.0).then_some((i, [r as usize, c as usize], wt))
+                (!unseen(r, c) && wt != 0.0).then_some((i, [r as usize, c as usize], wt))
             })
             .collect();
         self.in_pool(|acc| acc.add_samples(seen.len(), |k| seen[k], scale, features, sampling))
@@ -596,7 +609,8 @@ impl FusionAccumulator {
             // only address space until touched, so memory use stays that of the largest view
             // so far, and no view ever pays for growing it (fresh pages are slow to touch).
             let n = self.num_points;
-            self.scratch = memory::zeroed(self.channels.div_ceil(GROUP) * block_len(n));
+            let len = self.channels.div_ceil(GROUP) * block_len(n);
+            self.scratch = memory::zeroed("num_points", "the staged gather buffer", len)?;
         }
         let mut gathered = std::mem::take(&mut self.scratch);
         let result = gather(samples, features, &mut gathered[..needed]);
@@ -737,7 +751,7 @@ impl FusionAccumulator {
     fn means<T: Mean>(&self) -> Result<(Vec<T>, Vec<bool>)> {
         let (mask, seen) = self.seen()?;
         let c = self.channels;
-        let mut features = memory::zeroed(seen.len() * c);
+        let mut features = memory::zeroed("num_points", "the (M, C) means", seen.len() * c)?;
         convert_rows(&mut features, &self.sums, 0, &seen, &self.weights, c);
         Ok((features, mask))
     }
@@ -885,7 +899,7 @@ fn non_finite_feature(channel: usize) -> GeomError {
 }
 
 /// An element type of the fused means: `f32`, or `u16` for the bits of IEEE halves.
-trait Mean: Copy + Default + Send + Sync + bytemuck::Pod {
+trait Mean: Copy + Default + Send + Sync + bytemuck::Pod + bytemuck::Zeroable {
     /// `out[i] = sums[i] / total`, as `Self`: one row of [`FusionAccumulator::finish`]'s means.
     fn write_row(out: &mut [Self], sums: &[f32], total: f32);
 }
@@ -1674,5 +1688,27 @@ mod tests {
         assert!(acc
             .add_view(&[0, 0], [4, 4], &three, Sampling::Nearest, None)
             .is_err());
+        // Only (-1, -1) marks a point not seen: a half-negative pixel is outside the image.
+        for pixel in [[-5, 3], [3, -1], [-2, -2]] {
+            let err = acc
+                .add_view(&pixel, [4, 4], &map, Sampling::Nearest, None)
+                .unwrap_err();
+            assert!(err.to_string().contains("row 0 = ("), "{err}");
+        }
+        acc.add_view(&[-1, -1], [4, 4], &map, Sampling::Nearest, None)
+            .unwrap();
+        assert_eq!(acc.counts(), &[0]);
+    }
+
+    #[test]
+    fn impossible_sizes_are_errors_not_aborts() {
+        for (n, c) in [(1 << 40, 1), (1 << 36, 1), (1 << 61, 1), (1 << 40, 1 << 30)] {
+            let err = FusionAccumulator::new(n, c).unwrap_err();
+            assert!(matches!(err, GeomError::Memory { .. }), "{err}");
+            assert!(
+                err.to_string().starts_with("num_points: cannot allocate"),
+                "{err}"
+            );
+        }
     }
 }

@@ -73,6 +73,19 @@ impl KeyMap {
         map
     }
 
+    /// A map of `keys[i] → i` for keys that are all distinct; `Err((first, repeat))`, the rows of
+    /// the first key found twice, otherwise (the check is the insertion itself: no extra pass).
+    pub fn from_unique_keys(keys: &[u64]) -> Result<Self, (usize, usize)> {
+        let mut map = Self::with_capacity(keys.len());
+        for (row, &key) in keys.iter().enumerate() {
+            let stored = map.insert_if_absent(key, row as u32);
+            if stored as usize != row {
+                return Err((stored as usize, row));
+            }
+        }
+        Ok(map)
+    }
+
     /// Number of keys stored.
     #[must_use]
     pub fn len(&self) -> usize {
@@ -139,6 +152,15 @@ mod tests {
             assert_eq!(map.get(k), Some(i as u32));
         }
         assert_eq!(map.get(1), None);
+    }
+
+    #[test]
+    fn unique_keys_report_the_first_repeat() {
+        assert_eq!(KeyMap::from_unique_keys(&[5, 9, 7]).unwrap().len(), 3);
+        assert_eq!(
+            KeyMap::from_unique_keys(&[5, 9, 7, 9, 5]).unwrap_err(),
+            (1, 3)
+        );
     }
 
     #[test]

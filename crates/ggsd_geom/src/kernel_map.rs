@@ -15,6 +15,7 @@ use rayon::prelude::*;
 
 use crate::error::{rows_of, GeomError, Result};
 use crate::hash::KeyMap;
+use crate::memory;
 use crate::parallel::{self, CHUNK};
 use crate::voxel::{check_on_grid, pack, pack_rows};
 
@@ -73,7 +74,8 @@ pub fn kernel_offsets(kernel_size: u32, spacing: i32) -> Result<Vec<i32>> {
 /// The kernel map of a convolution from `in_coords` (at `tensor_stride`) to `out_coords`, kernel
 /// `kernel_size³`, dilation `dilation`. For a stride-1 ("submanifold") convolution pass the same
 /// coordinates twice; for a stride-`s` convolution pass [`crate::downsample`]'s output as
-/// `out_coords`.
+/// `out_coords`. Both coordinate sets must have distinct rows (a duplicate row is an error
+/// naming it: [`crate::voxelize`] and [`crate::downsample`] give distinct rows).
 ///
 /// Output pairs are grouped by offset; their order within an offset is deterministic (independent
 /// of the thread count). For a submanifold map (`in_coords == out_coords`, odd kernel) only half
@@ -116,11 +118,17 @@ pub fn kernel_map(
 
     let symmetric = kernel_size % 2 == 1 && in_coords == out_coords;
     let in_keys = pack_rows("in_coords", in_coords)?;
+    // Duplicate input rows would make a map no convolution has (a lookup finds one of them, the
+    // symmetric shortcut pairs both): refused, found while the table is built.
+    let table = KeyMap::from_unique_keys(&in_keys)
+        .map_err(|(first, repeat)| duplicate_row("in_coords", in_coords, first, repeat))?;
     if !symmetric {
-        // Output rows must be packable too (a wrong row would silently find no neighbours).
-        pack_rows("out_coords", out_coords)?;
+        // Output rows must be packable too (a wrong row would silently find no neighbours), and
+        // distinct, as the outputs of a convolution are.
+        let out_keys = pack_rows("out_coords", out_coords)?;
+        KeyMap::from_unique_keys(&out_keys)
+            .map_err(|(first, repeat)| duplicate_row("out_coords", out_coords, first, repeat))?;
     }
-    let table = KeyMap::from_keys(&in_keys);
 
     let centre = volume / 2;
     // Offsets looked up in the hash table: all of them, or those before the centre when the map
@@ -160,13 +168,24 @@ pub fn kernel_map(
             .collect()
     });
 
-    let (starts, in_rows, out_rows) = assemble(&per_chunk, volume, symmetric, in_coords.len() / 4);
+    let (starts, in_rows, out_rows) = assemble(&per_chunk, volume, symmetric, in_coords.len() / 4)?;
     Ok(KernelMap {
         offsets,
         in_rows,
         out_rows,
         starts,
     })
+}
+
+/// The error for row `repeat` of `coords` (`(M, 4)`), equal to the earlier row `first`.
+fn duplicate_row(name: &'static str, coords: &[i32], first: usize, repeat: usize) -> GeomError {
+    GeomError::value(
+        name,
+        format!(
+            "must not contain duplicate rows, row {repeat} {:?} repeats row {first}",
+            &coords[4 * repeat..4 * repeat + 4]
+        ),
+    )
 }
 
 /// Per-chunk lookup results → `(starts, in_rows, out_rows)` in (offset, chunk) order. For a
@@ -177,7 +196,7 @@ fn assemble(
     volume: usize,
     symmetric: bool,
     n_rows: usize,
-) -> (Vec<i64>, Vec<i64>, Vec<i64>) {
+) -> Result<(Vec<i64>, Vec<i64>, Vec<i64>)> {
     let centre = volume / 2;
     let group_len = |k: usize| -> usize {
         if symmetric && k == centre {
@@ -198,8 +217,9 @@ fn assemble(
     }
     // Concatenate in (offset, chunk) order: a sequential copy, cheap next to the lookups.
     let n_pairs = starts[volume] as usize;
-    let mut in_rows = Vec::with_capacity(n_pairs);
-    let mut out_rows = Vec::with_capacity(n_pairs);
+    let mut in_rows = memory::try_with_capacity("in_coords", "the kernel map's in_rows", n_pairs)?;
+    let mut out_rows =
+        memory::try_with_capacity("in_coords", "the kernel map's out_rows", n_pairs)?;
     for k in 0..volume {
         if symmetric && k == centre {
             in_rows.extend(0..n_rows as i64);
@@ -223,7 +243,7 @@ fn assemble(
             out_rows.extend(outs);
         }
     }
-    (starts, in_rows, out_rows)
+    Ok((starts, in_rows, out_rows))
 }
 
 /// The kernel map of a transposed convolution from coarse `in_coords` (at tensor stride

@@ -17,8 +17,8 @@ use rayon::prelude::*;
 
 use crate::camera::Camera;
 use crate::error::{check_finite, rows_of, GeomError, Result};
-use crate::parallel;
 use crate::types::{Point, Real, Vector};
+use crate::{memory, parallel};
 
 /// A triangle mesh ready for ray casting.
 #[derive(Clone)]
@@ -57,6 +57,28 @@ pub struct RayHits {
 /// Rays per parallel task: large enough to amortise scheduling, small enough to balance.
 const RAY_CHUNK: usize = 1024;
 
+/// Largest `|coordinate|` of a vertex or ray origin: the ray-triangle test forms products of
+/// two coordinate differences (edge cross products), which must stay finite in `f32`:
+/// `(2·L)² · 3 ≤ f32::MAX` with room to spare. Beyond it the test silently misses (a triangle of
+/// half-width 1e20 was never hit); such inputs are refused instead.
+pub const MAX_COORDINATE: f32 = 1e18;
+
+/// Checks that every value of `values` (finite) has `|v| ≤ MAX_COORDINATE`.
+fn check_magnitude(name: &'static str, values: &[f32]) -> Result<()> {
+    match values.iter().position(|v| v.abs() > MAX_COORDINATE) {
+        None => Ok(()),
+        Some(i) => Err(GeomError::value(
+            name,
+            format!(
+                "must have |values| <= {MAX_COORDINATE:e} (float32 ray casting squares them), \
+                 got {} at row {}",
+                values[i],
+                i / 3
+            ),
+        )),
+    }
+}
+
 impl MeshRaycaster {
     /// Builds the ray-casting structure of a mesh: `vertices` `(V, 3)` row-major metres,
     /// `faces` `(F, 3)` row-major vertex indices (F ≥ 1).
@@ -68,7 +90,7 @@ impl MeshRaycaster {
     /// let k = [10.0, 0.0, 2.0, 0.0, 10.0, 2.0, 0.0, 0.0, 1.0];
     /// let eye = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
     /// let cam = ggsd_geom::Camera::new(&k, &eye, [5, 5]).unwrap();
-    /// let r = mesh.render_depth(&cam);
+    /// let r = mesh.render_depth(&cam).unwrap();
     /// assert!(r.depth.iter().all(|&d| (d - 3.0).abs() < 1e-5));
     /// assert!(r.triangle_ids.iter().all(|&t| t == 0 || t == 1));
     /// ```
@@ -76,6 +98,7 @@ impl MeshRaycaster {
         let nv = rows_of("vertices", vertices.len(), 3)?;
         let nf = rows_of("faces", faces.len(), 3)?;
         check_finite("vertices", vertices)?;
+        check_magnitude("vertices", vertices)?;
         if nf == 0 {
             return Err(GeomError::value(
                 "faces",
@@ -119,12 +142,16 @@ impl MeshRaycaster {
 
     /// Renders the depth image `camera.image_size` seen by `camera`: per pixel the camera `z` of
     /// the nearest surface along the pixel-centre ray (0 = no hit) and that triangle's index.
-    #[must_use]
-    pub fn render_depth(&self, camera: &Camera) -> DepthRender {
+    ///
+    /// Errors: [`GeomError::Memory`] when the `(H, W)` images cannot be allocated.
+    pub fn render_depth(&self, camera: &Camera) -> Result<DepthRender> {
         let [height, width] = camera.image_size;
         let inv = camera.rotation_inverse();
-        let mut depth = vec![0.0_f32; height * width];
-        let mut triangle_ids = vec![-1_i64; height * width];
+        // Saturated: an overflowing size fails the allocation below, as it must.
+        let pixels = height.saturating_mul(width);
+        let mut depth = memory::try_filled("image_size", "the (H, W) depth image", pixels, 0.0)?;
+        let mut triangle_ids =
+            memory::try_filled("image_size", "the (H, W) triangle ids", pixels, -1_i64)?;
         let center = camera.center();
         let origin = Point::new(center[0] as Real, center[1] as Real, center[2] as Real);
         parallel::install(|| {
@@ -154,15 +181,20 @@ impl MeshRaycaster {
                     }
                 });
         });
-        DepthRender {
+        Ok(DepthRender {
             depth,
             triangle_ids,
-        }
+        })
     }
 
     /// Casts `N` rays and returns the first surface each one hits: `origins` and `directions`
     /// `(N, 3)` row-major (metres; directions need not be unit, `t` is in their units), and
     /// `max_distance` > 0 the largest time of impact kept (`f32::INFINITY` for no limit).
+    ///
+    /// Each direction is normalised in `f64` before the cast and the unit distance divided by
+    /// its norm afterwards, so any finite non-zero direction works (a norm of 1e-7 or 1e38
+    /// gives the same hits as a unit one); origins, like vertices, must stay within
+    /// [`MAX_COORDINATE`].
     ///
     /// Results do not depend on the thread count (each ray is independent).
     ///
@@ -195,6 +227,7 @@ impl MeshRaycaster {
             ));
         }
         check_finite("origins", origins)?;
+        check_magnitude("origins", origins)?;
         check_finite("directions", directions)?;
         if let Some(i) = directions
             .chunks_exact(3)
@@ -212,8 +245,8 @@ impl MeshRaycaster {
                 format!("must be > 0, got {max_distance}"),
             ));
         }
-        let mut distances = vec![Real::INFINITY; n];
-        let mut triangle_ids = vec![-1_i64; n];
+        let mut distances = memory::try_filled("origins", "the (N,) distances", n, Real::INFINITY)?;
+        let mut triangle_ids = memory::try_filled("origins", "the (N,) triangle ids", n, -1_i64)?;
         let shape = CompositeShapeRef(&self.mesh);
         parallel::install(|| {
             distances
@@ -225,10 +258,19 @@ impl MeshRaycaster {
                     for (k, (dist, id)) in dist_out.iter_mut().zip(id_out.iter_mut()).enumerate() {
                         let o = &origins[3 * (start + k)..3 * (start + k) + 3];
                         let d = &directions[3 * (start + k)..3 * (start + k) + 3];
-                        let ray =
-                            Ray::new(Point::new(o[0], o[1], o[2]), Vector::new(d[0], d[1], d[2]));
-                        if let Some((face, toi)) = shape.cast_local_ray(&ray, max_distance, true) {
-                            *dist = toi;
+                        // In f64: the squares of an f32 direction may overflow or underflow
+                        // f32, never f64. The unit ray's distance `s` is `t·‖d‖`.
+                        let wide = [0, 1, 2].map(|a| f64::from(d[a]));
+                        let norm = wide.iter().map(|x| x * x).sum::<f64>().sqrt();
+                        let unit = wide.map(|x| (x / norm) as Real);
+                        // (Beyond f32's range the cast gives inf: no limit, as asked.)
+                        let limit = (f64::from(max_distance) * norm) as Real;
+                        let ray = Ray::new(
+                            Point::new(o[0], o[1], o[2]),
+                            Vector::new(unit[0], unit[1], unit[2]),
+                        );
+                        if let Some((face, toi)) = shape.cast_local_ray(&ray, limit, true) {
+                            *dist = (f64::from(toi) / norm) as Real;
                             *id = i64::from(face);
                         }
                     }

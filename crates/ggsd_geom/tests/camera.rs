@@ -292,7 +292,7 @@ fn render_matches_brute_force() {
     let k = [20.0, 0.0, 9.5, 0.0, 20.0, 7.5, 0.0, 0.0, 1.0];
     let m = pose(0.3, -0.2, 0.1, [0.1, 0.2, 4.0]);
     let cam = Camera::new(&k, &m, [16, 20]).unwrap();
-    let render = mesh.render_depth(&cam);
+    let render = mesh.render_depth(&cam).unwrap();
     let (mut hits, mut disagree) = (0, 0);
     for row in 0..16 {
         for col in 0..20 {
@@ -407,7 +407,7 @@ fn render_then_project_hides_the_back_surface() {
     let mesh = MeshRaycaster::new(&vertices, &faces).unwrap();
     let k = [40.0, 0.0, 39.5, 0.0, 40.0, 29.5, 0.0, 0.0, 1.0];
     let cam = Camera::new(&k, &EYE, [60, 80]).unwrap();
-    let render = mesh.render_depth(&cam);
+    let render = mesh.render_depth(&cam).unwrap();
     let test = DepthTest {
         depth: Depth::Metres(&render.depth),
         relative_tolerance: 0.05,
@@ -446,4 +446,45 @@ fn bad_inputs_are_errors() {
     assert!(MeshRaycaster::new(&[0.0; 9], &[0, 1, 3]).is_err());
     assert!(MeshRaycaster::new(&[0.0; 9], &[]).is_err());
     assert!(FusionAccumulator::new(4, 0).is_err());
+}
+
+#[test]
+fn depth_pixels_must_be_finite_and_non_negative() {
+    let k = [2.0, 0.0, 2.0, 0.0, 2.0, 2.0, 0.0, 0.0, 1.0];
+    let cam = Camera::new(&k, &EYE, [4, 5]).unwrap();
+    for bad in [-1.0, f32::NAN, f32::INFINITY] {
+        let mut depth = [1.0_f32; 20];
+        depth[2 * 5 + 1] = bad;
+        let test = DepthTest {
+            depth: Depth::Metres(&depth),
+            relative_tolerance: 0.1,
+            absolute_tolerance: 0.0,
+        };
+        let err = project_points(&[0.0, 0.0, 1.0], &cam, Some(&test), 0).unwrap_err();
+        assert!(err.to_string().contains("(row 2, col 1)"), "{err}");
+    }
+}
+
+#[test]
+fn cast_rays_takes_any_finite_direction_length_and_refuses_huge_coordinates() {
+    let v = [-1.0, -1.0, 3.0, 1.0, -1.0, 3.0, 0.0, 1.0, 3.0];
+    let mesh = MeshRaycaster::new(&v, &[0, 1, 2]).unwrap();
+    for norm in [1e-7_f32, 1e-30, 1.0, 1e30, 1e38] {
+        let hits = mesh
+            .cast_rays(&[0.0; 3], &[0.0, 0.0, norm], f32::INFINITY)
+            .unwrap();
+        assert_eq!(hits.triangle_ids, vec![0], "{norm}");
+        let expected = f64::from(3.0 / norm);
+        assert!(
+            (f64::from(hits.distances[0]) / expected - 1.0).abs() < 1e-6,
+            "{norm}"
+        );
+    }
+    let huge = [-1e20, -1e20, 3.0, 1e20, -1e20, 3.0, 0.0, 1e20, 3.0];
+    let err = MeshRaycaster::new(&huge, &[0, 1, 2]).unwrap_err();
+    assert!(err.to_string().contains("row 0"), "{err}");
+    let err = mesh
+        .cast_rays(&[0.0, 0.0, 1e19], &[0.0, 0.0, 1.0], 1.0)
+        .unwrap_err();
+    assert!(err.to_string().starts_with("origins"), "{err}");
 }

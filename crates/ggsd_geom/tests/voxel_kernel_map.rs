@@ -121,3 +121,32 @@ fn out_of_range_queries_never_wrap() {
     let map = kernel_map(&coords, &coords, 3, 1, 1).unwrap();
     assert_eq!(map.in_rows, vec![0, 1]);
 }
+
+#[test]
+fn duplicate_rows_are_refused_naming_the_first_repeat() {
+    // Rows 0..4 distinct, row 4 repeats row 1: no map is right for such coordinates.
+    let mut coords = sites(&[(0, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 2, 2, 2)], 1);
+    coords.extend_from_within(4..8);
+    let distinct = &coords[..16];
+    for (result, name) in [
+        (kernel_map(&coords, &coords, 3, 1, 1), "in_coords"),
+        (kernel_map(&coords, distinct, 3, 1, 1), "in_coords"),
+        (kernel_map(distinct, &coords, 3, 1, 1), "out_coords"),
+        (
+            transposed_kernel_map(distinct, &coords, 2, 1, 1),
+            "out_coords",
+        ),
+        (
+            transposed_kernel_map(&coords, distinct, 2, 1, 1),
+            "in_coords",
+        ),
+    ] {
+        let message = result.unwrap_err().to_string();
+        let repeat = format!("row 4 {:?} repeats row 1", &coords[4..8]);
+        assert!(
+            message.starts_with(name) && message.contains(&repeat),
+            "{message}"
+        );
+    }
+    assert!(kernel_map(distinct, distinct, 3, 1, 1).is_ok());
+}

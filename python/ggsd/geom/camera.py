@@ -19,7 +19,16 @@ from typing import Any, Optional
 import numpy as np
 
 from ggsd import _geom
-from ggsd._validate import check_shape, float_array, int_array, positive, positive_int, to_numpy
+from ggsd._validate import (
+    check_shape,
+    float_array,
+    int_array,
+    non_negative,
+    positive,
+    positive_int,
+    real,
+    to_numpy,
+)
 from ggsd.errors import GeomError, ShapeError
 
 #: ScanNet's default colour/depth intrinsics (fx = fy = 577.87, cx = 319.5, cy = 239.5) belong to
@@ -28,9 +37,18 @@ SCANNET_INTRINSICS_SIZE: tuple[int, int] = (480, 640)
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """(3, 3) float64 pinhole matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (pixels)."""
+    """(3, 3) float64 pinhole matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (pixels).
+
+    Raises:
+        TypeError: a value that is not a number (bools included). GeomError: ``fx``/``fy`` ≤ 0,
+            or a non-finite value.
+    """
     return np.array(
-        [[positive("fx", fx), 0.0, float(cx)], [0.0, positive("fy", fy), float(cy)], [0, 0, 1]],
+        [
+            [positive("fx", fx), 0.0, real("cx", cx)],
+            [0.0, positive("fy", fy), real("cy", cy)],
+            [0, 0, 1],
+        ],
         dtype=np.float64,
     )
 
@@ -165,7 +183,8 @@ def _depth(depth: Any, image_size: tuple[int, int]) -> np.ndarray:
         return np.ascontiguousarray(array)
     if np.issubdtype(array.dtype, np.integer) and array.dtype != np.bool_:
         return int_array("depth", array, image_size, np.uint16)
-    # Float depth in metres; non-finite pixels count as invalid (some datasets store NaN).
+    # Float depth in metres, 0 = no depth: negative and non-finite pixels are refused in Rust
+    # (naming the first, as (row, col)), in the pass that reads the image anyway.
     return float_array("depth", array, image_size, np.float32, finite=False)
 
 
@@ -217,8 +236,9 @@ def project_points(
         world_to_camera: (4, 4) float affine world → camera matrix (metres).
         image_size: ``(height, width)`` in pixels: the depth image's size when ``depth`` is given.
         depth: optional (height, width) depth image: uint16 (or other integer) raw values with
-            ``depth_scale`` units per metre, or float metres; 0 (or non-finite) = no depth. Without
-            it there is no occlusion test (nuScenes LiDAR).
+            ``depth_scale`` units per metre, or float metres (finite, ≥ 0); 0 = no depth (map
+            a dataset's NaN holes to 0 first). Without it there is no occlusion test (nuScenes
+            LiDAR).
         depth_scale: raw depth units per metre (ScanNet 1000, Matterport 4000).
         relative_depth_tolerance: allowed ``|z − D|`` as a fraction of ``D``: 0.25 is OpenScene's
             ScanNet code (the paper's supplement says 0.2), 0.02 its Matterport setting.
@@ -232,8 +252,8 @@ def project_points(
     Raises:
         ShapeError: wrong array shapes, or a depth image not of ``image_size``.
         GeomError: non-finite points or pose, a zero/negative focal length, a singular pose,
-            negative tolerances, ``depth_scale`` ≤ 0.
-        TypeError: non-numeric dtypes.
+            negative tolerances, ``depth_scale`` ≤ 0, a negative or non-finite depth pixel.
+        TypeError: non-numeric dtypes or options (bools included).
     """
     array = float_array("points", points, (None, 3), np.float64)
     camera = _projection_arguments(
@@ -284,8 +304,12 @@ def _projection_arguments(
         {
             "depth": None if depth is None else _depth(depth, size),
             "depth_scale": positive("depth_scale", depth_scale),
-            "relative_depth_tolerance": float(relative_depth_tolerance),
-            "absolute_depth_tolerance": float(absolute_depth_tolerance),
+            "relative_depth_tolerance": non_negative(
+                "relative_depth_tolerance", relative_depth_tolerance
+            ),
+            "absolute_depth_tolerance": non_negative(
+                "absolute_depth_tolerance", absolute_depth_tolerance
+            ),
             "border": positive_int("border", border, minimum=0),
         },
     )
@@ -439,8 +463,8 @@ class MeshRaycaster:
         faces: (F, 3) integer vertex indices, F ≥ 1 (triangles are two-sided).
 
     Raises:
-        ShapeError: wrong shapes. GeomError: non-finite vertices, no faces, an index outside
-            ``0..V-1``.
+        ShapeError: wrong shapes. GeomError: non-finite vertices or beyond ±1e18 (float32 ray
+            casting squares coordinates), no faces, an index outside ``0..V-1``.
     """
 
     def __init__(self, vertices: Any, faces: Any) -> None:
@@ -478,8 +502,8 @@ class MeshRaycaster:
 
         Args:
             origins: (N, 3) float ray origins, world metres, or one (3,) origin for every ray.
-            directions: (N, 3) float non-zero ray directions, world frame (unit directions give
-                distances in metres).
+            directions: (N, 3) float non-zero ray directions, world frame, any finite length
+                (normalised in float64 first; unit directions give distances in metres).
             max_distance: hits farther than this (in units of ``directions``) count as misses;
                 ``inf`` = no limit.
 
@@ -488,7 +512,9 @@ class MeshRaycaster:
 
         Raises:
             ShapeError: wrong shapes, or origins and directions of different N.
-            GeomError: non-finite values, a zero direction, ``max_distance`` <= 0 or NaN.
+            GeomError: non-finite values, a zero direction, ``max_distance`` <= 0 or NaN, an
+                origin coordinate beyond ±1e18 (float32 ray casting squares coordinates).
+            TypeError: ``max_distance`` is not a number.
         """
         d = float_array("directions", directions, (None, 3), np.float32)
         o = to_numpy(origins)
@@ -496,9 +522,7 @@ class MeshRaycaster:
             check_shape("origins", o, (3,))
             o = np.broadcast_to(o, d.shape)
         o = float_array("origins", o, (d.shape[0], 3), np.float32)
-        limit = float(max_distance)
-        if limit != float("inf"):
-            limit = positive("max_distance", limit)
+        limit = real("max_distance", max_distance, low=0.0, low_open=True, infinite=True)
         distances, ids = self._mesh.cast_rays(o, d, max_distance=limit)
         return RayHits(distances, ids)
 

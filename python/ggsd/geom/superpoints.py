@@ -27,7 +27,7 @@ from typing import Any, Optional
 import numpy as np
 
 from ggsd import _geom
-from ggsd._validate import float_array, non_negative, positive, positive_int, to_numpy
+from ggsd._validate import float_array, non_negative, positive, positive_int, real, to_numpy
 from ggsd.errors import GeomError
 
 COLOR_RANGES = ("auto", "uint8", "unit", "signed")
@@ -317,10 +317,7 @@ class PlaneFit:
 
 
 def _probability(value: Any) -> float:
-    number = positive("probability", value)
-    if number > 1.0:
-        raise GeomError(f"probability must be in (0, 1], got {value}")
-    return number
+    return real("probability", value, low=0.0, low_open=True, high=1.0)
 
 
 def ransac_plane(

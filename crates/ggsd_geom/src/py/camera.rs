@@ -195,8 +195,8 @@ pub struct FusionAccumulator {
 impl FusionAccumulator {
     #[new]
     #[pyo3(signature = (num_points, channels, *, staged = true))]
-    fn new(num_points: usize, channels: usize, staged: bool) -> PyResult<Self> {
-        let mut inner = CoreAccumulator::new(num_points, channels).map_err(super::errors::to_py)?;
+    fn new(py: Python<'_>, num_points: usize, channels: usize, staged: bool) -> PyResult<Self> {
+        let mut inner = detached(py, || CoreAccumulator::new(num_points, channels))?;
         inner.set_staged(staged);
         Ok(Self { inner })
     }
@@ -334,11 +334,15 @@ impl FusionAccumulator {
     }
 
     /// (N,) int64 number of views that saw each point.
-    fn counts<'py>(&self, py: Python<'py>) -> Array1<'py, i64> {
-        vector(
-            py,
-            self.inner.counts().iter().map(|&c| i64::from(c)).collect(),
-        )
+    fn counts<'py>(&self, py: Python<'py>) -> PyResult<Array1<'py, i64>> {
+        let inner = &self.inner;
+        let counts = detached(py, || {
+            let mut out =
+                crate::memory::try_with_capacity("num_points", "the counts", inner.num_points())?;
+            out.extend(inner.counts().iter().map(|&c| i64::from(c)));
+            Ok(out)
+        })?;
+        Ok(vector(py, counts))
     }
 }
 
@@ -406,7 +410,7 @@ impl MeshRaycaster {
     ) -> PyResult<(Array2<'py, f32>, Array2<'py, i64>)> {
         let cam = camera(&intrinsics, &world_to_camera, image_size)?;
         let inner = &self.inner;
-        let out = detached(py, || Ok(inner.render_depth(&cam)))?;
+        let out = detached(py, || inner.render_depth(&cam))?;
         Ok((
             matrix(py, out.depth, image_size.1)?,
             matrix(py, out.triangle_ids, image_size.1)?,

@@ -1,7 +1,7 @@
 //! Python exception types and the mapping from [`crate::GeomError`].
 
 use pyo3::create_exception;
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyMemoryError, PyRuntimeError, PyValueError};
 use pyo3::PyErr;
 
 use crate::GeomError as CoreError;
@@ -24,6 +24,7 @@ pub fn to_py(err: CoreError) -> PyErr {
     match err {
         CoreError::Shape { .. } => ShapeError::new_err(err.to_string()),
         CoreError::Value { .. } => GeomError::new_err(err.to_string()),
+        CoreError::Memory { .. } => PyMemoryError::new_err(err.to_string()),
     }
 }
 
