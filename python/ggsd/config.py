@@ -52,6 +52,9 @@ class DataConfig:
     input_features: str = "ones"  # "ones" (the baseline) or "color"
     superpoints: str = "vccs"  # "vccs" (indoor) or "outdoor" (RANSAC road + Euclidean clusters)
     num_workers: int = 2
+    # How loader workers hand batches over: "shm" (shared memory, /dev/shm), "pipe" (bytes
+    # through the worker's pipe: works in a container's 64 MB /dev/shm) or "auto".
+    worker_transport: str = "auto"
     max_scenes: int = 0  # 0 = all; >0 caps the number of scenes per split (smoke runs)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -108,6 +111,8 @@ class TrainConfig:
     weight_superpoint: float = 1.0
     weight_self_distillation: float = 1.0
     amp: bool = True  # mixed precision on CUDA (ignored on CPU)
+    # Autocast dtype on CUDA: "bfloat16" (needs no loss scaling) or "float16" (GradScaler).
+    amp_dtype: str = "bfloat16"
     chunk_points: int = 0  # >0: train on a random crop of at most this many points per scene
     log_every: int = 10
     eval_every: int = 0  # epochs between validations (0 = only at the end)
@@ -151,10 +156,12 @@ class Config:
 
 _CHOICES: dict[str, tuple[str, ...]] = {
     "data.input_features": ("ones", "color"),
+    "data.worker_transport": ("auto", "shm", "pipe"),
     "data.superpoints": ("vccs", "outdoor"),
     "text.encoder": ("clip", "minilm", "file"),
     "train.lr_schedule": ("constant", "poly", "poly_per_stage"),
     "train.supervision": ("ema", "frozen", "teacher"),
+    "train.amp_dtype": ("bfloat16", "float16"),
     "eval.mode": ("distill", "fusion", "ensemble"),
     "eval.unseen": ("miss", "skip"),
 }

@@ -20,7 +20,7 @@ import functools
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -29,7 +29,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from ggsd import losses
-from ggsd.builders import build_model, build_source, class_embeddings, label_set
+from ggsd.builders import build_model, build_source, class_embeddings, label_texts
 from ggsd.config import Config, save_config, to_toml
 from ggsd.errors import ConfigError
 from ggsd.io import atomic_write_text
@@ -39,6 +39,7 @@ from ggsd.train import distributed
 from ggsd.train.batch import DistillBatch, collate
 from ggsd.train.data import DistillationDataset, make_loader
 from ggsd.train.ema import ModelEMA
+from ggsd.train.guard import StepGuard
 from ggsd.train.transforms import build_transforms
 
 IGNORE = -100
@@ -127,14 +128,45 @@ def _point_features(model: nn.Module, batch: DistillBatch) -> torch.Tensor:
     return model(batch.input).to_points().float()
 
 
+def amp_dtype(config: Config, device: torch.device) -> Optional[torch.dtype]:
+    """The autocast dtype of a run on ``device`` (None: full precision).
+
+    Mixed precision is used on CUDA only (``train.amp``); CPU runs stay in float32, so CPU
+    results do not depend on the CPU's bfloat16 support.
+    """
+    if not config.train.amp or device.type != "cuda":
+        return None
+    return torch.float16 if config.train.amp_dtype == "float16" else torch.bfloat16
+
+
+def autocast(device: torch.device, dtype: Optional[torch.dtype]) -> Any:
+    """``torch.autocast`` on ``device`` in ``dtype``, or a disabled one when ``dtype`` is None."""
+    if dtype is None:
+        return torch.autocast(device.type, enabled=False)
+    return torch.autocast(device.type, dtype=dtype)
+
+
+def builds_maps_on_device(device: torch.device) -> bool:
+    """Whether kernel maps are built on ``device`` in the main process (CUDA).
+
+    Otherwise (CPU) the loader's workers build them in Rust beside the batch.
+    """
+    return device.type == "cuda"
+
+
 def pseudo_targets(
     batch: DistillBatch,
     config: Config,
     text: torch.Tensor,
     state: TrainState,
+    dtype: Optional[torch.dtype] = None,
 ) -> torch.Tensor:
-    """(N,) stage-2 targets: class ids from the configured source, voted within superpoints."""
+    """(N,) stage-2 targets: class ids from the configured source, voted within superpoints.
+
+    The EMA (or frozen) model runs under the same autocast ``dtype`` as the online model.
+    """
     valid: Optional[torch.Tensor] = None
+    device = batch.feature_mask.device
     with torch.no_grad():
         if config.train.supervision == "teacher":
             labels = torch.full(
@@ -147,7 +179,9 @@ def pseudo_targets(
             source = state.ema if config.train.supervision == "ema" else state.frozen
             if source is None:  # pragma: no cover - created when stage 2 starts
                 raise RuntimeError("stage 2 has no pseudo-label model")
-            labels = losses.pseudo_labels(_point_features(source, batch), text)
+            with autocast(device, dtype):
+                source_features = _point_features(source, batch)
+            labels = losses.pseudo_labels(source_features, text)
         if config.train.voting:
             return losses.superpoint_vote(
                 labels, batch.superpoint_ids, text.shape[0], valid=valid, ignore_index=IGNORE
@@ -165,8 +199,12 @@ def batch_losses(
     text: Optional[torch.Tensor],
     state: TrainState,
     info: distributed.DistInfo,
+    dtype: Optional[torch.dtype] = None,
 ) -> dict[str, torch.Tensor]:
-    """The weighted loss terms of one batch, each a global-batch mean (see module doc)."""
+    """The weighted loss terms of one batch, each a global-batch mean (see module doc).
+
+    ``dtype`` is the run's autocast dtype (the stage-2 pseudo-label model runs under it too).
+    """
     t = config.train
 
     def global_mean(local_mean: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
@@ -176,6 +214,9 @@ def batch_losses(
 
     terms: dict[str, torch.Tensor] = {}
     mask = batch.feature_mask
+    if batch.features_2d.dtype != torch.float32:
+        # Teacher features travel as float16 (half the copy); the losses compare in float32.
+        batch = replace(batch, features_2d=batch.features_2d.float())
     terms["pixel"] = t.weight_pixel * global_mean(
         losses.pixel_point_loss(features, batch.features_2d, mask), mask.sum()
     )
@@ -188,12 +229,93 @@ def batch_losses(
     if stage == 2 and t.self_distillation:
         if text is None:  # pragma: no cover - built when stage 2 is configured
             raise RuntimeError("self-distillation needs text embeddings")
-        targets = pseudo_targets(batch, config, text, state)
+        targets = pseudo_targets(batch, config, text, state, dtype)
         terms["self_distillation"] = t.weight_self_distillation * global_mean(
             losses.self_distillation_loss(features, text, targets, t.temperature, IGNORE),
             (targets != IGNORE).sum(),
         )
     return terms
+
+
+def prepare_batch(batch: DistillBatch, model: nn.Module, device: torch.device) -> DistillBatch:
+    """``batch`` on ``device``, with every kernel map of ``model`` built there.
+
+    Batches for CUDA come from the loader without kernel maps (:func:`collate_for`); the maps
+    are built here, on the GPU, from the coordinates. CPU batches carry the Rust maps built in
+    the loader's workers, and this only moves them.
+    """
+    batch = batch.to(device, non_blocking=True)
+    if builds_maps_on_device(device):
+        batch.input.precompute(_unwrap(model))
+    return batch
+
+
+def train_step(
+    state: TrainState,
+    batch: DistillBatch,
+    config: Config,
+    *,
+    stage: int,
+    text: Optional[torch.Tensor],
+    info: distributed.DistInfo,
+    scaler: Optional[torch.amp.GradScaler],
+    guard: Optional[StepGuard] = None,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """One optimiser step on ``batch`` (from the loader); returns the loss terms and their sum.
+
+    ``guard`` stops a diverged run before its step is applied (:mod:`ggsd.train.guard`).
+
+    The forward (and, in stage 2, the pseudo-label model's forward) runs under the run's
+    autocast (:func:`amp_dtype`); ``scaler`` is the float16 :class:`~torch.amp.GradScaler`, or
+    None (float32, or bfloat16 which needs no scaling).
+    """
+    model, device = state.model, info.device
+    dtype = amp_dtype(config, device)
+    batch = prepare_batch(batch, model, device)
+    with autocast(device, dtype):
+        features = _point_features(model, batch)
+    terms = batch_losses(batch, features, config, stage, text, state, info, dtype)
+    loss = torch.stack(list(terms.values())).sum()
+    if guard is not None:
+        guard.check_loss(loss, batch.names)
+    state.optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scale = scaler.get_scale()
+        scaler.scale(loss).backward()
+        scaler.step(state.optimizer)
+        scaler.update()
+        if guard is not None:
+            guard.check_amp_step(scale, scaler.get_scale(), batch.names)
+    else:
+        loss.backward()
+        state.optimizer.step()
+    state.scheduler.step()
+    if state.ema is not None:
+        state.ema.update(_unwrap(model))
+    return terms, loss
+
+
+def collate_for(config: Config, model: nn.Module, device: torch.device) -> Callable[..., Any]:
+    """The loader's collate function for a run on ``device``.
+
+    On CPU the workers build every kernel map of ``model`` (Rust) beside the batch; on CUDA
+    batches carry coordinates and features only and :func:`prepare_batch` builds the maps on
+    the GPU.
+    """
+    keys = () if builds_maps_on_device(device) else tuple(_unwrap(model).kernel_map_keys())  # type: ignore[operator]
+    return functools.partial(
+        collate,
+        voxel_size=config.data.voxel_size,
+        input_kind=config.data.input_features,
+        map_keys=keys,
+    )
+
+
+def grad_scaler(config: Config, device: torch.device) -> Optional[torch.amp.GradScaler]:
+    """A GradScaler for float16 autocast on CUDA, else None."""
+    if amp_dtype(config, device) == torch.float16:
+        return torch.amp.GradScaler(device.type)
+    return None
 
 
 def train_one_epoch(
@@ -213,7 +335,6 @@ def train_one_epoch(
     sums: dict[str, float] = {}
     steps = 0
     start = time.perf_counter()
-    use_amp = scaler is not None
     bar = tqdm(
         loader,
         desc=f"epoch {state.epoch + 1} (stage {stage})",
@@ -221,23 +342,13 @@ def train_one_epoch(
         leave=False,
         dynamic_ncols=True,
     )
+    guard = StepGuard(state.epoch + 1, amp=scaler is not None)
     for batch in bar:
-        batch = batch.to(device, non_blocking=True)
-        with torch.autocast(device.type, enabled=use_amp):
-            features = _point_features(model, batch)
-        terms = batch_losses(batch, features, config, stage, text, state, info)
-        loss = torch.stack(list(terms.values())).sum()
-        state.optimizer.zero_grad(set_to_none=True)
-        if scaler is not None:
-            scaler.scale(loss).backward()
-            scaler.step(state.optimizer)
-            scaler.update()
-        else:
-            loss.backward()
-            state.optimizer.step()
-        state.scheduler.step()
-        if state.ema is not None:
-            state.ema.update(_unwrap(model))
+        terms, loss = train_step(
+            state, batch, config, stage=stage, text=text, info=info, scaler=scaler, guard=guard
+        )
+        if not guard.counts():  # an AMP step with a non-finite loss: counted as skipped
+            continue
         for name, value in terms.items():
             sums[name] = sums.get(name, 0.0) + float(value.detach())
         sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
@@ -251,6 +362,7 @@ def train_one_epoch(
         total = distributed.all_reduce_sum(total, info) / info.world_size
         sums = dict(zip(names, total.tolist()))
     metrics = {name: value / max(steps, 1) for name, value in sums.items()}
+    metrics["amp_skipped_steps"] = float(guard.skipped)
     metrics["seconds"] = time.perf_counter() - start
     metrics["lr"] = float(state.optimizer.param_groups[0]["lr"])
     return metrics
@@ -407,23 +519,17 @@ def train(
     state = build_state(
         config, info, total_epochs * steps_per_epoch, t.stage1_epochs * steps_per_epoch
     )
-    collate_fn = functools.partial(
-        collate,
-        voxel_size=config.data.voxel_size,
-        input_kind=config.data.input_features,
-        map_keys=tuple(_unwrap(state.model).kernel_map_keys()),  # type: ignore[operator]
-    )
+    collate_fn = collate_for(config, state.model, info.device)
     text = None
     if t.stage2_epochs > 0 and t.self_distillation:
         text = class_embeddings(
-            config, label_set(config).class_names, cache_dir=output / "text_cache"
+            config, label_texts(config), cache_dir=output / "text_cache"
         ).to(info.device)
 
     last = ckpt.last_path(output)
     if resume and last.is_file():
         _restore(state, ckpt.load_checkpoint(last, map_location=info.device), config)
-    use_amp = t.amp and info.device.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda") if use_amp else None
+    scaler = grad_scaler(config, info.device)
     logger = _Logger(output, info.is_main)
 
     try:
@@ -439,6 +545,7 @@ def train(
                 collate_fn=collate_fn,
                 shuffle=True,
                 num_workers=config.data.num_workers,
+                transport=config.data.worker_transport,
                 rank=info.rank,
                 world_size=info.world_size,
             )
