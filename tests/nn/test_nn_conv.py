@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import gc
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -514,3 +517,57 @@ def test_matmul_out_dtype_falls_back_where_refused(monkeypatch):
     assert functional._OUT_DTYPE_MATMUL == {"cpu": False}
     got = functional._matmul(a[0], b[0], torch.float32)
     assert torch.equal(got, (a[0] @ b[0]).float())
+
+
+TRITON_CHECK = """
+import os
+os.environ["TRITON_INTERPRET"] = "1"  # before Triton's first import: kernels run on CPU tensors
+import numpy as np, torch
+from ggsd.nn import MapKey, SparseTensor, sparse_conv
+rng = np.random.default_rng(0)
+coords = np.unique(
+    np.concatenate([rng.integers(0, 2, (40, 1)), rng.integers(0, 4, (40, 3))], 1), axis=0
+).astype(np.int32)
+x = SparseTensor(torch.zeros(len(coords), 1), coords)
+x.context.kernel_map(MapKey(1, 2, 2))
+worst = 0.0
+for key in (MapKey(1, 3), MapKey(2, 2, 2, 1, True)):
+    kmap = x.context.kernel_map(key)
+    cases = ((torch.float32, 3, 5), (torch.float32, 20, 40), (torch.float16, 16, 9))
+    for dtype, c_in, c_out in cases:
+        f = torch.randn(kmap.num_in, c_in, dtype=dtype, requires_grad=True)
+        w = torch.randn(kmap.volume, c_in, c_out, dtype=dtype, requires_grad=True)
+        g = torch.randn(kmap.num_out, c_out, dtype=dtype)
+        out = sparse_conv(f, w, kmap, backend="triton")
+        assert out.dtype == dtype
+        got = [out, *torch.autograd.grad(out, (f, w), g)]
+        f64, w64 = f.detach().double().requires_grad_(), w.detach().double().requires_grad_()
+        ref = sparse_conv(f64, w64, kmap, backend="loop")
+        want = [ref, *torch.autograd.grad(ref, (f64, w64), g.double())]
+        for a, b in zip(got, want):
+            error = float((a.detach().double() - b).abs().max() / (1 + b.abs().max()))
+            worst = max(worst, error / (1e-3 if dtype == torch.float16 else 1e-5))
+print("worst", worst)
+"""
+
+
+@pytest.mark.slow  # Triton's interpreter: about 40 s on two shared cores
+def test_triton_backend_under_the_interpreter():
+    pytest.importorskip("triton")
+    run = subprocess.run(
+        [sys.executable, "-c", TRITON_CHECK], capture_output=True, text=True, timeout=600
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    worst = float(run.stdout.split()[-1])
+    # Errors in units of 1e-3 (float16 operands) / 1e-5 (float32) of the largest value.
+    assert worst < 1.0
+
+
+def test_triton_backend_refuses_what_it_cannot_run(rng):
+    kmap = conv_maps(rng)["submanifold k3"]
+    features, weight = torch.randn(kmap.num_in, 2), torch.randn(27, 2, 2)
+    with pytest.raises(TypeError, match="triton"):
+        sparse_conv(features.double(), weight.double(), kmap, backend="triton")
+    if not torch.cuda.is_available() and os.environ.get("TRITON_INTERPRET") != "1":
+        with pytest.raises(ValueError, match="CUDA"):
+            sparse_conv(features, weight, kmap, backend="triton")

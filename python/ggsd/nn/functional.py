@@ -47,6 +47,7 @@ from typing import Any, Iterator, Optional
 
 import torch
 
+from ggsd.nn import triton_conv
 from ggsd.nn.sparse_tensor import TorchKernelMap
 
 # A group of offsets is padded to its largest pair count P_max; an offset joins a group only if
@@ -58,7 +59,7 @@ _MAX_PADDING = 0.25
 # for a bfloat16 product and its float32 copy, whatever the kernel volume.
 _MAX_GROUP_ROWS = 1 << 22
 
-_BACKENDS = ("auto", "grouped", "loop")
+_BACKENDS = ("auto", "grouped", "loop", "triton")
 # What backend="auto" runs (set by use_implementation, for benchmarks comparing strategies).
 _AUTO = "grouped"
 
@@ -129,6 +130,7 @@ class _Group:
         offset_index: (G,) int64 ``offsets`` on the map's device (selects the group's weights).
         in_rows: (G, P) input rows in the map's index dtype, padded with ``num_in``.
         out_rows: (G, P) output rows in the map's index dtype, padded with ``num_out``.
+        count_tensor: (G,) int64 ``counts`` on the map's device (the Triton kernel's masks).
     """
 
     offsets: tuple[int, ...]
@@ -136,6 +138,7 @@ class _Group:
     offset_index: torch.Tensor
     in_rows: torch.Tensor
     out_rows: torch.Tensor
+    count_tensor: torch.Tensor
 
 
 @dataclass
@@ -222,12 +225,14 @@ def _make_group(
         parts_in += [in_rows, pad_in[: size - n]]
         parts_out += [out_rows.to(first.dtype), pad_out[: size - n]]
     offsets = tuple(p[0] for p in members)
+    small = torch.tensor([offsets, counts], dtype=torch.int64, device=first.device)  # one copy
     return _Group(
         offsets,
         counts,
-        torch.tensor(offsets, dtype=torch.int64, device=first.device),
+        small[0],
         torch.cat(parts_in).view(len(members), size),
         torch.cat(parts_out).view(len(members), size),
+        small[1],
     )
 
 
@@ -308,14 +313,18 @@ def _sum_grouped(
     rows: int,
     transpose: bool,
     deterministic: bool,
+    fused: bool = False,
 ) -> torch.Tensor:
-    """As :func:`_sum_loop`, one gather, bmm and scatter per group of offsets."""
+    """As :func:`_sum_loop`, one gather, bmm and scatter per group of offsets.
+
+    ``fused``: each group is one Triton kernel instead (:mod:`ggsd.nn.triton_conv`).
+    """
     out = _identity_start(source, weight, kmap, rows, transpose)
     acc = out.dtype
     groups = _groups(plan, kmap)
     if not groups:
         return out
-    padded = _with_zero_row(source)
+    padded = source if fused else _with_zero_row(source)
     c_in = source.shape[1]
     for group in groups:
         src, dst = (group.out_rows, group.in_rows) if transpose else (group.in_rows, group.out_rows)
@@ -323,6 +332,9 @@ def _sum_grouped(
         w = weight.index_select(0, group.offset_index)
         if transpose:
             w = w.transpose(1, 2)
+        if fused:
+            triton_conv.gather_mm_scatter(out, source, w, src, dst, group.count_tensor)
+            continue
         gathered = padded.index_select(0, src.reshape(-1)).view(g, p, c_in)
         products = _matmul(gathered, w, acc)
         if deterministic:
@@ -340,13 +352,13 @@ def _weight_grad(
     weight: torch.Tensor,
     kmap: TorchKernelMap,
     plan: _Plan,
-    grouped: bool,
+    strategy: str,
 ) -> torch.Tensor:
     """(K, C_in, C_out) ``grad_W[k] = features[in_rows_k]ᵀ @ grad_out[out_rows_k]``."""
     grad = torch.zeros_like(weight)
     if kmap.identity_offset >= 0:
         torch.mm(features.t(), grad_out, out=grad[kmap.identity_offset])
-    if not grouped:
+    if strategy == "loop":
         for k, in_rows, out_rows in plan.pairs:
             gathered = features.index_select(0, in_rows)
             torch.mm(gathered.t(), grad_out.index_select(0, out_rows), out=grad[k])
@@ -373,13 +385,15 @@ def _apply(
     rows: int,
     *,
     transpose: bool,
-    grouped: bool,
+    strategy: str,
     deterministic: bool,
 ) -> torch.Tensor:
-    if grouped:
-        out = _sum_grouped(source, weight, kmap, plan, rows, transpose, deterministic)
-    else:
+    if strategy == "loop":
         out = _sum_loop(source, weight, kmap, plan, rows, transpose)
+    else:
+        # The Triton kernel's atomics add in any order: the deterministic mode stays with torch.
+        fused = strategy == "triton" and not deterministic
+        out = _sum_grouped(source, weight, kmap, plan, rows, transpose, deterministic, fused)
     # Drop the dump row in place (a contiguous buffer's first rows): the result must not be a
     # view, or autograd would forbid the caller's in-place bias addition.
     return out.resize_(rows, out.shape[1]).to(source.dtype)
@@ -392,12 +406,12 @@ class _SparseConv(torch.autograd.Function):
         features: torch.Tensor,
         weight: torch.Tensor,
         kmap: TorchKernelMap,
-        grouped: bool,
+        strategy: str,
         deterministic: bool,
     ) -> torch.Tensor:
         plan = _plan(kmap)
         ctx.save_for_backward(features, weight)
-        ctx.kmap, ctx.plan, ctx.grouped, ctx.deterministic = kmap, plan, grouped, deterministic
+        ctx.kmap, ctx.plan, ctx.strategy, ctx.deterministic = kmap, plan, strategy, deterministic
         return _apply(
             features,
             weight,
@@ -405,7 +419,7 @@ class _SparseConv(torch.autograd.Function):
             plan,
             kmap.num_out,
             transpose=False,
-            grouped=grouped,
+            strategy=strategy,
             deterministic=deterministic,
         )
 
@@ -423,11 +437,11 @@ class _SparseConv(torch.autograd.Function):
                 ctx.plan,
                 kmap.num_in,
                 transpose=True,
-                grouped=ctx.grouped,
+                strategy=ctx.strategy,
                 deterministic=ctx.deterministic,
             )
         if ctx.needs_input_grad[1]:
-            grad_w = _weight_grad(features, grad_out, weight, kmap, ctx.plan, ctx.grouped)
+            grad_w = _weight_grad(features, grad_out, weight, kmap, ctx.plan, ctx.strategy)
         return grad_in, grad_w, None, None, None
 
 
@@ -461,6 +475,18 @@ def _check(
     for name, tensor in (("weight", weight), ("kernel map", kmap.in_rows)):
         if tensor.device != features.device:
             raise ValueError(f"{name} is on {tensor.device} but the features on {features.device}")
+
+
+def _check_triton(features: torch.Tensor, weight: torch.Tensor) -> None:
+    if features.dtype not in (torch.float16, torch.bfloat16, torch.float32):
+        raise TypeError(
+            f'backend="triton" needs float16, bfloat16 or float32 operands, got {features.dtype}'
+        )
+    if not triton_conv.available(features.device):
+        raise ValueError(
+            f'backend="triton" needs CUDA tensors and Triton (or TRITON_INTERPRET=1 set before '
+            f"Triton's first import), got features on {features.device}"
+        )
 
 
 def _describe(value: Any) -> str:
@@ -514,12 +540,14 @@ def sparse_conv(
         )
     if deterministic is None:
         deterministic = torch.are_deterministic_algorithms_enabled()
-    grouped = (_AUTO if backend == "auto" else backend) == "grouped"
+    strategy = _AUTO if backend == "auto" else backend
+    if strategy == "triton":
+        _check_triton(features, weight)
     if _COUNTER is not None:
         for rows in _plan(kmap).counts:
             _add_flops(rows, weight.shape[1], weight.shape[2])
     with torch.autocast(device_type, enabled=False):
-        out = _SparseConv.apply(features.contiguous(), weight, kmap, grouped, bool(deterministic))
+        out = _SparseConv.apply(features.contiguous(), weight, kmap, strategy, bool(deterministic))
     if bias is not None:
         out = out.add_(bias)  # in place: the sum's backward needs neither operand
     return out
