@@ -204,3 +204,47 @@ def test_quad_faces_are_triangulated(tmp_path: Path) -> None:
     ply = S.read_ply(tmp_path / "q.ply")
     np.testing.assert_array_equal(ply.faces, [[0, 1, 2], [0, 2, 3]])
     np.testing.assert_allclose(S.read_point_cloud(tmp_path / "q.ply").normals, [[0, 0, 1]] * 4)
+
+
+# --- bad values in point-cloud files (issue #17) ---------------------------------------------
+
+
+def _write_cloud(path: Path, **columns: np.ndarray) -> Path:
+    n = len(next(iter(columns.values())))
+    v = np.empty(n, dtype=[(k, a.dtype.str) for k, a in columns.items()])
+    for k, a in columns.items():
+        v[k] = a
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(path))
+    return path
+
+
+def _xyz(n: int = 4, dtype: str = "f4") -> dict[str, np.ndarray]:
+    return {k: np.arange(n, dtype=dtype) for k in ("x", "y", "z")}
+
+
+def test_ply_coordinates_that_overflow_float32_name_file_and_vertex(tmp_path: Path) -> None:
+    cols = _xyz(dtype="f8")
+    cols["y"][2] = 1e39
+    path = _write_cloud(tmp_path / "huge.ply", **cols)
+    with pytest.raises(DataError, match=r"huge\.ply: vertex coordinates must be finite.*vertex 2"):
+        S.read_point_cloud(path)
+
+
+@pytest.mark.parametrize("what", ["colours", "normals"])
+def test_ply_nan_colours_or_normals_name_the_file(tmp_path: Path, what: str) -> None:
+    cols = _xyz()
+    names = ("red", "green", "blue") if what == "colours" else ("nx", "ny", "nz")
+    for k in names:
+        cols[k] = np.full(4, 0.5, np.float32)
+    cols[names[1]][3] = np.nan
+    path = _write_cloud(tmp_path / "bad.ply", **cols)
+    with pytest.raises(DataError, match=rf"bad\.ply: vertex {what} must be finite.*vertex 3"):
+        S.read_point_cloud(path)
+
+
+def test_ply_fractional_labels_and_empty_clouds_are_refused(tmp_path: Path) -> None:
+    cols = {**_xyz(), "label": np.array([1.0, 2.5, 3.0, 4.0], np.float32)}
+    with pytest.raises(DataError, match=r"lab\.ply: vertex labels must be integers"):
+        S.read_point_cloud(_write_cloud(tmp_path / "lab.ply", **cols))
+    with pytest.raises(DataError, match=r"empty\.ply: the point cloud is empty"):
+        S.read_point_cloud(_write_cloud(tmp_path / "empty.ply", **_xyz(0)))

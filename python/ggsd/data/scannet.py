@@ -79,18 +79,31 @@ def read_ply(path: PathLike) -> PlyContents:
     props = set(v.dtype.names or ())
     if not {"x", "y", "z"} <= props:
         raise DataError(f"{p}: vertex element lacks x, y, z (has {sorted(props)})")
-    vertices = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
-    if not np.isfinite(vertices).all():
-        raise DataError(f"{p}: vertex coordinates contain NaN or inf")
+    # Checked as the float32 values kept: a float64 coordinate beyond ±3.4e38 becomes inf.
+    with np.errstate(over="ignore", invalid="ignore"):
+        vertices = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
+    _check_rows_finite(p, "vertex coordinates", vertices)
     colors = None
     if {"red", "green", "blue"} <= props:
         rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
         scale = 255.0 if np.issubdtype(rgb.dtype, np.integer) else 1.0
-        colors = np.clip(rgb.astype(np.float32) / scale, 0.0, 1.0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            colors = rgb.astype(np.float32) / scale
+        _check_rows_finite(p, "vertex colours", colors)  # clipping would keep a NaN
+        colors = np.clip(colors, 0.0, 1.0)
     normals = None
     if {"nx", "ny", "nz"} <= props:
-        normals = np.stack([v["nx"], v["ny"], v["nz"]], 1).astype(np.float32)
-    labels = np.asarray(v["label"]).astype(np.int64) if "label" in props else None
+        with np.errstate(over="ignore", invalid="ignore"):
+            normals = np.stack([v["nx"], v["ny"], v["nz"]], 1).astype(np.float32)
+        _check_rows_finite(p, "vertex normals", normals)
+    labels = None
+    if "label" in props:
+        raw = np.asarray(v["label"])
+        if np.issubdtype(raw.dtype, np.floating) and not (
+            np.isfinite(raw).all() and (raw == np.round(raw)).all()
+        ):
+            raise DataError(f"{p}: vertex labels must be integers")
+        labels = raw.astype(np.int64)
     faces = None
     if "face" in names and len(ply["face"].data):
         fdata = ply["face"].data
@@ -101,6 +114,33 @@ def read_ply(path: PathLike) -> PlyContents:
         if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
             raise DataError(f"{p}: face indices out of range 0..{len(vertices) - 1}")
     return PlyContents(vertices, colors, normals, labels, faces)
+
+
+def _check_rows_finite(path: Path, what: str, array: np.ndarray) -> None:
+    """Raises :class:`DataError` naming the file and the first row holding a NaN or inf."""
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise DataError(
+            f"{path}: {what} must be finite (no NaN/inf); vertex {row} holds {array[row]} "
+            f"({int(bad.sum())} bad of {array.shape[0]})"
+        )
+
+
+def _scene(path: Path, *args: Any, **kwargs: Any) -> Scene:
+    """``Scene(*args, **kwargs)``, an invalid value reported as a DataError naming ``path``.
+
+    The record's own checks do not know the file.
+    """
+    from ggsd.errors import GeomError
+
+    try:
+        scene = Scene(*args, **kwargs)
+    except (GeomError, TypeError) as err:
+        raise DataError(f"{path}: {err}") from None
+    if scene.num_points == 0:
+        raise DataError(f"{path}: the point cloud is empty (0 points)")
+    return scene
 
 
 def _triangulate(polygons: np.ndarray) -> np.ndarray:
@@ -130,7 +170,7 @@ def read_point_cloud(path: PathLike, name: Optional[str] = None) -> Scene:
         normals = ply.normals
         if normals is None and ply.faces is not None and len(ply.faces):
             normals = mesh_vertex_normals(ply.vertices, ply.faces)
-        return Scene(ply.vertices, ply.colors, normals, ply.labels, name=scene_name)
+        return _scene(p, ply.vertices, ply.colors, normals, ply.labels, name=scene_name)
     if not p.is_file():
         raise DataError(f"{p}: no such file")
     try:
@@ -145,11 +185,12 @@ def read_point_cloud(path: PathLike, name: Optional[str] = None) -> Scene:
         vertices = np.asarray(mesh.vertices, np.float32)
         colors = np.asarray(mesh.vertex_colors, np.float32) if mesh.has_vertex_colors() else None
         faces = np.asarray(mesh.triangles, np.int64)
-        return Scene(vertices, colors, mesh_vertex_normals(vertices, faces), name=scene_name)
+        return _scene(p, vertices, colors, mesh_vertex_normals(vertices, faces), name=scene_name)
     cloud = o3d.io.read_point_cloud(p)
     if not len(cloud.points):
         raise DataError(f"{p}: Open3D read no points")
-    return Scene(
+    return _scene(
+        p,
         np.asarray(cloud.points, np.float32),
         np.clip(np.asarray(cloud.colors, np.float32), 0, 1) if cloud.has_colors() else None,
         np.asarray(cloud.normals, np.float32) if cloud.has_normals() else None,
@@ -203,7 +244,7 @@ def read_scannet_scene(
             )
         mapper = nyu40_to_scannet20 if label_set == "scannet20" else nyu40_to_index
         labels = mapper(lab.labels)
-    return Scene(ply.vertices, ply.colors, normals, labels, name=scene_name)
+    return _scene(mesh_path, ply.vertices, ply.colors, normals, labels, name=scene_name)
 
 
 def read_scannet_label_map(path: PathLike) -> dict[str, tuple[int, int]]:
