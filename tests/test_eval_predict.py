@@ -110,6 +110,7 @@ def test_cli_errors_are_clean(tmp_path: Path, capsys) -> None:
     )
 
 
+@pytest.mark.slow  # the real engine end to end; fast cover: tests/test_demo.py
 def test_demo_smoke(tmp_path: Path, capsys) -> None:
     assert main(["demo", "--smoke", "--quiet", "--output", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
@@ -138,6 +139,7 @@ def test_demo_trains_stage1_rows_one_by_one_when_not_parallel(tmp_path: Path, mo
     assert [demo._epochs_done(c) for c in configs] == [2, 0]
 
 
+@pytest.mark.slow  # five real demo runs; fast cover: tests/test_demo.py
 def test_demo_resume_keeps_the_runs_of_the_same_config(tmp_path: Path) -> None:
     import dataclasses
 

@@ -88,6 +88,7 @@ def test_batch_must_split_across_processes(tiny: Path, tmp_path: Path, monkeypat
         train(_config(tiny, tmp_path / "run"), progress=False)
 
 
+@pytest.mark.slow  # torchrun, two processes
 def test_ddp_two_processes_match_one(tiny: Path, tmp_path: Path) -> None:
     """torchrun with 2 gloo processes × 1 scene = 1 process × 2 scenes (same global batch).
 
