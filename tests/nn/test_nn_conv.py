@@ -25,6 +25,13 @@ from ggsd.nn import (
 )
 
 
+@pytest.fixture(params=["grouped", "loop"])
+def strategy(request):
+    """Runs the test with each torch strategy as what ``backend="auto"`` (the modules') means."""
+    with functional.use_implementation(request.param):
+        yield request.param
+
+
 def random_sites(rng, n, extent, batches, tensor_stride=1):
     """Unique sorted [b, x, y, z] in 0..extent (units of tensor_stride)."""
     cells = rng.integers(0, extent, size=(n, 3)) * tensor_stride
@@ -67,7 +74,7 @@ def at_sites(dense, coords, tensor_stride):
         (1, 2, 1, 1),
     ],
 )
-def test_conv_equals_dense(rng, kernel_size, stride, dilation, tensor_stride):
+def test_conv_equals_dense(rng, kernel_size, stride, dilation, tensor_stride, strategy):
     torch.manual_seed(0)
     size, batches, c_in, c_out = 12, 3, 5, 7
     coords = random_sites(rng, 500, size, batches, tensor_stride)
@@ -98,7 +105,7 @@ def test_conv_equals_dense(rng, kernel_size, stride, dilation, tensor_stride):
 
 
 @pytest.mark.parametrize("tensor_stride", [2, 4])
-def test_transposed_equals_dense(rng, tensor_stride):
+def test_transposed_equals_dense(rng, tensor_stride, strategy):
     torch.manual_seed(1)
     fine_stride = tensor_stride // 2
     size, batches, c_in, c_out = 16, 2, 6, 3
@@ -131,7 +138,7 @@ def test_stride2_then_transposed_roundtrip_shapes(rng):
 
 @pytest.mark.parametrize("transposed", [False, True])
 @pytest.mark.parametrize("kernel_size", [2, 3])
-def test_gradcheck(rng, transposed, kernel_size):
+def test_gradcheck(rng, transposed, kernel_size, strategy):
     coords = random_sites(rng, 40, 4, 2)
     x = SparseTensor(torch.zeros(len(coords), 1, dtype=torch.float64), coords)
     if transposed:
@@ -178,7 +185,7 @@ def test_conv_reuses_cached_map(rng):
     assert x.context.maps[MapKey(1, 3)] is first and len(x.context.maps) == 1
 
 
-def test_autocast_cpu_bfloat16(rng):
+def test_autocast_cpu_bfloat16(rng, strategy):
     coords = random_sites(rng, 300, 8, 2)
     x = SparseTensor(torch.randn(len(coords), 4), coords)
     conv = SparseConv3d(4, 6, 3)
@@ -495,14 +502,16 @@ def test_use_implementation_selects_what_auto_runs(rng, monkeypatch):
             return _original(*args)
 
         monkeypatch.setattr(functional, name, spy)
-    sparse_conv(features, weight, kmap)
-    with functional.use_implementation("loop"):
+    sparse_conv(features, weight, kmap)  # the CPU's default
+    with functional.use_implementation("grouped"):
         sparse_conv(features, weight, kmap)
-        sparse_conv(features, weight, kmap, backend="grouped")  # an explicit choice wins
-        with functional.use_implementation("auto"):
+        sparse_conv(features, weight, kmap, backend="loop")  # an explicit choice wins
+        with functional.use_implementation("auto"):  # keeps the enclosing choice
             sparse_conv(features, weight, kmap)
     sparse_conv(features, weight, kmap)
-    assert used == ["_sum_grouped", "_sum_loop", "_sum_grouped", "_sum_loop", "_sum_grouped"]
+    assert used == ["_sum_loop", "_sum_grouped", "_sum_loop", "_sum_grouped", "_sum_loop"]
+    assert functional._strategy("auto", "cuda") == "grouped"
+    assert functional._strategy("auto", "cpu") == "loop"
     with pytest.raises(ValueError, match="implementation"):
         with functional.use_implementation("fast"):
             pass

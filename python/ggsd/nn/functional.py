@@ -8,20 +8,25 @@ kernel's gathers would be k³ times the input's):
 * ``grad_in[in_rows_k] += grad_out[out_rows_k] @ W[k]ᵀ``
 * ``grad_W[k] = in[in_rows_k]ᵀ @ grad_out[out_rows_k]``
 
-Two strategies compute these sums over the *logical* pairs of every offset (``kmap.pairs(k)``,
-so a symmetric map's mirrored offsets reuse the stored pairs with in/out swapped):
+The strategies (``backend``) compute these sums over the *logical* pairs of every offset
+(``kmap.pairs(k)``, so a symmetric map's mirrored offsets reuse the stored pairs with in/out
+swapped):
 
-``"grouped"`` (the default)
+``"grouped"`` (the default on CUDA)
     The offsets are grouped by pair count (:class:`_Plan`, built once per map and cached beside
     it); each group is one gather into a padded ``(G, P_max, C)`` buffer, one ``torch.bmm`` with
     the group's ``(G, C_in, C_out)`` weights and one scatter-add of all its rows, so a layer costs
     a few launches per group instead of three per offset. Padding rows gather an appended zero
     row and scatter into an appended dump row, so they add exactly nothing.
-``"loop"``
-    One ``index_select`` → ``mm`` → ``index_add_`` per offset, no padding: the reference the
-    grouped sums are tested against. Even on a CPU, where launches are cheap, it is the slower
-    (many small matmuls and scatters instead of a few large ones; ``benchmarks/bench_sparse.py
-    --backend``), so ``"auto"`` picks the grouped strategy on every device.
+``"loop"`` (the default elsewhere)
+    One ``index_select`` → ``mm`` → ``index_add_`` per offset, no padding. On a CPU launches
+    cost nothing and each offset's gathered rows and products stay in cache, while a group's
+    padded buffers do not and carry the padding's extra work: there the loop is the faster
+    (``benchmarks/bench_sparse.py --backend`` compares them).
+``"triton"`` (opt-in)
+    The grouped plan, each group's gather, GEMM and scatter fused into one Triton kernel for the
+    forward and the input gradient (:mod:`ggsd.nn.triton_conv`; CUDA, float16/bfloat16/float32);
+    the weight gradient and the deterministic mode use the grouped torch code.
 
 Either way the offset whose pairs are the identity (the centre of an odd submanifold kernel) is
 one plain matmul over all rows, without gather or scatter.
@@ -60,8 +65,9 @@ _MAX_PADDING = 0.25
 _MAX_GROUP_ROWS = 1 << 22
 
 _BACKENDS = ("auto", "grouped", "loop", "triton")
-# What backend="auto" runs (set by use_implementation, for benchmarks comparing strategies).
-_AUTO = "grouped"
+# What backend="auto" runs (set by use_implementation, for benchmarks comparing strategies);
+# None: the device's default (grouped on CUDA, the loop elsewhere).
+_AUTO: Optional[str] = None
 
 
 class FlopCounter:
@@ -101,7 +107,7 @@ def _add_flops(rows: int, c_in: int, c_out: int) -> None:
 
 @contextlib.contextmanager
 def use_implementation(name: str) -> Iterator[None]:
-    """Runs the block with ``backend="auto"`` meaning ``name`` (``"grouped"`` or ``"loop"``).
+    """Runs the block with ``backend="auto"`` meaning ``name`` (``"grouped"``, ``"loop"``, …).
 
     For benchmarks comparing the strategies on a whole network; ``"auto"`` keeps the default.
     Process-wide (not thread-local): do not run two such blocks concurrently.
@@ -489,6 +495,15 @@ def _check_triton(features: torch.Tensor, weight: torch.Tensor) -> None:
         )
 
 
+def _strategy(backend: str, device_type: str) -> str:
+    """The strategy ``backend`` runs on a ``device_type`` tensor ("auto" resolved)."""
+    if backend != "auto":
+        return backend
+    if _AUTO is not None:
+        return _AUTO
+    return "grouped" if device_type == "cuda" else "loop"
+
+
 def _describe(value: Any) -> str:
     if isinstance(value, torch.Tensor):
         return f"a tensor of dtype {value.dtype}"
@@ -512,8 +527,10 @@ def sparse_conv(
         kmap: the kernel map, on the features' device (int32 or int64 indices).
         bias: optional (C_out,) bias.
         backend: ``"grouped"`` (offsets grouped by pair count: one gather, bmm and scatter per
-            group), ``"loop"`` (one of each per offset), or ``"auto"`` (grouped, the faster on
-            both CPU and CUDA; see the module docstring).
+            group), ``"loop"`` (one of each per offset), ``"triton"`` (the grouped plan with a
+            fused Triton kernel per group; CUDA, 16/32-bit floats), or ``"auto"``: what
+            :func:`use_implementation` set, else grouped on CUDA and the loop elsewhere (the
+            faster on each; see the module docstring).
         deterministic: bitwise reproducible sums (see the module docstring); None follows
             ``torch.are_deterministic_algorithms_enabled()``.
 
@@ -523,9 +540,10 @@ def sparse_conv(
         float32), else the features' dtype.
 
     Raises:
-        TypeError: non-float features or weight, or their dtypes differ outside autocast.
-        ValueError: shapes that do not match each other or the map, an unknown backend, or
-            tensors on different devices.
+        TypeError: non-float features or weight, their dtypes differ outside autocast, or
+            float64 operands with ``"triton"``.
+        ValueError: shapes that do not match each other or the map, an unknown backend,
+            tensors on different devices, or ``"triton"`` where Triton cannot run.
     """
     _check(features, weight, kmap, bias, backend)
     device_type = features.device.type
@@ -540,7 +558,7 @@ def sparse_conv(
         )
     if deterministic is None:
         deterministic = torch.are_deterministic_algorithms_enabled()
-    strategy = _AUTO if backend == "auto" else backend
+    strategy = _strategy(backend, device_type)
     if strategy == "triton":
         _check_triton(features, weight)
     if _COUNTER is not None:
