@@ -1,10 +1,15 @@
 """MinkUNet18A on CPU: kernel maps vs network time, GFLOP/s vs torch.mm, peak memory, spconv peer.
 
     python benchmarks/bench_sparse.py [--sizes 30000,100000] [--repeats 3] [--no-spconv]
+                                      [--backend auto|grouped|loop]
 
 Each (size, engine) case runs in a fresh subprocess so that its peak RSS is its own. The scene is
 a seeded generated room (floor, four walls, a box) sampled at 1 cm and voxelized at 2 cm; the room
 is scaled to reach about the requested voxel count.
+
+``--backend`` picks the sparse convolution's strategy (``ggsd.nn.functional.use_implementation``:
+``grouped`` = offsets grouped by pair count, one gather/bmm/scatter per group, the default;
+``loop`` = one of each per kernel offset).
 
 Columns: ``maps`` = building every kernel map of the network (Rust, ``SparseTensor.precompute``);
 ``fwd`` / ``fwd+bwd`` = best wall time of the network over the repeats (the machine may be
@@ -23,6 +28,7 @@ and 2 threads).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -93,7 +99,17 @@ def mm_reference(matmuls: list[tuple[int, int, int]], repeats: int) -> float:
     return best_time(run, repeats)
 
 
-def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
+def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool, backend: str) -> dict:
+    from ggsd.nn import functional
+
+    use = getattr(functional, "use_implementation", None)  # absent before the grouped conv
+    if use is None and backend != "auto":
+        raise RuntimeError(f"this ggsd has one sparse conv strategy: --backend {backend} unknown")
+    with use(backend) if use is not None else contextlib.nullcontext():
+        return _case_ggsd(voxels, repeats, threads, backward)
+
+
+def _case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
     from ggsd.nn import SparseTensor, build_backbone
     from ggsd.nn.functional import count_flops
 
@@ -270,10 +286,9 @@ def case_spconv(voxels: int, repeats: int) -> dict:
     return result
 
 
-def run_child(args: list[str]) -> dict:
-    out = subprocess.run(
-        [sys.executable, __file__, "--child", *args], capture_output=True, text=True, check=False
-    )
+def run_child(args: list[str], repeats: int, backend: str) -> dict:
+    command = [sys.executable, __file__, "--repeats", str(repeats), "--backend", backend]
+    out = subprocess.run([*command, "--child", *args], capture_output=True, text=True, check=False)
     if out.returncode:
         raise RuntimeError(f"case {args} failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -284,12 +299,13 @@ def main() -> int:
     parser.add_argument("--sizes", default="30000,100000")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-spconv", action="store_true")
+    parser.add_argument("--backend", default="auto", choices=("auto", "grouped", "loop"))
     parser.add_argument("--child", nargs="*")
     args = parser.parse_args()
     if args.child:
         kind, voxels, threads = args.child[0], int(args.child[1]), int(args.child[2])
         if kind == "ggsd":
-            result = case_ggsd(voxels, args.repeats, threads, backward=True)
+            result = case_ggsd(voxels, args.repeats, threads, True, args.backend)
         else:
             result = case_spconv(voxels, args.repeats)
         print(json.dumps(result))
@@ -304,7 +320,8 @@ def main() -> int:
     print(
         f"MinkUNet18A (3 → 512), 2 cm voxels, CPU, torch {torch.__version__}, "
         f"{threads} threads (GGSD_NUM_THREADS={os.environ.get('GGSD_NUM_THREADS', 'all')}), "
-        f"best of {args.repeats}, load average {os.getloadavg()[0]:.1f}"
+        f"best of {args.repeats}, load average {os.getloadavg()[0]:.1f}, "
+        f"sparse conv backend {args.backend}"
     )
     header = (
         f"{'voxels':>7} {'thr':>3} {'maps s':>7} {'fwd s':>7} {'fwd GF/s':>8} "
@@ -315,7 +332,7 @@ def main() -> int:
     print("-" * len(header))
     for size in (int(s) for s in args.sizes.split(",")):
         for t in sorted({threads, 1}, reverse=True):
-            r = run_child(["ggsd", str(size), str(t)])
+            r = run_child(["ggsd", str(size), str(t)], args.repeats, args.backend)
             gf = r["flops"] / 1e9
             fwd_gfs = gf / r["fwd_s"]
             mm_gfs = gf / r["mm_s"]
@@ -324,7 +341,7 @@ def main() -> int:
             fb_ratio = f"{3 * gf / fb / mm_gfs:6.0%}" if fb else f"{'-':>6}"
             sp = ""
             if t == 1 and have_spconv:
-                s = run_child(["spconv", str(size), "1"])
+                s = run_child(["spconv", str(size), "1"], args.repeats, args.backend)
                 sp = f"{s['fwd_s']:12.3f} {s['fwd_peak_mb']:5.0f} {r['fwd_s'] / s['fwd_s']:11.2f}"
                 notes = (
                     f"spconv @ {s['voxels']} voxels: backward on CPU -> {s['backward']}; "
