@@ -14,7 +14,7 @@ from types import SimpleNamespace
 
 import pytest
 
-import ggsd.data.synthetic_teacher
+import ggsd.synthetic.dataset
 import ggsd.text
 import ggsd.train.checkpoint
 from ggsd import demo
@@ -53,7 +53,7 @@ def recorded(monkeypatch: pytest.MonkeyPatch) -> SimpleNamespace:
     monkeypatch.setattr(demo, "train", train)
     monkeypatch.setattr(demo, "evaluate", evaluate)
     monkeypatch.setattr(demo, "_pictures", lambda *a: ())
-    monkeypatch.setattr(ggsd.data.synthetic_teacher, "write_synthetic_dataset", write_dataset)
+    monkeypatch.setattr(ggsd.synthetic.dataset, "write_synthetic_dataset", write_dataset)
     monkeypatch.setattr(ggsd.text, "MiniLMTextEncoder", lambda: None)
     monkeypatch.setattr(ggsd.train.checkpoint, "load_model", lambda path: (None, None))
     return calls
@@ -104,3 +104,23 @@ def test_stage2_runs_start_from_the_stage1_checkpoint(
     # Each stage-2 run continues (resume=True) from a copy of the kept geometry-guided model.
     stage1 = {"run": "geometry_guided 2", "epochs": demo.SIZES["smoke"].stage1_epochs}
     assert copied == [(name, stage1, True) for name in STAGE2]
+
+
+def test_cli_prints_the_table_with_the_control(
+    tmp_path: Path, recorded, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ggsd.cli import main
+
+    # The CLI lets the demo decide; "not on the CPU" makes it train in this process (the
+    # recorder), not in two worker processes.
+    monkeypatch.setattr(demo, "_device_is_cpu", lambda config: False)
+    assert main(["demo", "--smoke", "--quiet", "--output", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    rows = ("2D fusion projection", "pixel-point distillation", "geometry guided", "GGSD (+")
+    lines = printed.splitlines()
+    starts = [next(i for i, line in enumerate(lines) if line.startswith(row)) for row in rows]
+    assert starts == sorted(starts)  # the paper's order
+    assert "SYNTHETIC indoor benchmark" in printed and "not ScanNet" in printed
+    assert "the teacher sees 90% of the labelled points" in printed  # the fake fusion coverage
+    assert "GGSD − control +0.0 mIoU" in printed
+    assert recorded.trained == STAGE1 + STAGE2
