@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from ggsd.data import openscene as O
-from ggsd.data.synthetic import generate_indoor_scene, generate_outdoor_scene
+from ggsd.synthetic.rooms import generate_indoor_scene
+from ggsd.synthetic.streets import generate_outdoor_scene
 
 
 def _time(fn, repeat: int) -> float:

@@ -10,7 +10,7 @@ maps cycled over the views, to keep memory bounded). Both implementations use Op
 settings (0.25·D occlusion test, 10-pixel border, nearest sampling) and must agree.
 
 The headline table uses (C, h, w) maps in their default memory order (channel planes, what the
-teachers return). ggsd projects and samples in one pass (``FusionAccumulator.add_from_camera``),
+teachers return). ggsd projects and samples in one pass (``FusionAccumulator.add_view_from_camera``),
 gathers the sampled pixels plane by plane in pixel order and adds them to point-major sums; the
 floor of that layout is reading the map (at 10k visible points of 76,800 pixels most of its cache
 lines hold a sample), so the table also prints the measured memory bandwidth. An extra table,
@@ -29,8 +29,9 @@ import time
 
 import numpy as np
 
-import _scenes
 from ggsd import fusion, geom
+from ggsd.synthetic.mesh import sample_surface
+from ggsd.synthetic.rooms import box_room_mesh, room_cameras
 
 SIZE = (240, 320)
 
@@ -150,9 +151,9 @@ def main() -> int:
     print(f"cores: {os.cpu_count()}; load average before: {os.getloadavg()[0]:.2f}")
 
     t0 = time.perf_counter()
-    vertices, faces = _scenes.room_mesh(args.triangles)
-    points = _scenes.sample_surface(vertices, faces, args.points, seed=1)
-    poses = _scenes.room_cameras(args.views, seed=2)
+    vertices, faces = box_room_mesh(args.triangles)
+    points = sample_surface(vertices, faces, args.points, np.random.default_rng(1))[0]
+    poses = room_cameras(args.views, seed=2)
     k = geom.scale_intrinsics(
         geom.intrinsics_matrix(577.870605, 577.870605, 319.5, 239.5), (480, 640), SIZE
     )

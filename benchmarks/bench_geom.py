@@ -15,8 +15,14 @@ import time
 import numpy as np
 import torch
 
-from _room_cloud import generated_room
 from ggsd import geom
+from ggsd.synthetic.mesh import sample_surface
+from ggsd.synthetic.rooms import box_room_mesh
+
+
+def generated_room(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 3) float64 area-uniform samples of the SYNTHETIC 6 × 5 × 3 m box room, metres."""
+    return sample_surface(*box_room_mesh(1_000), n, rng)[0]
 
 
 def best_of(fn, repeats: int) -> float:

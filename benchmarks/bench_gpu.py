@@ -7,7 +7,7 @@ kernel offset) and the new one (maps built on the GPU, grouped convolution) side
 On a machine where ggsd is not installed, run it from a checkout with the built extension
 (``python/ggsd/_geom.abi3.so``) and ``PYTHONPATH=python``.
 
-Data: ``--rooms`` generated rooms (``ggsd.data.synthetic``; 200k surface points ≈ 145k voxels at
+Data: ``--rooms`` generated rooms (``ggsd.synthetic.rooms``; 200k surface points ≈ 145k voxels at
 2 cm each, ScanNet-size) in OpenScene's layout: scene files, fused teacher features (float16,
 512-d, a chunk of ``--chunk`` points per scene as in OpenScene's training files), VCCS
 superpoints at the paper's parameters, and a text-embedding file. Nothing is downloaded.
@@ -60,9 +60,9 @@ from ggsd.data.openscene import (
     write_scene_3d,
     write_superpoints,
 )
-from ggsd.data.synthetic import generate_indoor_scene
 from ggsd.nn import functional as conv_functional
 from ggsd.nn.functional import count_flops
+from ggsd.synthetic.rooms import generate_indoor_scene
 from ggsd.text import write_embedding_file
 from ggsd.train import distributed, engine
 from ggsd.train.batch import collate

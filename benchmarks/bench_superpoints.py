@@ -19,15 +19,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _rooms
 from ggsd import geom
+from ggsd.synthetic.rooms import furnished_room_cloud
+from ggsd.synthetic.streets import box_street_sweep
 
 # PCL 1.13 SupervoxelClustering on a 200k-point generated room at the paper's parameters,
 # measured earlier on this machine (quoted from the issue; PCL is not installed here).
@@ -78,7 +76,7 @@ def main(argv=None) -> int:
     def row(task, impl, ms, ratio="", k="", pur="", unl="", note=""):
         rows.append((task, impl, ms, ratio, k, pur, unl, note))
 
-    room = _rooms.room(200_000, seed=0)
+    room = furnished_room_cloud(200_000, seed=0)
     pcl = PCL_REFERENCE
     row(
         "VCCS, 200k room",
@@ -142,7 +140,7 @@ def main(argv=None) -> int:
     else:
         row("normals, 200k", "ggsd estimate_normals", f"{ms_ours:.0f}")
 
-    sweep = _rooms.lidar_sweep(35_000, seed=0)
+    sweep = box_street_sweep(35_000, seed=0)
     threshold, cluster_radius, iterations = 0.2, 0.2, 1000
     ms_ours, ids = best_time(
         lambda: geom.outdoor_superpoints(

@@ -62,8 +62,8 @@ def test_checkpoint_with_4_kib_overwritten_is_refused(tmp_path: Path) -> None:
 
 
 def test_cli_predict_on_a_damaged_checkpoint_fails_naming_it(tmp_path: Path, capsys) -> None:
-    from ggsd.data.synthetic import generate_indoor_scene
     from ggsd.render import write_ply
+    from ggsd.synthetic.rooms import generate_indoor_scene
 
     path = _write(tmp_path / "last.pt")
     _overwrite_middle(path)

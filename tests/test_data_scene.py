@@ -102,7 +102,7 @@ def test_estimate_normals_plane_and_sphere(rng: np.random.Generator) -> None:
 
 def test_estimate_normals_agree_with_open3d(o3d) -> None:
     from ggsd.data.scene import estimate_normals
-    from ggsd.data.synthetic import generate_indoor_scene
+    from ggsd.synthetic.rooms import generate_indoor_scene
 
     s = generate_indoor_scene(5, 30_000)
     ours = estimate_normals(s.points, 0.1)

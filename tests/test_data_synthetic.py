@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ggsd.data import synthetic as G
 from ggsd.data.labels import NYU40, SCANNET20
 from ggsd.errors import ConfigError
+from ggsd.synthetic import mesh, rooms
 
 
-def _same(a: G.SyntheticScene, b: G.SyntheticScene) -> bool:
+def _same(a: mesh.SyntheticScene, b: mesh.SyntheticScene) -> bool:
     return all(
         np.array_equal(getattr(a, f), getattr(b, f))
         for f in (
@@ -27,9 +27,9 @@ def _same(a: G.SyntheticScene, b: G.SyntheticScene) -> bool:
 
 
 def test_indoor_deterministic_and_seed_dependent() -> None:
-    a = G.generate_indoor_scene(3, 5000)
-    assert _same(a, G.generate_indoor_scene(3, 5000))
-    assert not _same(a, G.generate_indoor_scene(4, 5000))
+    a = rooms.generate_indoor_scene(3, 5000)
+    assert _same(a, rooms.generate_indoor_scene(3, 5000))
+    assert not _same(a, rooms.generate_indoor_scene(4, 5000))
     assert a.name == "synthetic_indoor_3"
 
 
@@ -37,7 +37,7 @@ def test_indoor_classes_and_geometry() -> None:
     seen_nyu: set[int] = set()
     seen_20: set[int] = set()
     for seed in range(8):
-        s = G.generate_indoor_scene(seed, 20_000)
+        s = rooms.generate_indoor_scene(seed, 20_000)
         assert s.points.shape == (20_000, 3) and s.points.dtype == np.float32
         assert s.colors.min() >= 0 and s.colors.max() <= 1
         np.testing.assert_allclose(np.linalg.norm(s.normals, axis=1), 1, atol=1e-5)
@@ -62,7 +62,7 @@ def test_indoor_classes_and_geometry() -> None:
 
 
 def test_indoor_points_on_their_faces() -> None:
-    s = G.generate_indoor_scene(1, 3000)
+    s = rooms.generate_indoor_scene(1, 3000)
     # Independent check: each floor point sits at z = 0 with normal +z; wall points face inwards.
     floor = s.labels == SCANNET20.class_index("floor")
     np.testing.assert_allclose(s.points[floor, 2], 0, atol=1e-6)
@@ -75,27 +75,29 @@ def test_indoor_points_on_their_faces() -> None:
 
 
 def test_indoor_nyu40_label_space() -> None:
-    s = G.generate_indoor_scene(2, 4000, label_set="nyu40")
+    s = rooms.generate_indoor_scene(2, 4000, label_set="nyu40")
     np.testing.assert_array_equal(s.face_labels, s.face_dataset_ids - 1)  # NYU40 id − 1
     assert set(np.unique(s.labels).tolist()) <= set(np.unique(s.face_labels).tolist())
     ceiling = NYU40.class_index("ceiling")
     assert (s.labels == ceiling).any()
     with pytest.raises(ConfigError):
-        G.generate_indoor_scene(0, 10, label_set="coco")
+        rooms.generate_indoor_scene(0, 10, label_set="coco")
 
 
 def test_visible_sampling_drops_hidden_surfaces() -> None:
     # A unit cube resting on a 4 × 4 m floor, seen from one eye above a floor corner: the cube's
     # bottom, the floor under it and the faces turned away from the eye are hidden.
-    cube = G._MeshBuilder()
-    cube.quad(np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]]), G.FLOOR, np.ones(3), 0)
-    cube.box((0, 0, 0), (1, 1, 1), G.CABINET, np.ones(3), 1)
+    cube = mesh.MeshBuilder()
+    cube.quad(
+        np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]]), rooms.FLOOR, np.ones(3), 0
+    )
+    cube.box((0, 0, 0), (1, 1, 1), rooms.CABINET, np.ones(3), 1)
     vertices, faces, ids, _, _ = cube.build()
     eye = np.array([[-1.9, -1.9, 2.5]])
     rng = np.random.default_rng(0)
-    points, face, _ = G.sample_visible_surface(vertices, faces, 4000, eye, rng)
+    points, face, _ = mesh.sample_visible_surface(vertices, faces, 4000, eye, rng)
     assert points.shape == (4000, 3)
-    on_cube = ids[face] == G.CABINET
+    on_cube = ids[face] == rooms.CABINET
     # Independent oracle: only the cube faces x = 0, y = 0 and z = 1 face the eye (up to the
     # test's 1 cm tolerance at their edges).
     p = points[on_cube]
@@ -108,30 +110,30 @@ def test_visible_sampling_drops_hidden_surfaces() -> None:
 
     assert not under_cube(points).any()
     # Without the visibility test, the floor under the cube and the cube's bottom are sampled.
-    everything = G.sample_surface(vertices, faces, 4000, np.random.default_rng(0))[0]
+    everything = mesh.sample_surface(vertices, faces, 4000, np.random.default_rng(0))[0]
     assert under_cube(everything).sum() > 50
     with pytest.raises(ConfigError, match="eyes"):
-        G.sample_visible_surface(vertices, faces, 10, np.zeros((0, 3)), rng)
+        mesh.sample_visible_surface(vertices, faces, 10, np.zeros((0, 3)), rng)
     with pytest.raises(Exception, match="eyes"):
-        G.sample_visible_surface(vertices, faces, 10, np.array([[0.0, np.nan, 1.0]]), rng)
+        mesh.sample_visible_surface(vertices, faces, 10, np.array([[0.0, np.nan, 1.0]]), rng)
     with pytest.raises(Exception, match="eyes"):
-        G.sample_visible_surface(vertices, faces, 10, np.zeros((2, 2)), rng)
+        mesh.sample_visible_surface(vertices, faces, 10, np.zeros((2, 2)), rng)
     # From inside the cube only its 6 m² of the 22 m² are in sight: one round of 2N candidates
     # cannot give N visible points.
     with pytest.raises(ConfigError, match="visible"):
-        G.sample_visible_surface(
+        mesh.sample_visible_surface(
             vertices, faces, 1000, np.array([[0.5, 0.5, 0.5]]), rng, max_rounds=1
         )
 
 
 def test_scanned_room_has_almost_no_hidden_object_bottoms() -> None:
-    def bottoms(scene: G.SyntheticScene) -> int:
+    def bottoms(scene: mesh.SyntheticScene) -> int:
         # Points of objects (not floor) on the floor plane, facing down: never seen by a scan.
         obj = scene.labels != SCANNET20.class_index("floor")
         return int((obj & (scene.points[:, 2] < 1e-4) & (scene.normals[:, 2] < -0.9)).sum())
 
-    full = G.generate_indoor_scene(5, 20_000, scanned=False)
-    scanned = G.generate_indoor_scene(5, 20_000)
+    full = rooms.generate_indoor_scene(5, 20_000, scanned=False)
+    scanned = rooms.generate_indoor_scene(5, 20_000)
     # What is left lies within the 1 cm line-of-sight tolerance of a visible edge.
     assert bottoms(full) > 200
     assert bottoms(scanned) < bottoms(full) / 10

@@ -11,9 +11,9 @@ from plyfile import PlyData
 
 from ggsd.cli import main
 from ggsd.config import load_config
-from ggsd.data.synthetic import generate_indoor_scene
 from ggsd.eval.evaluate import evaluate
 from ggsd.predict import Segmenter
+from ggsd.synthetic.rooms import generate_indoor_scene
 from ggsd.text import EmbeddingFile
 from ggsd.train.checkpoint import load_model
 from ggsd.train.engine import train

@@ -5,16 +5,14 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ggsd import geom
 from ggsd.errors import GeomError, ShapeError
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import _rooms
+from ggsd.synthetic.rooms import FLOOR, furnished_room_cloud
+from ggsd.synthetic.streets import box_street_sweep
 
 
 def canonical(ids):
@@ -49,12 +47,12 @@ def purity(ids, labels):
 
 @pytest.fixture(scope="module")
 def big_room():
-    return _rooms.room(200_000, seed=0)
+    return furnished_room_cloud(200_000, seed=0)
 
 
 @pytest.fixture(scope="module")
 def small_room():
-    return _rooms.room(40_000, size=(3.0, 2.5, 2.4), seed=1)
+    return furnished_room_cloud(40_000, size=(3.0, 2.5, 2.4), seed=1)
 
 
 class TestEuclideanClusters:
@@ -288,7 +286,7 @@ class TestVccs:
         # points before they were flattened: at 4 cm, supervoxels at the walls mix classes).
         points = small_room.points.copy()
         flat = np.zeros(len(points), bool)
-        flat[np.flatnonzero(small_room.labels == _rooms.FLOOR)[:500]] = True
+        flat[np.flatnonzero(small_room.labels == FLOOR)[:500]] = True
         points[flat, 2] = 0.0
         ids = geom.vccs(points, small_room.colors, voxel_size=0.04)
         voxel = geom.voxelize(points, 0.04).inverse
@@ -298,7 +296,7 @@ class TestVccs:
         assert len(pairs) == len(np.unique(voxel[shared]))  # one id per voxel
         table = np.zeros((ids.max() + 1, small_room.labels.max() + 1), np.int64)
         np.add.at(table, (ids, small_room.labels), 1)
-        assert (table.argmax(axis=1)[ids[flat]] == _rooms.FLOOR).mean() > 0.75
+        assert (table.argmax(axis=1)[ids[flat]] == FLOOR).mean() > 0.75
 
     def test_color_ranges_give_the_same_result(self, small_room):
         rgb = small_room.colors
@@ -356,7 +354,7 @@ class TestVccs:
 
         points = np.zeros((2, 3), np.float32)
         with pytest.raises(GeomError, match="colors"):
-            _geom.vccs(
+            _geom.supervoxels(
                 points,
                 np.full((2, 3), 5.0, np.float32),
                 voxel_size=0.02,
@@ -370,7 +368,7 @@ class TestVccs:
 
 class TestOutdoorSuperpoints:
     def test_matches_plane_plus_clusters(self):
-        scene = _rooms.lidar_sweep(20_000, seed=2)
+        scene = box_street_sweep(20_000, seed=2)
         ids = geom.outdoor_superpoints(scene.points)
         fit = geom.ransac_plane(scene.points)
         assert (ids[fit.inliers] == 0).all()

@@ -25,8 +25,6 @@ from ggsd.data.openscene import (
     superpoints_path,
     write_scene_3d,
 )
-from ggsd.data.synthetic import generate_indoor_scene
-from ggsd.data.synthetic_lidar import LidarSpec, generate_outdoor_scene
 from ggsd.errors import ConfigError, DataError
 from ggsd.prepare import (
     dataset_tasks,
@@ -35,6 +33,9 @@ from ggsd.prepare import (
     prepare_scene,
     shard_tasks,
 )
+from ggsd.synthetic.lidar import LidarSpec
+from ggsd.synthetic.rooms import generate_indoor_scene
+from ggsd.synthetic.streets import generate_outdoor_scene
 
 DATASET = "synthetic"
 

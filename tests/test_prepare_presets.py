@@ -24,7 +24,6 @@ from ggsd.data.openscene import (
     superpoints_path,
     write_scene_3d,
 )
-from ggsd.data.synthetic import generate_indoor_scene
 from ggsd.errors import ConfigError
 from ggsd.prepare import (
     FUSION_PRESETS,
@@ -33,6 +32,7 @@ from ggsd.prepare import (
     preset_for_dataset,
     resolve_preset,
 )
+from ggsd.synthetic.rooms import generate_indoor_scene
 
 NAME = "room"
 SIZE = (48, 64)  # (height, width) of the generated frames

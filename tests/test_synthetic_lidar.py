@@ -12,21 +12,18 @@ from ggsd import geom
 from ggsd.config import load_config
 from ggsd.data.labels import NUSCENES16
 from ggsd.data.openscene import OpenSceneDataset, read_superpoints, superpoints_path
-from ggsd.data.synthetic_lidar import (
-    DATASET,
-    OUTDOOR_VOCABULARY,
-    TEACHER,
-    VOCABULARY_TO_CLASS,
-    LidarSpec,
-    camera_rig,
-    generate_outdoor_scene,
-    lidar_sweep,
-    outdoor_teacher,
-    write_synthetic_outdoor_dataset,
-)
-from ggsd.data.synthetic_teacher import SimulatedTeacher, TeacherNoise
 from ggsd.errors import ConfigError
 from ggsd.eval.evaluate import evaluate
+from ggsd.synthetic.dataset import OUTDOOR_DATASET as DATASET
+from ggsd.synthetic.dataset import TEACHER, write_synthetic_outdoor_dataset
+from ggsd.synthetic.lidar import LidarSpec, lidar_sweep
+from ggsd.synthetic.streets import (
+    OUTDOOR_VOCABULARY,
+    VOCABULARY_TO_CLASS,
+    camera_rig,
+    generate_outdoor_scene,
+)
+from ggsd.synthetic.teacher import SimulatedTeacher, TeacherNoise, outdoor_teacher
 from ggsd.text import MiniLMTextEncoder
 from ggsd.train.checkpoint import load_model
 from ggsd.train.engine import train
@@ -128,7 +125,7 @@ def test_camera_rig_surrounds_the_ego() -> None:
 
 
 def test_outdoor_teacher_renders_sky_and_street(encoder: MiniLMTextEncoder) -> None:
-    from ggsd.data.synthetic_teacher import render_frame
+    from ggsd.synthetic.teacher import render_frame
 
     scene = generate_outdoor_scene(0, lidar=SMALL)
     caster = geom.MeshRaycaster(scene.mesh_vertices, scene.mesh_faces)

@@ -10,15 +10,11 @@ import pytest
 from ggsd import geom
 from ggsd.config import load_config
 from ggsd.data.openscene import OpenSceneDataset
-from ggsd.data.synthetic import generate_indoor_scene
-from ggsd.data.synthetic_teacher import (
-    SimulatedTeacher,
-    TeacherNoise,
-    look_at,
-    render_frames,
-    write_synthetic_dataset,
-)
 from ggsd.eval.evaluate import evaluate
+from ggsd.synthetic.dataset import write_synthetic_dataset
+from ggsd.synthetic.mesh import look_at
+from ggsd.synthetic.rooms import generate_indoor_scene
+from ggsd.synthetic.teacher import SimulatedTeacher, TeacherNoise, render_frames
 from ggsd.text import MiniLMTextEncoder
 
 CLEAN = TeacherNoise(0, 3, 0, 0, 0, 0, 0, 0, 0)

@@ -17,7 +17,7 @@ from ggsd.data.openscene import (
     write_scene_3d,
     write_superpoints,
 )
-from ggsd.data.synthetic import generate_indoor_scene
+from ggsd.synthetic.rooms import generate_indoor_scene
 from ggsd.text import write_embedding_file
 
 DIM = 16

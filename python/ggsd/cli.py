@@ -122,13 +122,14 @@ def _run_synthetic(args: argparse.Namespace) -> int:
         "progress": not args.quiet,
     }
     if args.kind == "indoor":
-        from ggsd.data.synthetic_teacher import write_synthetic_dataset
+        from ggsd.synthetic.dataset import write_synthetic_dataset
 
         written = write_synthetic_dataset(
             args.output, MiniLMTextEncoder(), num_points=args.points, **common
         )
     else:
-        from ggsd.data.synthetic_lidar import LidarSpec, write_synthetic_outdoor_dataset
+        from ggsd.synthetic.dataset import write_synthetic_outdoor_dataset
+        from ggsd.synthetic.lidar import LidarSpec
 
         lidar = LidarSpec(azimuth_steps=args.azimuth_steps)
         written = write_synthetic_outdoor_dataset(

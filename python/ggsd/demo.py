@@ -1,7 +1,7 @@
 """``ggsd demo``: the whole method on a SYNTHETIC benchmark, on CPU, in minutes.
 
 1. Writes a synthetic indoor dataset in the OpenScene layout (generated rooms, a simulated 2D
-   teacher fused onto the points, VCCS superpoints): :mod:`ggsd.data.synthetic_teacher`.
+   teacher fused onto the points, VCCS superpoints): :mod:`ggsd.synthetic.dataset`.
 2. Trains the rows of the paper's Table 4 with the real training engine:
 
    * *pixel-point distillation* (OpenScene): ``L_p`` only, for the stage-1 epochs;
@@ -136,7 +136,7 @@ def run_demo(
     ``resume``: keep each run of an earlier (killed or finished) demo in this folder whose saved
     config is this run's, and continue it from its last checkpoint; other runs start afresh.
     """
-    from ggsd.data.synthetic_teacher import write_synthetic_dataset
+    from ggsd.synthetic.dataset import write_synthetic_dataset
     from ggsd.text import MiniLMTextEncoder
 
     start = time.perf_counter()

@@ -1,8 +1,7 @@
-"""Datasets: label sets, the Scene record, dataset readers and SYNTHETIC scenes.
+"""Datasets: label sets, the Scene record and dataset readers.
 
 Submodules: :mod:`ggsd.data.labels`, :mod:`ggsd.data.scene`, :mod:`ggsd.data.openscene`,
-:mod:`ggsd.data.scannet`, :mod:`ggsd.data.synthetic` (rooms), :mod:`ggsd.data.synthetic_teacher`,
-:mod:`ggsd.data.synthetic_lidar` (streets).
+:mod:`ggsd.data.scannet`. The SYNTHETIC scenes are in :mod:`ggsd.synthetic`.
 """
 
 from ggsd.data.labels import PROMPT_TEMPLATE, LabelSet, get_label_set
