@@ -228,10 +228,14 @@ def _make_group(
     pad_out = torch.full((size,), kmap.num_out, dtype=first.dtype, device=first.device)
     parts_in, parts_out = [], []
     for (_, in_rows, out_rows), n in zip(members, counts):
-        parts_in += [in_rows, pad_in[: size - n]]
+        parts_in += [in_rows.to(first.dtype), pad_in[: size - n]]
         parts_out += [out_rows.to(first.dtype), pad_out[: size - n]]
     offsets = tuple(p[0] for p in members)
-    small = torch.tensor([offsets, counts], dtype=torch.int64, device=first.device)  # one copy
+    # One small host-to-device copy, from page-locked memory so that it does not wait for the
+    # device's queue (a pageable copy would synchronize the stream).
+    cuda = first.device.type == "cuda"
+    small = torch.tensor([offsets, counts], dtype=torch.int64, pin_memory=cuda)
+    small = small.to(first.device, non_blocking=True)
     return _Group(
         offsets,
         counts,
