@@ -172,14 +172,14 @@ class TestFuse:
         points, views = scene
         acc = fusion.FusionAccumulator(len(points), 5)
         p = geom.project_points(points, K, views[0].world_to_camera, SIZE, depth=views[0].depth)
-        acc.add(p, views[0].features)
-        before = acc.result(np.float32)
+        acc.add_view(p, views[0].features)
+        before = acc.means(np.float32)
         hwc = np.ascontiguousarray(views[0].features.transpose(1, 2, 0))
         hwc[..., 3] = np.nan
         with pytest.raises(GeomError, match="channel 3"):
-            acc.add(p, hwc.transpose(2, 0, 1))
+            acc.add_view(p, hwc.transpose(2, 0, 1))
         with pytest.raises(GeomError, match="channel 3"):
-            acc.add_from_camera(
+            acc.add_view_from_camera(
                 points,
                 K,
                 views[0].world_to_camera,
@@ -187,7 +187,7 @@ class TestFuse:
                 hwc.transpose(2, 0, 1),
                 depth=views[0].depth,
             )
-        after = acc.result(np.float32)
+        after = acc.means(np.float32)
         assert acc.num_views == 1
         np.testing.assert_array_equal(after.features, before.features)
         np.testing.assert_array_equal(after.counts, before.counts)
@@ -535,15 +535,15 @@ class TestFusionAccumulator:
         )
         assert p.num_visible > 10
         acc = fusion.FusionAccumulator(len(points), 5)
-        acc.add(dataclasses.replace(p, visible=np.zeros(len(points), bool)), view.features)
-        assert acc.num_views == 1 and not acc.result(np.float32).mask.any()
+        acc.add_view(dataclasses.replace(p, visible=np.zeros(len(points), bool)), view.features)
+        assert acc.num_views == 1 and not acc.means(np.float32).mask.any()
         # Half of the visible points hidden: exactly those are not fused; their pixels (still
         # inside the image) do not matter.
         hidden = p.visible.copy()
         hidden[np.flatnonzero(p.visible)[::2]] = False
         acc = fusion.FusionAccumulator(len(points), 5)
-        acc.add(dataclasses.replace(p, visible=hidden), view.features)
-        np.testing.assert_array_equal(acc.result(np.float32).mask, hidden)
+        acc.add_view(dataclasses.replace(p, visible=hidden), view.features)
+        np.testing.assert_array_equal(acc.means(np.float32).mask, hidden)
         # A visible point at a pixel outside the image is an error naming it.
         first = int(np.flatnonzero(p.visible)[0])
         for pixel in [(-5, 3), (3, -1), (SIZE[0], 0), (0, SIZE[1])]:
@@ -551,17 +551,15 @@ class TestFusionAccumulator:
             pixels[first] = pixel
             bad = dataclasses.replace(p, pixels=pixels)
             with pytest.raises(GeomError, match=rf"row {first} = \({pixel[0]}, {pixel[1]}\)"):
-                acc.add(bad, view.features)
+                acc.add_view(bad, view.features)
         assert acc.num_views == 1
         with pytest.raises(TypeError, match="visible must be a bool array"):
-            acc.add(dataclasses.replace(p, visible=p.visible.astype(np.int8)), view.features)
+            acc.add_view(dataclasses.replace(p, visible=p.visible.astype(np.int8)), view.features)
         with pytest.raises(ShapeError, match="visible"):
-            acc.add(dataclasses.replace(p, visible=p.visible[:-1]), view.features)
+            acc.add_view(dataclasses.replace(p, visible=p.visible[:-1]), view.features)
 
     def test_options_are_type_checked(self, scene):
         points, _ = scene
-        with pytest.raises(TypeError, match="staged must be a bool"):
-            fusion.FusionAccumulator(len(points), 5, staged=1)
         with pytest.raises(TypeError, match="channels must be an int"):
             fusion.FusionAccumulator(len(points), True)
         # fuse checks its options before reading any view.
@@ -579,36 +577,32 @@ class TestFusionAccumulator:
         points, views = scene
         acc = fusion.FusionAccumulator(len(points), 5)
         with pytest.raises(GeomError, match="at least one view"):
-            acc.result()
+            acc.means()
         for view in views:
             p = geom.project_points(
                 points, view.intrinsics, view.world_to_camera, view.image_size, depth=view.depth
             )
-            acc.add(p, view.features)
-            bad = view.features.copy()
-            bad[:] = np.inf
-            if p.num_visible:
-                with pytest.raises(GeomError, match="finite"):
-                    acc.add(p, bad)
+            acc.add_view(p, view.features)
             with pytest.raises(ShapeError):
-                acc.add(p, view.features[:4])
+                acc.add_view(p, view.features[:4])
         assert acc.num_views == len(views)
-        got = acc.result(np.float32)
+        got = acc.means(np.float32)
         want = fusion.fuse(points, views, dtype=np.float32)
         np.testing.assert_array_equal(got.features, want.features)
         np.testing.assert_array_equal(got.mask, want.mask)
         np.testing.assert_array_equal(got.counts, want.counts)
 
     @pytest.mark.parametrize("dtype", [np.float16, np.float32])
-    def test_consumed_result_is_bitwise_the_result_and_uses_it_up(self, scene, dtype):
+    def test_taken_means_are_bitwise_the_means_and_use_it_up(self, scene, dtype):
         points, views = scene
         acc = fusion.FusionAccumulator(len(points), 5)  # odd C: halves straddle words
         for view in views:
-            acc.add_from_camera(
+            acc.add_view_from_camera(
                 points, view.intrinsics, view.world_to_camera, SIZE, view.features, depth=view.depth
             )
-        want = acc.result(dtype)
-        got = acc.result(dtype, consume=True)
+        want = acc.means(dtype)
+        assert acc.means(dtype).features.tobytes() == want.features.tobytes()  # goes on
+        got = acc.take_means(dtype)
         assert got.features.dtype == dtype and got.features.shape == want.features.shape
         bits = np.uint16 if dtype == np.float16 else np.uint32
         np.testing.assert_array_equal(got.features.view(bits), want.features.view(bits))
@@ -617,19 +611,22 @@ class TestFusionAccumulator:
         assert got.num_views == len(views)
         view = views[0]
         with pytest.raises(GeomError, match="create a new accumulator"):
-            acc.add_from_camera(points, view.intrinsics, view.world_to_camera, SIZE, view.features)
-        with pytest.raises(GeomError, match="create a new accumulator"):
-            acc.result(dtype)
+            acc.add_view_from_camera(
+                points, view.intrinsics, view.world_to_camera, SIZE, view.features
+            )
+        for again in (acc.means, acc.take_means):
+            with pytest.raises(GeomError, match="create a new accumulator"):
+                again(dtype)
 
     @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
-    def test_add_from_camera_is_bitwise_add_of_the_projection(self, scene, sampling):
+    def test_add_view_from_camera_is_bitwise_add_view_of_the_projection(self, scene, sampling):
         points, views = scene
         one_call = fusion.FusionAccumulator(len(points), 5)
         two_steps = fusion.FusionAccumulator(len(points), 5)
         options = {"depth_scale": 1200.0, "relative_depth_tolerance": 0.3, "border": 3}
         for index, view in enumerate(views):
             depth = view.depth if index % 2 else None  # with and without the occlusion test
-            one_call.add_from_camera(
+            one_call.add_view_from_camera(
                 points.tolist() if index == 0 else points,  # coerced like project_points
                 view.intrinsics,
                 view.world_to_camera,
@@ -642,35 +639,26 @@ class TestFusionAccumulator:
             p = geom.project_points(
                 points, view.intrinsics, view.world_to_camera, SIZE, depth=depth, **options
             )
-            two_steps.add(p, view.features, sampling=sampling)
-        got, want = one_call.result(np.float32), two_steps.result(np.float32)
+            two_steps.add_view(p, view.features, sampling=sampling)
+        got, want = one_call.means(np.float32), two_steps.means(np.float32)
         np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
         np.testing.assert_array_equal(got.mask, want.mask)
         np.testing.assert_array_equal(got.counts, want.counts)
 
-    def test_unstaged_equals_staged_and_a_non_finite_feature_closes_it(self, scene):
+    def test_a_non_finite_channels_first_feature_closes_it(self, scene):
         points, views = scene
-        staged = fusion.FusionAccumulator(len(points), 5)
-        unstaged = fusion.FusionAccumulator(len(points), 5, staged=False)
-        assert staged.staged and not unstaged.staged
-        for view in views:
-            for acc in (staged, unstaged):
-                acc.add_from_camera(
-                    points, K, view.world_to_camera, SIZE, view.features, depth=view.depth
-                )
-        want, got = staged.result(np.float32), unstaged.result(np.float32)
-        np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
-        np.testing.assert_array_equal(got.counts, want.counts)
+        acc = fusion.FusionAccumulator(len(points), 5)
+        acc.add_view_from_camera(points, K, views[0].world_to_camera, SIZE, views[0].features)
         bad = views[0].features.copy()
         bad[2] = np.nan
         with pytest.raises(GeomError, match="channel 2"):
-            unstaged.add_from_camera(points, K, views[0].world_to_camera, SIZE, bad)
+            acc.add_view_from_camera(points, K, views[0].world_to_camera, SIZE, bad)
         with pytest.raises(GeomError, match="partly added"):
-            unstaged.result()
+            acc.means()
         with pytest.raises(GeomError, match="partly added"):
-            unstaged.add_from_camera(points, K, views[0].world_to_camera, SIZE, views[0].features)
-        with pytest.raises(TypeError, match="staged"):
-            fusion.FusionAccumulator(len(points), 5, staged="no")
+            acc.add_view_from_camera(points, K, views[0].world_to_camera, SIZE, views[0].features)
+        with pytest.raises(TypeError):
+            fusion.FusionAccumulator(len(points), 5, staged=False)  # the option is gone
 
     def test_point_blocks_give_the_array_result(self, scene):
         points, views = scene
@@ -680,17 +668,17 @@ class TestFusionAccumulator:
         culled = fusion.FusionAccumulator(len(points), 5)
         for view in views:
             for acc, p in ((plain, points), (culled, blocks)):
-                acc.add_from_camera(
+                acc.add_view_from_camera(
                     p, K, view.world_to_camera, SIZE, view.features, depth=view.depth, border=2
                 )
-        want, got = plain.result(np.float32), culled.result(np.float32)
+        want, got = plain.means(np.float32), culled.means(np.float32)
         np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
         np.testing.assert_array_equal(got.counts, want.counts)
         # fuse() culls from its second view on: the same as the plain accumulator.
         fused = fusion.fuse(points, views, border=2, dtype=np.float32)
         np.testing.assert_array_equal(fused.features.view(np.uint32), want.features.view(np.uint32))
         with pytest.raises(ShapeError, match="points"):
-            plain.add_from_camera(
+            plain.add_view_from_camera(
                 geom.PointBlocks(points[:-1]), K, views[0].world_to_camera, SIZE, views[0].features
             )
         bad = points.copy()
@@ -700,16 +688,16 @@ class TestFusionAccumulator:
         with pytest.raises(ShapeError, match="points"):
             geom.PointBlocks(points[:, :2])
 
-    def test_add_from_camera_bad_inputs_leave_it_unchanged(self, scene):
+    def test_add_view_from_camera_bad_inputs_leave_it_unchanged(self, scene):
         points, views = scene
         view = views[0]
         acc = fusion.FusionAccumulator(len(points), 5)
-        acc.add_from_camera(points, K, view.world_to_camera, SIZE, view.features)
-        before = acc.result(np.float32)
+        acc.add_view_from_camera(points, K, view.world_to_camera, SIZE, view.features)
+        before = acc.means(np.float32)
         bad_points = points.copy()
         bad_points[7, 1] = np.nan
+        # (A non-finite channels-first feature closes it instead: see the test above.)
         cases = [
-            (GeomError, "finite", {"features": np.full_like(view.features, np.inf)}),
             (GeomError, "points", {"points": bad_points}),
             (ShapeError, "points", {"points": points[:-1]}),
             (ShapeError, "features", {"features": view.features[:4]}),
@@ -728,10 +716,12 @@ class TestFusionAccumulator:
             options = {k: change.pop(k) for k in ("depth", "depth_scale") if k in change}
             arguments.update(change)
             with pytest.raises(error, match=match):
-                acc.add_from_camera(**arguments, **options)
+                acc.add_view_from_camera(**arguments, **options)
         with pytest.raises(ValueError, match="sampling"):
-            acc.add_from_camera(points, K, view.world_to_camera, SIZE, view.features, sampling="x")
-        after = acc.result(np.float32)
+            acc.add_view_from_camera(
+                points, K, view.world_to_camera, SIZE, view.features, sampling="x"
+            )
+        after = acc.means(np.float32)
         assert acc.num_views == 1
         np.testing.assert_array_equal(after.features, before.features)
         np.testing.assert_array_equal(after.counts, before.counts)

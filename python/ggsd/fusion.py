@@ -45,7 +45,6 @@ import numpy as np
 from ggsd import _geom
 from ggsd._types import PathLike
 from ggsd._validate import (
-    boolean,
     check_shape,
     float_array,
     int_array,
@@ -180,40 +179,34 @@ class FusionAccumulator:
     """Streaming fusion state: per-point sums of teacher features and view counts (Rust).
 
     Memory is O(points × channels) whatever the number of views; :func:`fuse` is a loop over
-    this class. Not picklable (it holds native state); its :meth:`result` is.
+    this class: :meth:`add_view` or :meth:`add_view_from_camera` per view, then :meth:`means`
+    or :meth:`take_means`. Not picklable (it holds native state); its results are.
+
+    Errors leave the accumulator unchanged, except a non-finite feature at a sampled pixel of a
+    (C, h, w) map (channels-first memory): views are read and added in cache-sized tiles, so it
+    is found once part of the view was added, and the accumulator then raises ``GeomError`` on
+    any further use (create a new one). Channels-last maps are checked before anything is added.
 
     Args:
         num_points: N, the points of the cloud.
         channels: C, the teacher's feature width.
-        staged: gather all of a (C, h, w) view's samples into a buffer before adding any (the
-            default): then every error, a non-finite feature at a sampled pixel included, leaves
-            the accumulator unchanged. ``False`` adds them in cache-sized tiles as they are
-            read: about 10% faster on 512-channel views and without that buffer (up to
-            N × C floats), but a non-finite feature is found only after part of the view was
-            added, and the accumulator then raises ``GeomError`` on any further use. For
-            callers that drop the accumulator on an error, as :func:`fuse` does. Results are
-            bitwise the same either way.
+
+    Raises:
+        MemoryError: the (N, C) float32 sums cannot be allocated.
     """
 
-    def __init__(self, num_points: int, channels: int, *, staged: bool = True) -> None:
-        # Sizes beyond memory raise MemoryError (from the native allocation, never an abort).
+    def __init__(self, num_points: int, channels: int) -> None:
         self._native = _geom.FusionAccumulator(
             positive_int("num_points", num_points, minimum=0, maximum=2**62),
             positive_int("channels", channels),
-            staged=boolean("staged", staged),
         )
-
-    @property
-    def staged(self) -> bool:
-        """Whether (C, h, w) views are staged (see the class docs)."""
-        return bool(self._native.staged)
 
     @property
     def num_views(self) -> int:
         """Views added so far."""
         return int(self._native.num_views)
 
-    def add(
+    def add_view(
         self,
         projection: Projection,
         features: Any,
@@ -237,7 +230,7 @@ class FusionAccumulator:
             ShapeError: wrong channels, aspect ratio or number of points.
             GeomError: a visible point's pixel outside the image, a non-finite feature at a
                 sampled pixel, negative weights. The accumulator is unchanged after an error
-                (unstaged: see the class docs).
+                (a non-finite feature: see the class docs).
             TypeError: ``projection.visible`` is not a bool array.
         """
         if sampling not in ("nearest", "bilinear"):
@@ -262,7 +255,7 @@ class FusionAccumulator:
             channels_last=channels_last,
         )
 
-    def add_from_camera(
+    def add_view_from_camera(
         self,
         points: Any,
         intrinsics: Any,
@@ -279,7 +272,7 @@ class FusionAccumulator:
     ) -> None:
         """Projects and adds one view in one native call (the GIL is released while it runs).
 
-        The same result as :meth:`add` of :func:`ggsd.geom.project_points`'s projection with
+        The same result as :meth:`add_view` of :func:`ggsd.geom.project_points`'s projection with
         these arguments, without the (N, 2) pixels in between; no weights (the paper's mean).
         :func:`fuse` uses it when there is no ``weighting``.
 
@@ -303,8 +296,8 @@ class FusionAccumulator:
         Raises:
             ShapeError: wrong shapes, channels or aspect ratio.
             GeomError: bad camera or depth arguments, non-finite points, a non-finite feature
-                at a sampled pixel. The accumulator is unchanged after an error (unstaged: see
-                the class docs).
+                at a sampled pixel. The accumulator is unchanged after an error (a non-finite
+                feature: see the class docs).
         """
         if sampling not in ("nearest", "bilinear"):
             raise ValueError(f"sampling must be 'nearest' or 'bilinear', got {sampling!r}")
@@ -340,34 +333,47 @@ class FusionAccumulator:
             **camera.options,
         )
 
-    def result(self, dtype: Any = np.float16, *, consume: bool = False) -> FusedFeatures:
-        """The mean features of the points seen so far (float16 or float32) and their mask.
+    def means(self, dtype: Any = np.float16) -> FusedFeatures:
+        """The mean features of the points seen so far and their mask; the accumulator goes on.
 
         Args:
-            dtype: float16 (OpenScene's files) or float32.
-            consume: write the result over the accumulator's own (N, C) float32 sums instead of
-                new memory (bitwise the same values). Faster for large scenes — a fresh result
-                array costs more to fault in than computing the means — but the accumulator is
-                then used up: adding views or taking another result raises ``GeomError``.
-                :func:`fuse` does this.
+            dtype: float16 (OpenScene's files; rounded in Rust, ties to even, exactly NumPy's
+                ``astype`` of the float32 means) or float32.
 
         Raises:
-            GeomError: no view was added; the accumulator was consumed.
+            GeomError: no view was added; the accumulator is closed.
         """
-        half = _out_dtype(dtype) == np.float16
-        mean: np.ndarray
-        if consume:
-            words, mask = self._native.take_means(half)
-            shape = (int(mask.sum()), int(self._native.channels))
-            values = words.view(np.float16) if half else words
-            mean = values[: shape[0] * shape[1]].reshape(shape)
-        elif half:
-            # Rounded in Rust (ties to even, exactly NumPy's astype), without an f32 copy.
-            bits, mask = self._native.finish_half()
-            mean = bits.view(np.float16)
+        if _out_dtype(dtype) == np.float16:
+            words, mask = self._native.means_f16()
+            mean = self._halves(words, mask)
         else:
-            mean, mask = self._native.finish()
+            mean, mask = self._native.means()
         return FusedFeatures(mean, mask, self._native.counts(), self.num_views)
+
+    def take_means(self, dtype: Any = np.float16) -> FusedFeatures:
+        """:meth:`means` written over the accumulator's own (N, C) float32 sums.
+
+        Bitwise the same values, without new memory: faster for large scenes (a fresh result
+        array costs more to fault in than computing the means), but the accumulator is used up:
+        adding views or taking another result raises ``GeomError``. :func:`fuse` does this.
+
+        Args:
+            dtype: float16 or float32 (see :meth:`means`).
+
+        Raises:
+            GeomError: no view was added; the accumulator is closed (or was taken).
+        """
+        if _out_dtype(dtype) == np.float16:
+            words, mask = self._native.take_means_f16()
+            mean = self._halves(words, mask)
+        else:
+            mean, mask = self._native.take_means()
+        return FusedFeatures(mean, mask, self._native.counts(), self.num_views)
+
+    def _halves(self, words: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """The (M, C) float16 view of the native packed half words (no copy)."""
+        shape = (int(np.count_nonzero(mask)), int(self._native.channels))
+        return words.view(np.float16)[: shape[0] * shape[1]].reshape(shape)
 
 
 def fuse(
@@ -452,8 +458,7 @@ def fuse(
         features = _feature_map(view.features, channels)
         if accumulator is None:
             channels = int(features.shape[0])
-            # Unstaged: an error ends the fusion and drops the accumulator anyway.
-            accumulator = FusionAccumulator(array.shape[0], channels, staged=False)
+            accumulator = FusionAccumulator(array.shape[0], channels)
         size = view.image_size
         if size is None:
             if view.depth is None:
@@ -465,7 +470,7 @@ def fuse(
             # see (built once, ~10 ms for 200k points; the same result).
             if index == 1:
                 blocks = PointBlocks(array)
-            accumulator.add_from_camera(
+            accumulator.add_view_from_camera(
                 array if blocks is None else blocks,
                 view.intrinsics,
                 view.world_to_camera,
@@ -503,10 +508,10 @@ def fuse(
             )
         elif weighting is not None:
             weights = weighting(projection, view)
-        accumulator.add(projection, features, sampling=sampling, weights=weights)
+        accumulator.add_view(projection, features, sampling=sampling, weights=weights)
     if accumulator is None:
         raise GeomError("views must contain at least one view, got none")
-    return accumulator.result(out_dtype, consume=True)
+    return accumulator.take_means(out_dtype)
 
 
 class FrameLike(Protocol):
@@ -647,7 +652,7 @@ class PrecomputedFeatures:
             if path.suffix == ".npy":
                 array = np.load(path, allow_pickle=False)
             else:
-                from ggsd.data.openscene import safe_load  # DataError for any unreadable file
+                from ggsd.io import safe_load  # DataError for any unreadable file
 
                 array = to_numpy(safe_load(path))
         except (OSError, ValueError, RuntimeError) as err:

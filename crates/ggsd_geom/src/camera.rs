@@ -508,7 +508,7 @@ fn project_chunk(
     for (index, coords) in coords.chunks(3 * BLOCK).enumerate() {
         let len = coords.len() / 3;
         // The arithmetic and the frustum test, branch-free and vectorised.
-        finite &= project_block(coords, camera, border, &mut block);
+        finite &= crate::simd::project_block(coords, camera, border, &mut block);
         // The points inside the image, listed without a branch per point (whether a point is
         // inside is unpredictable), then the depth test of those only.
         let mut count = 0;
@@ -541,7 +541,7 @@ fn project_chunk(
 /// One block's camera `z`, rounded pixel `(col, row)` and whether it lies in front of the
 /// camera and inside the image minus the border, as separate arrays (so that the arithmetic
 /// loop stores whole vectors).
-struct Projected {
+pub(crate) struct Projected {
     x: [f64; BLOCK],
     y: [f64; BLOCK],
     z: [f64; BLOCK],
@@ -563,37 +563,12 @@ impl Default for Projected {
     }
 }
 
-/// The arithmetic and frustum test of [`project_chunk`] for up to [`BLOCK`] points; whether
-/// all camera coordinates were finite.
-///
-/// With AVX2 detected at run time the same code is compiled for it (four `f64` lanes instead
-/// of two: the divisions dominate). Same operations in the same order, no fused multiply-adds
-/// (Rust never contracts `a * b + c`), so bitwise the same pixels as the baseline build.
-fn project_block(coords: &[f64], camera: &Camera, border: usize, out: &mut Projected) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: calling a `#[target_feature(enable = "avx2")]` function is sound exactly when
-        // the CPU supports AVX2, which was checked just above; the function has no other
-        // requirement (it is the safe loop below, compiled with AVX2 enabled).
-        #[allow(unsafe_code)]
-        unsafe {
-            return project_block_avx2(coords, camera, border, out);
-        }
-    }
-    project_block_portable(coords, camera, border, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn project_block_avx2(coords: &[f64], camera: &Camera, border: usize, out: &mut Projected) -> bool {
-    project_block_portable(coords, camera, border, out)
-}
-
-// Always inlined, so that in `project_block_avx2` the loops are compiled with AVX2. The tests
+// Always inlined, so that in `crate::simd::project_block`'s AVX2 build the loops are compiled
+// with AVX2. The tests
 // use `&` on purpose: lazy `&&` would be a branch per point and stop the vectorisation.
 #[allow(clippy::inline_always, clippy::needless_bitwise_bool)]
 #[inline(always)]
-fn project_block_portable(
+pub(crate) fn project_block_portable(
     coords: &[f64],
     camera: &Camera,
     border: usize,

@@ -6,7 +6,7 @@
 //! Entry points:
 //! * [`voxelize`], [`downsample`]: voxel hashing of (batched) point clouds.
 //! * [`kernel_map`], [`transposed_kernel_map`], [`kernel_offsets`]: sparse-convolution maps.
-//! * [`vccs`] (indoor), [`ransac_plane`] + [`euclidean_clusters`] = [`outdoor_superpoints`]
+//! * [`supervoxels`] (VCCS, indoor), [`ransac_plane`] + [`euclidean_clusters`] = [`outdoor_superpoints`]
 //!   (outdoor): superpoints; [`estimate_normals`]: PCA normals.
 //!
 //! Conventions: points are `(N, 3)` row-major slices in metres; voxel coordinates are `(M, 4)`
@@ -18,6 +18,7 @@ pub mod hash;
 pub mod kernel_map;
 mod memory;
 pub mod parallel;
+mod simd;
 mod sort;
 #[cfg(test)]
 mod test_rng;
@@ -33,10 +34,12 @@ pub mod fusion;
 pub mod mesh;
 pub mod point_blocks;
 pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
-pub use fusion::Layout;
-pub use fusion::{view_weights, FeatureMap, Fused, FusionAccumulator, Sampling, ViewWeighting};
+pub use fusion::{
+    view_weights, FeatureMap, Fused, FusedHalf, FusionAccumulator, Layout, Sampling, ViewWeighting,
+};
 pub use mesh::{DepthRender, MeshRaycaster, RayHits};
 pub use point_blocks::PointBlocks;
+pub use simd::f32_to_f16_bits;
 
 pub use error::{GeomError, Result};
 pub use kernel_map::{kernel_map, kernel_offsets, transposed_kernel_map, KernelMap};
@@ -52,4 +55,4 @@ pub mod vccs;
 pub use cluster::{euclidean_clusters, outdoor_superpoints, OutdoorSuperpoints};
 pub use normals::estimate_normals;
 pub use ransac::{ransac_plane, PlaneFit};
-pub use vccs::{vccs, Supervoxels, VccsParams};
+pub use vccs::{supervoxels, Supervoxels, VccsParams};

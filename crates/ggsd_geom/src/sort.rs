@@ -3,10 +3,9 @@
 /// Sorts `items` by `key(item) < keys`, stably, with an LSD radix sort of 11-bit digits
 /// (two passes for maps up to 2²² pixels); `scratch` is reused between calls.
 ///
-/// The fusion sorts each view's samples by pixel (10k samples of a 76,800-pixel map in the
-/// benchmark): a comparison sort, or a counting sort over all pixels (its prefix sum over the
-/// pixels), each took ~0.4 ms of a view's ~12 ms on the calling thread; with this sort the
-/// whole sample preparation takes 0.22 ms.
+/// The fusion sorts each view's samples by pixel: typically far fewer samples than pixels, where
+/// a comparison sort costs `O(M log M)` and a counting sort a prefix sum over all pixels, while
+/// two passes over the samples cost `O(M)` (measurements: `docs/benchmarks.md`).
 pub(crate) fn radix_sort<T: Copy>(
     items: &mut Vec<T>,
     key: impl Fn(&T) -> usize,

@@ -1,7 +1,8 @@
 //! VCCS supervoxels (Papon et al., CVPR 2013) as PCL's `SupervoxelClustering` runs them, with
 //! every point labelled.
 //!
-//! Entry point: [`vccs`]. The steps, and where ggsd departs from PCL 1.13 (on purpose):
+//! Entry point: [`supervoxels`] (VCCS; the Python `ggsd.geom.supervoxels` returns the same
+//! [`Supervoxels`], `ggsd.geom.vccs` only their ids). The steps, and where ggsd departs from PCL 1.13 (on purpose):
 //! 1. **Voxels.** The cloud is voxelized at `voxel_size` ([`crate::voxelize`]); a voxel carries
 //!    the mean position and colour of its points and a normal: the sign-aligned mean of the given
 //!    point normals, or, none given, one estimated on the voxel centroids as PCL does (not on
@@ -61,7 +62,7 @@ const COLUMNS_PER_CHUNK: usize = 1024;
 /// Neighbours kept for the voxel normals (Open3D's default `max_nn`).
 const NORMAL_NEIGHBORS: usize = 30;
 
-/// Parameters of [`vccs`]; [`Default`] gives the paper's (supplement: 2 cm voxels, 50 cm seeds,
+/// Parameters of [`supervoxels`]; [`Default`] gives the paper's (supplement: 2 cm voxels, 50 cm seeds,
 /// `w_c` 0.2, `w_s` 0.4, `w_n` 1.0).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VccsParams {
@@ -104,7 +105,7 @@ impl Default for VccsParams {
     }
 }
 
-/// The result of [`vccs`].
+/// The result of [`supervoxels`].
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Supervoxels {
     /// `(N,)` supervoxel id of every input point, `0..num_superpoints`.
@@ -180,7 +181,7 @@ fn check_same_rows(name: &'static str, values: &[f32], n: usize) -> Result<()> {
 ///
 /// Errors: empty input, mismatched lengths, non-finite values, colours outside `[0, 1]`,
 /// non-positive sizes or negative weights.
-pub fn vccs(
+pub fn supervoxels(
     points: &[f32],
     colors: &[f32],
     normals: Option<&[f32]>,

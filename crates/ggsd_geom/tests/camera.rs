@@ -134,17 +134,15 @@ proptest! {
             projected.add_view(&p.pixels, size, &map, sampling, None).unwrap();
         }
         prop_assert_eq!(direct.counts(), projected.counts());
-        prop_assert_eq!(direct.finish().unwrap(), projected.finish().unwrap());
-        prop_assert_eq!(culled.finish().unwrap(), projected.finish().unwrap());
-        // A non-finite feature at a sampled pixel: an error, nothing changes.
+        prop_assert_eq!(direct.means().unwrap(), projected.means().unwrap());
+        prop_assert_eq!(culled.means().unwrap(), projected.means().unwrap());
+        // A non-finite feature at a sampled pixel: an error, and a closed accumulator.
         let cam = Camera::new(&k, &EYE, size).unwrap();
         let bad = vec![f32::NAN; data.len()];
         let bad = FeatureMap { data: &bad, ..map };
-        let before = direct.clone();
         if project_points(points, &cam, test, border).unwrap().visible.contains(&true) {
             prop_assert!(direct.add_view_from_camera(points, &cam, test, border, &bad, sampling).is_err());
-            prop_assert_eq!(direct.counts(), before.counts());
-            prop_assert_eq!(direct.finish().unwrap(), before.finish().unwrap());
+            prop_assert!(direct.means().is_err());
         }
     }
 
@@ -163,8 +161,6 @@ proptest! {
         let sampling = if bilinear { Sampling::Bilinear } else { Sampling::Nearest };
         let mut acc = FusionAccumulator::new(n, c).unwrap();
         let mut acc_last = FusionAccumulator::new(n, c).unwrap();
-        let mut acc_unstaged = FusionAccumulator::new(n, c).unwrap();
-        acc_unstaged.set_staged(false);
         let mut sums = vec![0.0f64; n * c];
         let mut counts = vec![0u32; n];
         for (raw, data) in &views {
@@ -176,7 +172,6 @@ proptest! {
             let data = &data[..c * 48];
             let map = FeatureMap { data, channels: c, height: 6, width: 8, layout: Layout::ChannelsFirst };
             acc.add_view(&pixels, size, &map, sampling, None).unwrap();
-            acc_unstaged.add_view(&pixels, size, &map, sampling, None).unwrap();
             // The same map in (h, w, C) memory order: bitwise the same sums.
             let last: Vec<f32> =
                 (0..48).flat_map(|px| (0..c).map(move |ch| data[ch * 48 + px])).collect();
@@ -207,10 +202,9 @@ proptest! {
                 }
             }
         }
-        let fused = acc.finish().unwrap();
+        let fused = acc.means().unwrap();
         prop_assert_eq!(acc.counts(), &counts[..]);
-        prop_assert_eq!(&acc_last.finish().unwrap(), &fused);
-        prop_assert_eq!(&acc_unstaged.finish().unwrap(), &fused);
+        prop_assert_eq!(&acc_last.means().unwrap(), &fused);
         let mut row = 0;
         for i in 0..n {
             prop_assert_eq!(fused.mask[i], counts[i] > 0);

@@ -2,7 +2,8 @@
 //! oracles and planted ground truth.
 
 use ggsd_geom::{
-    estimate_normals, euclidean_clusters, outdoor_superpoints, ransac_plane, vccs, VccsParams,
+    estimate_normals, euclidean_clusters, outdoor_superpoints, ransac_plane, supervoxels,
+    VccsParams,
 };
 use proptest::prelude::*;
 
@@ -151,7 +152,7 @@ fn vccs_labels_every_point_and_respects_boundaries() {
         seed_spacing: 0.4,
         ..VccsParams::default()
     };
-    let sv = vccs(&points, &colors, None, &params).unwrap();
+    let sv = supervoxels(&points, &colors, None, &params).unwrap();
     assert_eq!(sv.superpoint_ids.len(), labels.len());
     let k = sv.num_superpoints;
     assert!(k > 4, "{k}");
@@ -168,14 +169,14 @@ fn vccs_labels_every_point_and_respects_boundaries() {
     }
     assert!(seen.iter().all(|s| s[0] == 0 || s[1] == 0), "{seen:?}");
     // Deterministic.
-    assert_eq!(vccs(&points, &colors, None, &params).unwrap(), sv);
+    assert_eq!(supervoxels(&points, &colors, None, &params).unwrap(), sv);
     // Larger seed spacing: fewer supervoxels.
     let coarse = VccsParams {
         seed_spacing: 0.8,
         ..params
     };
     assert!(
-        vccs(&points, &colors, None, &coarse)
+        supervoxels(&points, &colors, None, &coarse)
             .unwrap()
             .num_superpoints
             < k
@@ -187,7 +188,7 @@ fn vccs_labels_isolated_points() {
     // Points 1 m apart: every voxel is isolated.
     let points: Vec<f32> = (0..50).flat_map(|i| [i as f32, 0.0, 0.0]).collect();
     let colors = vec![0.5; points.len()];
-    let sv = vccs(&points, &colors, None, &VccsParams::default()).unwrap();
+    let sv = supervoxels(&points, &colors, None, &VccsParams::default()).unwrap();
     assert_eq!(sv.superpoint_ids.len(), 50);
     assert!(sv.superpoint_ids.iter().all(|&i| i >= 0));
     assert_eq!(canonical(&sv.superpoint_ids), sv.superpoint_ids);
@@ -199,11 +200,11 @@ fn vccs_labels_isolated_points() {
 fn vccs_rejects_bad_input() {
     let p = VccsParams::default();
     let ok = [0.0f32; 6];
-    assert!(vccs(&[], &[], None, &p).is_err());
-    assert!(vccs(&ok, &[0.0; 3], None, &p).is_err());
-    assert!(vccs(&ok, &[0.0, 0.0, 0.0, 0.0, 0.0, 2.0], None, &p).is_err());
-    assert!(vccs(&[0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0], &ok, None, &p).is_err());
-    assert!(vccs(&ok, &ok, Some(&[0.0; 3]), &p).is_err());
+    assert!(supervoxels(&[], &[], None, &p).is_err());
+    assert!(supervoxels(&ok, &[0.0; 3], None, &p).is_err());
+    assert!(supervoxels(&ok, &[0.0, 0.0, 0.0, 0.0, 0.0, 2.0], None, &p).is_err());
+    assert!(supervoxels(&[0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0], &ok, None, &p).is_err());
+    assert!(supervoxels(&ok, &ok, Some(&[0.0; 3]), &p).is_err());
     for bad in [
         VccsParams {
             voxel_size: 0.0,
@@ -219,7 +220,7 @@ fn vccs_rejects_bad_input() {
             ..p
         },
     ] {
-        assert!(vccs(&ok, &ok, None, &bad).is_err());
+        assert!(supervoxels(&ok, &ok, None, &bad).is_err());
     }
 }
 

@@ -424,7 +424,7 @@ class PointBlocks:
     """A point cloud regrouped into spatial blocks for frustum culling.
 
     Each view then projects only the blocks that can reach its image. Build it once per cloud
-    and pass it as ``points`` to :meth:`ggsd.fusion.FusionAccumulator.add_from_camera` for
+    and pass it as ``points`` to :meth:`ggsd.fusion.FusionAccumulator.add_view_from_camera` for
     every view: the result is exactly that of the plain array (a block is skipped only when its
     bounding box lies outside the view), and a view that sees a fifth of a room projects about a
     fifth of its points. :func:`ggsd.fusion.fuse` does this by itself. The points are copied

@@ -240,7 +240,9 @@ def supervoxels(
         if adjacency_radius is None
         else positive("adjacency_radius", adjacency_radius),
     }
-    ids, num_voxels, num_seeds, num_attached, iterations = _geom.vccs(array, rgb, unit, **params)
+    ids, num_voxels, num_seeds, num_attached, iterations = _geom.supervoxels(
+        array, rgb, unit, **params
+    )
     return Supervoxels(
         superpoint_ids=ids,
         num_superpoints=int(ids.max()) + 1,

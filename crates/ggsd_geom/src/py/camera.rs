@@ -194,17 +194,9 @@ pub struct FusionAccumulator {
 #[pymethods]
 impl FusionAccumulator {
     #[new]
-    #[pyo3(signature = (num_points, channels, *, staged = true))]
-    fn new(py: Python<'_>, num_points: usize, channels: usize, staged: bool) -> PyResult<Self> {
-        let mut inner = detached(py, || CoreAccumulator::new(num_points, channels))?;
-        inner.set_staged(staged);
+    fn new(py: Python<'_>, num_points: usize, channels: usize) -> PyResult<Self> {
+        let inner = detached(py, || CoreAccumulator::new(num_points, channels))?;
         Ok(Self { inner })
-    }
-
-    /// Whether channels-first views are staged (errors leave the accumulator unchanged).
-    #[getter]
-    fn staged(&self) -> bool {
-        self.inner.is_staged()
     }
 
     /// Number of points N.
@@ -303,34 +295,46 @@ impl FusionAccumulator {
     }
 
     /// `(features (M, C) float32 mean of the seen points, mask (N,) bool)`.
-    fn finish<'py>(&self, py: Python<'py>) -> PyResult<(Array2<'py, f32>, Array1<'py, bool>)> {
+    fn means<'py>(&self, py: Python<'py>) -> PyResult<(Array2<'py, f32>, Array1<'py, bool>)> {
         let inner = &self.inner;
-        let fused = detached(py, || inner.finish())?;
+        let fused = detached(py, || inner.means())?;
         Ok((
             matrix(py, fused.features, inner.channels())?,
             vector(py, fused.mask),
         ))
     }
 
-    /// `(features (M, C) uint16 float16 bits, mask (N,) bool)`: `finish` rounded to half.
-    fn finish_half<'py>(&self, py: Python<'py>) -> PyResult<(Array2<'py, u16>, Array1<'py, bool>)> {
+    /// `(words (K,) float32, mask (N,) bool)`: `means` rounded to half, `M·C` halves packed two
+    /// per word in memory order, so that `words.view(np.float16)[:M·C]` reads them.
+    fn means_f16<'py>(&self, py: Python<'py>) -> PyResult<(Array1<'py, f32>, Array1<'py, bool>)> {
         let inner = &self.inner;
-        let (half, mask) = detached(py, || inner.finish_half())?;
-        Ok((matrix(py, half, inner.channels())?, vector(py, mask)))
+        let fused = detached(py, || inner.means_f16())?;
+        Ok((vector(py, fused.words), vector(py, fused.mask)))
     }
 
-    /// `(words (K,) float32, mask (N,) bool)`: `finish` (`half=False`, `K = M·C`) or
-    /// `finish_half` (`half=True`, `M·C` halves packed two per word in memory order, so that
-    /// `words.view(np.float16)[:M·C]` reads them) written over the sums' memory, which the
-    /// result takes over: afterwards only `counts` works.
+    /// `means` written over the sums' memory, which the result takes over: afterwards only
+    /// `counts` works.
     fn take_means<'py>(
         &mut self,
         py: Python<'py>,
-        half: bool,
+    ) -> PyResult<(Array2<'py, f32>, Array1<'py, bool>)> {
+        let inner = &mut self.inner;
+        let fused = detached(py, || inner.take_means())?;
+        let channels = self.inner.channels();
+        Ok((
+            matrix(py, fused.features, channels)?,
+            vector(py, fused.mask),
+        ))
+    }
+
+    /// `means_f16` written over the sums' memory, as `take_means`.
+    fn take_means_f16<'py>(
+        &mut self,
+        py: Python<'py>,
     ) -> PyResult<(Array1<'py, f32>, Array1<'py, bool>)> {
         let inner = &mut self.inner;
-        let (words, mask) = detached(py, || inner.take_means(half))?;
-        Ok((vector(py, words), vector(py, mask)))
+        let fused = detached(py, || inner.take_means_f16())?;
+        Ok((vector(py, fused.words), vector(py, fused.mask)))
     }
 
     /// (N,) int64 number of views that saw each point.

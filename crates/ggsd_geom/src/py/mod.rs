@@ -35,7 +35,7 @@ fn geom_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(voxel::kernel_map, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(superpoints::estimate_normals, m)?)?;
-    m.add_function(wrap_pyfunction!(superpoints::vccs, m)?)?;
+    m.add_function(wrap_pyfunction!(superpoints::supervoxels, m)?)?;
     m.add_function(wrap_pyfunction!(superpoints::ransac_plane, m)?)?;
     m.add_function(wrap_pyfunction!(superpoints::euclidean_clusters, m)?)?;
     m.add_function(wrap_pyfunction!(superpoints::outdoor_superpoints, m)?)?;

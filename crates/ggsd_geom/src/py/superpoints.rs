@@ -30,7 +30,7 @@ pub fn estimate_normals<'py>(
     w_normal, normal_radius=None, adjacency_radius=None
 ))]
 #[allow(clippy::too_many_arguments)]
-pub fn vccs<'py>(
+pub fn supervoxels<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f32>,
     colors: PyReadonlyArray2<'py, f32>,
@@ -60,7 +60,7 @@ pub fn vccs<'py>(
         normal_radius,
         adjacency_radius,
     };
-    let s = detached(py, || crate::vccs(p, c, nr, &params))?;
+    let s = detached(py, || crate::supervoxels(p, c, nr, &params))?;
     Ok((
         vector(py, s.superpoint_ids),
         s.num_voxels,
