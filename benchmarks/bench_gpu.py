@@ -155,11 +155,19 @@ class _Repeated:
 PATHS = (("old", "loop", "workers"), ("new", "auto", "device"))
 
 
+def network_implementations(device: torch.device) -> list[tuple[str, str]]:
+    """(label, implementation) rows of the network table: the old loop, what ``auto`` runs,
+    and on CUDA the grouped and Triton strategies by name."""
+    rows = [("old", "loop"), ("new", "auto")]
+    if device.type == "cuda":
+        rows += [("", "grouped"), ("", "triton")]
+    return rows
+
+
 @contextlib.contextmanager
 def conv_implementation(name: str) -> Iterator[None]:
     """Runs the block with the sparse convolution's ``name`` implementation."""
-    use = getattr(conv_functional, "use_implementation", None)
-    with use(name) if use is not None else contextlib.nullcontext():
+    with conv_functional.use_implementation(name):
         yield
 
 
@@ -273,42 +281,22 @@ def bench_network(
     reference_fwd = mm_reference_seconds(counter.matmuls, mm_dtype, device, backward=False)
     reference_step = mm_reference_seconds(counter.matmuls, mm_dtype, device, backward=True)
     rows = {}
-    for label, implementation, _ in PATHS:
-        with conv_implementation(implementation):
-
-            def forward() -> None:
-                with torch.no_grad(), engine.autocast(device, dtype):
-                    model(sparse)
-
-            def step() -> None:
-                with engine.autocast(device, dtype):
-                    out = model(sparse).features
-                out.float().square().mean().backward()
-
-            forward()
-            step()
-            model.zero_grad(set_to_none=True)
-            if device.type == "cuda":
-                torch.cuda.reset_peak_memory_stats(device)
-                before = torch.cuda.memory_allocated(device)
-            fwd = best_time(forward, device, repeats)
-            both = best_time(step, device, repeats)
-            peak = (
-                (torch.cuda.max_memory_allocated(device) - before) / 2**20
-                if device.type == "cuda"
-                else float("nan")
-            )
-            model.zero_grad(set_to_none=True)
-        rows[label] = {
-            "implementation": implementation,
-            "forward_ms": 1e3 * fwd,
-            "forward_backward_ms": 1e3 * both,
-            "forward_gflops": counter.flops / fwd / 1e9,
-            "forward_backward_gflops": 3 * counter.flops / both / 1e9,
-            "forward_mm_share": reference_fwd / fwd,
-            "forward_backward_mm_share": reference_step / both,
-            "peak_mib": peak,
-        }
+    for label, implementation in network_implementations(device):
+        try:
+            with conv_implementation(implementation):
+                rows[label or implementation] = _time_network(
+                    model,
+                    sparse,
+                    device,
+                    dtype,
+                    repeats,
+                    counter.flops,
+                    reference_fwd,
+                    reference_step,
+                    implementation,
+                )
+        except Exception as err:
+            print(f"  ({implementation}: not run: {type(err).__name__}: {err})")
     return {
         "voxels": int(sparse.num_sites),
         "forward_gflop": counter.flops / 1e9,
@@ -317,6 +305,54 @@ def bench_network(
         "mm_reference_forward_ms": 1e3 * reference_fwd,
         "mm_reference_forward_backward_ms": 1e3 * reference_step,
         "paths": rows,
+    }
+
+
+def _time_network(
+    model: torch.nn.Module,
+    sparse: Any,
+    device: torch.device,
+    dtype: Optional[torch.dtype],
+    repeats: int,
+    flops: int,
+    reference_fwd: float,
+    reference_step: float,
+    implementation: str,
+) -> dict:
+    """One row of the network table: forward and forward + backward of ``implementation``."""
+
+    def forward() -> None:
+        with torch.no_grad(), engine.autocast(device, dtype):
+            model(sparse)
+
+    def step() -> None:
+        with engine.autocast(device, dtype):
+            out = model(sparse).features
+        out.float().square().mean().backward()
+
+    forward()
+    step()
+    model.zero_grad(set_to_none=True)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.memory_allocated(device)
+    fwd = best_time(forward, device, repeats)
+    both = best_time(step, device, repeats)
+    peak = (
+        (torch.cuda.max_memory_allocated(device) - before) / 2**20
+        if device.type == "cuda"
+        else float("nan")
+    )
+    model.zero_grad(set_to_none=True)
+    return {
+        "implementation": implementation,
+        "forward_ms": 1e3 * fwd,
+        "forward_backward_ms": 1e3 * both,
+        "forward_gflops": flops / fwd / 1e9,
+        "forward_backward_gflops": 3 * flops / both / 1e9,
+        "forward_mm_share": reference_fwd / fwd,
+        "forward_backward_mm_share": reference_step / both,
+        "peak_mib": peak,
     }
 
 
