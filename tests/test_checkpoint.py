@@ -30,6 +30,10 @@ def _write(path: Path, **changes) -> Path:
         "epoch": 1,
         "model": model.state_dict(),
         "ema": model.state_dict(),
+        "optimizer": {},
+        "scheduler": {},
+        "rng": ckpt.rng_state(),
+        "history": [],
         "config": to_toml(config),
     }
     state.update(changes)
@@ -139,3 +143,16 @@ def test_non_finite_weights_are_never_written(tmp_path: Path) -> None:
     ):
         _write(path, ema=state)
     assert path.read_bytes() == good
+
+
+def test_incomplete_training_checkpoint_names_what_it_lacks(tmp_path: Path) -> None:
+    path = _write(tmp_path / "last.pt")
+    raw = torch.load(path, weights_only=True)
+    payload = {k: v for k, v in raw.items() if k not in (CHECKSUM_KEY, "format_version", "rng")}
+    ckpt.save_checkpoint(path, payload)
+    with pytest.raises(
+        DataError, match=r"last\.pt: incomplete training checkpoint, missing \['rng'\]"
+    ):
+        ckpt.load_checkpoint(path)
+    with pytest.raises(DataError, match="not an RNG state"):
+        ckpt.set_rng_state({"cuda": []})

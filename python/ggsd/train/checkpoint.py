@@ -26,6 +26,8 @@ from ggsd.io import torch_save, verify_checksum
 
 #: 1: no checksum; 2: the payload's SHA-256 under ``ggsd.io.CHECKSUM_KEY``.
 FORMAT_VERSION = 2
+#: The entries a training checkpoint (one with an ``epoch``) needs to resume.
+RESUME_ENTRIES = ("model", "optimizer", "scheduler", "rng", "history", "config")
 #: The entries holding network weights, checked for finiteness before every save.
 WEIGHT_ENTRIES = ("model", "ema", "frozen")
 LAST = "last.pt"
@@ -50,10 +52,19 @@ def rng_state() -> dict[str, Any]:
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
-    """Restores :func:`rng_state`."""
-    torch.set_rng_state(state["torch"])
+    """Restores :func:`rng_state`.
+
+    The states may have been loaded onto a GPU (``map_location="cuda"``): torch takes them as
+    CPU byte tensors only, so they are moved back first.
+
+    Raises:
+        DataError: ``state`` is not an RNG state of :func:`rng_state`.
+    """
+    if not isinstance(state, dict) or not isinstance(state.get("torch"), torch.Tensor):
+        raise DataError("the checkpoint's 'rng' entry is not an RNG state")
+    torch.set_rng_state(state["torch"].cpu())
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
 def first_non_finite(state_dict: dict[str, Any]) -> Optional[tuple[str, int, int]]:
@@ -115,7 +126,13 @@ def load_checkpoint(path: Union[str, Path], map_location: Any = "cpu") -> dict[s
     version = state.get("format_version", 0)
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise DataError(f"{path}: written by a newer ggsd (format {version!r})")
-    return verify_checksum(state, path, required=version >= 2)
+    state = verify_checksum(state, path, required=version >= 2)
+    missing = [key for key in RESUME_ENTRIES if key not in state]
+    if missing and state.get("epoch") is not None:
+        # A training checkpoint (it has an epoch) must resume: name what it lacks here rather
+        # than as a KeyError inside the training loop.
+        raise DataError(f"{path}: incomplete training checkpoint, missing {missing}")
+    return state
 
 
 def load_model(
