@@ -7,6 +7,10 @@ temporary file in the destination folder, is flushed to disk, and is renamed ove
 Files that only ggsd writes (checkpoints, caches) can carry a SHA-256 of their content
 (:func:`torch_save` with ``checksum=True``, :func:`verify_checksum` after loading), so a file
 damaged on disk is reported instead of being read as wrong numbers.
+
+Reading: :func:`safe_load` loads a ``torch.save`` file without executing code from it (every
+reader of ggsd's and OpenScene's files goes through it), :func:`load_verified` also checks the
+checksum.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import pickle
 import tempfile
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
@@ -180,3 +185,78 @@ def torch_save(obj: Any, path: PathLike, *, checksum: bool = False) -> Path:
 
     payload = with_checksum(obj) if checksum else obj
     return atomic_save(path, lambda handle: torch.save(payload, handle))
+
+
+def _numpy_globals() -> list[Any]:
+    """The NumPy callables that pickled arrays/scalars reference, under both module spellings.
+
+    NumPy 2 pickles ``numpy._core.multiarray._reconstruct``; the published OpenScene files were
+    written with NumPy 1 (``numpy.core.multiarray``). Nothing else is allowed.
+    """
+    import numpy as np
+
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # NumPy 1.x
+        from numpy.core import multiarray  # type: ignore[no-redef]
+    # ``bytes``: NumPy pickles the data of an empty array as ``bytes()`` (a GLOBAL call);
+    # constructing bytes runs no code.
+    out: list[Any] = [np.ndarray, np.dtype, bytes]
+    for name in ("_reconstruct", "scalar"):
+        obj = getattr(multiarray, name)
+        out.append((obj, f"numpy.core.multiarray.{name}"))
+        out.append((obj, f"numpy._core.multiarray.{name}"))
+    # Unpickling a dtype instantiates its class (numpy.dtypes.Float64DType, …; NumPy ≥ 1.25),
+    # which torch checks although the pickle never names it.
+    dtypes = getattr(np, "dtypes", None)
+    if dtypes is not None:
+        for name in dir(dtypes):
+            obj = getattr(dtypes, name)
+            if isinstance(obj, type) and name.endswith("DType"):
+                out.append(obj)
+    return out
+
+
+def safe_load(path: PathLike) -> Any:
+    """Loads a ``torch.save`` file without executing code from it.
+
+    ``torch.load(weights_only=True)`` with only NumPy's array/scalar/dtype reconstructors
+    allowed. Tensors, NumPy arrays, numbers, strings, lists, tuples and dicts load; anything else
+    (a class or a callable such as ``os.system`` in the pickle) is refused.
+
+    Raises:
+        DataError: the file is missing, truncated, not a torch file, or references a global that
+            is not allowed. The message names the file.
+    """
+    import torch
+
+    from ggsd.errors import DataError
+
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"{p}: no such file")
+    if not hasattr(torch.serialization, "safe_globals"):  # added in torch 2.5/2.6
+        raise DataError(f"{p}: reading it safely needs torch >= 2.6, found {torch.__version__}")
+    try:
+        with torch.serialization.safe_globals(_numpy_globals()):
+            return torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        first = str(err).strip().splitlines()
+        detail = next((line for line in first if "GLOBAL" in line or "global" in line), "")
+        raise DataError(
+            f"{p}: refused to load: the file is not plain data (weights_only): "
+            f"{detail or type(err).__name__}"
+        ) from None
+    except Exception as err:  # torch.load of a damaged file raises many exception types
+        raise DataError(f"{p}: cannot read torch file ({type(err).__name__}: {err})") from None
+
+
+def load_verified(path: PathLike) -> Any:
+    """:func:`safe_load`, then the check of the checksum ggsd writes into its files.
+
+    Files without a checksum (OpenScene's published files) load as they are.
+
+    Raises:
+        DataError: unreadable (see :func:`safe_load`) or damaged (checksum mismatch).
+    """
+    return verify_checksum(safe_load(path), path)

@@ -25,9 +25,8 @@ import torch
 
 from ggsd._types import PathLike
 from ggsd.data.labels import PROMPT_TEMPLATE
-from ggsd.data.openscene import load_verified, safe_load
 from ggsd.errors import ConfigError, DataError
-from ggsd.io import torch_save
+from ggsd.io import load_verified, safe_load, torch_save
 
 
 @runtime_checkable

@@ -14,7 +14,6 @@ NumPy globals these files need), so a file carrying code is rejected, and writte
 from __future__ import annotations
 
 import json
-import pickle
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -28,81 +27,10 @@ from ggsd.data.labels import IGNORE_INDEX
 from ggsd.data.scene import Scene
 from ggsd.errors import DataError
 from ggsd.fusion import FusedFeatures
-from ggsd.io import torch_save, verify_checksum
+from ggsd.io import load_verified, safe_load, torch_save  # the loaders re-exported here
 
 #: ScanNet's OpenScene 3D files carry this suffix after the scene name.
 SCANNET_SUFFIX = "_vh_clean_2"
-
-
-def _numpy_globals() -> list[Any]:
-    """The NumPy callables that pickled arrays/scalars reference, under both module spellings.
-
-    NumPy 2 pickles ``numpy._core.multiarray._reconstruct``; the published OpenScene files were
-    written with NumPy 1 (``numpy.core.multiarray``). Nothing else is allowed.
-    """
-    try:
-        from numpy._core import multiarray
-    except ImportError:  # NumPy 1.x
-        from numpy.core import multiarray  # type: ignore[no-redef]
-    # ``bytes``: NumPy pickles the data of an empty array as ``bytes()`` (a GLOBAL call);
-    # constructing bytes runs no code.
-    out: list[Any] = [np.ndarray, np.dtype, bytes]
-    for name in ("_reconstruct", "scalar"):
-        obj = getattr(multiarray, name)
-        out.append((obj, f"numpy.core.multiarray.{name}"))
-        out.append((obj, f"numpy._core.multiarray.{name}"))
-    # Unpickling a dtype instantiates its class (numpy.dtypes.Float64DType, …; NumPy ≥ 1.25),
-    # which torch checks although the pickle never names it.
-    dtypes = getattr(np, "dtypes", None)
-    if dtypes is not None:
-        for name in dir(dtypes):
-            obj = getattr(dtypes, name)
-            if isinstance(obj, type) and name.endswith("DType"):
-                out.append(obj)
-    return out
-
-
-def safe_load(path: PathLike) -> Any:
-    """Loads a ``torch.save`` file without executing code from it.
-
-    ``torch.load(weights_only=True)`` with only NumPy's array/scalar/dtype reconstructors
-    allowed. Tensors, NumPy arrays, numbers, strings, lists, tuples and dicts load; anything else
-    (a class or a callable such as ``os.system`` in the pickle) is refused.
-
-    Raises:
-        DataError: the file is missing, truncated, not a torch file, or references a global that
-            is not allowed. The message names the file.
-    """
-    import torch
-
-    p = Path(path)
-    if not p.is_file():
-        raise DataError(f"{p}: no such file")
-    if not hasattr(torch.serialization, "safe_globals"):  # added in torch 2.5/2.6
-        raise DataError(f"{p}: reading it safely needs torch >= 2.6, found {torch.__version__}")
-    try:
-        with torch.serialization.safe_globals(_numpy_globals()):
-            return torch.load(p, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        first = str(err).strip().splitlines()
-        detail = next((line for line in first if "GLOBAL" in line or "global" in line), "")
-        raise DataError(
-            f"{p}: refused to load: the file is not plain data (weights_only): "
-            f"{detail or type(err).__name__}"
-        ) from None
-    except Exception as err:  # torch.load of a damaged file raises many exception types
-        raise DataError(f"{p}: cannot read torch file ({type(err).__name__}: {err})") from None
-
-
-def load_verified(path: PathLike) -> Any:
-    """:func:`safe_load`, then the check of the checksum ggsd writes into its files.
-
-    Files without a checksum (OpenScene's published files) load as they are.
-
-    Raises:
-        DataError: unreadable (see :func:`safe_load`) or damaged (checksum mismatch).
-    """
-    return verify_checksum(safe_load(path), path)
 
 
 def _check_finite(path: Path, key: str, array: np.ndarray) -> None:
@@ -243,8 +171,8 @@ def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> Fus
     ``feat`` of shape (M, C, 1) is squeezed. Tensors or NumPy arrays.
 
     Returns:
-        A :class:`ggsd.fusion.FusedFeatures`: ``features`` (M, C) as stored (float16), ``mask``
-        (N,) bool, ``path``; no view counts (the file has none).
+        A :class:`ggsd.fusion.FusedFeatures`: ``features`` (M, C) as stored (float16),
+        ``feature_mask`` (N,) bool, ``path``; no view counts (the file has none).
 
     Args:
         path: the file.
@@ -518,7 +446,7 @@ class OpenSceneDataset(Sequence[Scene]):
             if not 0 <= chunk < len(chunks):
                 raise IndexError(f"chunk {chunk} out of range for {len(chunks)} feature files")
             fused = read_fused_features(chunks[chunk], scene.num_points)
-            scene = scene.replace(features=fused.features, feature_mask=fused.mask)
+            scene = scene.replace(features=fused.features, feature_mask=fused.feature_mask)
         if self.superpoints_dir is not None:
             sp = read_superpoints(self.superpoints_dir / f"{scene.name}.pt", scene.num_points)
             scene = scene.replace(superpoint_ids=sp.superpoint_ids)
