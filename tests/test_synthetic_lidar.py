@@ -193,6 +193,10 @@ def test_outdoor_config_trains_and_evaluates(
             "experiment.deterministic=true",
             "train.stage1_epochs=1",
             "train.stage2_epochs=0",
+            # The config's data path (ones input, outdoor superpoints, nuScenes16 prompts) on
+            # one scene per split and the half-width network: a test, not a training run.
+            "data.max_scenes=1",
+            "model.backbone=MinkUNet14S",
         ),
     )
     assert config.data.voxel_size == 0.05 and config.data.input_features == "ones"
@@ -201,7 +205,11 @@ def test_outdoor_config_trains_and_evaluates(
     assert len(result.history) == 1 and np.isfinite(result.history[0]["pixel"])
     model, saved = load_model(result.checkpoint)
     report = evaluate(model, saved, mode="distill", encoder=encoder, progress=False)
-    assert report.coverage == 1.0 and 0.0 <= report.scores.miou <= 1.0
+    # Every labelled point of the one validation street is predicted and scored.
+    street = OpenSceneDataset(outdoor, DATASET, "val", TEACHER).load(0)
+    assert report.coverage == 1.0
+    assert report.scores.num_points == int((street.labels != 255).sum())
+    assert 0.0 <= report.scores.miou <= 1.0
 
 
 def test_cli_writes_the_outdoor_dataset(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
