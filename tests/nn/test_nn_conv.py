@@ -580,3 +580,37 @@ def test_triton_backend_refuses_what_it_cannot_run(rng):
     if not torch.cuda.is_available() and os.environ.get("TRITON_INTERPRET") != "1":
         with pytest.raises(ValueError, match="CUDA"):
             sparse_conv(features, weight, kmap, backend="triton")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("backend", ["grouped", "triton"])
+def test_cuda_backends_match_the_loop(rng, backend):
+    if backend == "triton":
+        pytest.importorskip("triton")
+    torch.manual_seed(7)
+    for name, cpu_map in conv_maps(rng).items():
+        kmap = cpu_map.to("cuda")
+        features = torch.randn(kmap.num_in, 32, device="cuda", requires_grad=True)
+        weight = torch.randn(kmap.volume, 32, 16, device="cuda", requires_grad=True)
+        for dtype, tolerance in (
+            (torch.float32, 1e-4),
+            (torch.bfloat16, 3e-2),
+            (torch.float16, 5e-3),
+        ):
+            results = []
+            for b in (backend, "loop"):
+                with torch.autocast("cuda", dtype=dtype, enabled=dtype != torch.float32):
+                    out = sparse_conv(features, weight, kmap, backend=b)
+                assert out.dtype == dtype
+                grads = torch.autograd.grad(out.float().square().sum(), (features, weight))
+                results.append((out.float(), *grads))
+            for got, want in zip(*results):
+                scale = 1 + float(want.abs().max())
+                assert float((got - want).abs().max()) <= tolerance * scale, (name, dtype)
+        if backend == "grouped":
+            runs = [
+                sparse_conv(features, weight, kmap, backend=backend, deterministic=True)
+                for _ in range(2)
+            ]
+            assert torch.equal(runs[0], runs[1]), name
