@@ -28,8 +28,8 @@ swapped):
     forward and the input gradient (:mod:`ggsd.nn.triton_conv`; CUDA, float16/bfloat16/float32);
     the weight gradient and the deterministic mode use the grouped torch code.
 
-Either way the offset whose pairs are the identity (the centre of an odd submanifold kernel) is
-one plain matmul over all rows, without gather or scatter.
+In every strategy the offset whose pairs are the identity (the centre of an odd submanifold
+kernel) is one plain matmul over all rows, without gather or scatter.
 
 Precision: with float16/bfloat16 operands (``torch.autocast``) the matmuls run in that dtype and
 the scatter-add accumulates in a float32 buffer, cast to the operands' dtype once at the end;
