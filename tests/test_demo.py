@@ -124,3 +124,113 @@ def test_cli_prints_the_table_with_the_control(
     assert "the teacher sees 90% of the labelled points" in printed  # the fake fusion coverage
     assert "GGSD − control +0.0 mIoU" in printed
     assert recorded.trained == STAGE1 + STAGE2
+
+
+def _report(miou: float, coverage: float = 1.0) -> SimpleNamespace:
+    return SimpleNamespace(scores=SimpleNamespace(miou=miou, macc=miou + 0.1), coverage=coverage)
+
+
+def _result(*mious: float) -> demo.DemoResult:
+    names = [
+        "2D fusion projection (teacher)",
+        "pixel-point distillation",
+        "geometry guided distillation",
+        "GGSD (+ self-distillation, voting)",
+    ]
+    rows = tuple(
+        (name, _report(m, 0.9 if i == 0 else 1.0)) for i, (name, m) in enumerate(zip(names, mious))
+    )
+    return demo.DemoResult(rows, Path("out"), (), 1.0, control=_report(0.5), stage2_epochs=4)
+
+
+def test_table_has_the_rows_the_verdict_and_the_benchmark_line() -> None:
+    table = _result(0.40, 0.45, 0.47, 0.46).table()
+    lines = table.splitlines()
+    for row in ("2D fusion projection (teacher)", "pixel-point distillation", "GGSD"):
+        assert any(line.startswith(row) for line in lines), row
+    assert (
+        "reproduced: every 3D student beats its fused 2D teacher (+5.0, +7.0, +6.0 mIoU)" in table
+    )
+    assert lines[-1] == demo.BENCHMARK_LINE
+    assert "L_sp −0.2 ± 0.8" in lines[-1] and "L_sd +0.1 ± 1.6" in lines[-1]
+    # One student at or below the teacher: the table says so instead.
+    below = _result(0.40, 0.45, 0.40, 0.46)
+    assert below.student_gains() == pytest.approx((5.0, 0.0, 6.0))
+    assert "NOT reproduced" in below.table() and "reproduced: every" not in below.table()
+
+
+def test_the_demo_preset_is_its_own_and_the_benchmark_is_unchanged() -> None:
+    # The benchmark (bench_ablation.py) runs the packaged config as measured: no overrides.
+    assert demo.SIZES["benchmark"] == demo.DemoSize(16, 32, 10_000, 80, 20)
+    assert demo.SIZES["benchmark"].overrides == ()
+    assert any("backbone" in o for o in demo.SIZES["default"].overrides)
+
+
+def test_comparison_png_draws_each_panel_in_the_class_colours(tmp_path: Path) -> None:
+    import numpy as np
+    from PIL import Image
+
+    from ggsd.render import NO_LABEL_COLOR, palette, render_comparison_png
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0.0, 3.0, (4000, 3))
+    truth = (points[:, 0] > 1.5).astype(np.int64)  # two halves, classes 0 and 1
+    teacher = np.where(points[:, 1] > 1.5, -1, truth)  # half unseen
+    wrong = np.full(len(points), 2)
+    colors = palette(3)
+    path = render_comparison_png(
+        tmp_path / "cmp.png",
+        points,
+        (("prediction", wrong), ("truth", truth), ("teacher", teacher)),
+        ["wall", "floor", "chair"],
+        colors,
+        panel_width=200,
+        panel_height=150,
+    )
+    image = np.asarray(Image.open(path).convert("RGB"))
+    assert image.shape[1] == 3 * 200 + 240 and image.shape[0] > 150
+
+    def has(panel: int, colour) -> bool:
+        tile = image[30:, panel * 200 : (panel + 1) * 200].reshape(-1, 3)
+        return bool((tile == np.asarray(colour, np.uint8)).all(axis=1).any())
+
+    assert has(0, colors[2]) and not has(0, colors[0])
+    assert has(1, colors[0]) and has(1, colors[1]) and not has(1, colors[2])
+    assert has(2, NO_LABEL_COLOR) and has(2, colors[1])
+
+
+def test_comparison_png_refuses_bad_labels(tmp_path: Path) -> None:
+    import numpy as np
+
+    from ggsd.render import palette, render_comparison_png
+
+    points = np.zeros((5, 3))
+    args = (["a", "b"], palette(2))
+    with pytest.raises(ValueError, match=r"labels of panel 'p' must lie in -1\.\.1"):
+        render_comparison_png(tmp_path / "x.png", points, [("p", np.array([0, 1, 2, 0, 0]))], *args)
+    with pytest.raises(ValueError, match=r"labels of panel 'p' must be \(5,\) integers"):
+        render_comparison_png(tmp_path / "x.png", points, [("p", np.zeros(4, int))], *args)
+    with pytest.raises(ValueError, match="colors must have shape"):
+        render_comparison_png(
+            tmp_path / "x.png", points, [("p", np.zeros(5, int))], ["a"], palette(2)
+        )
+    with pytest.raises(ValueError, match="panels"):
+        render_comparison_png(tmp_path / "x.png", points, [], *args)
+    assert not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.slow  # a real smoke demo (~1 minute on 2 cores)
+def test_smoke_demo_prints_the_verdict_and_the_comparison_png(tmp_path: Path, capsys) -> None:
+    from PIL import Image
+
+    from ggsd.cli import main
+
+    assert main(["demo", "--smoke", "--quiet", "--output", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    for row in ("2D fusion projection (teacher)", "pixel-point distillation", "GGSD"):
+        assert row in printed
+    assert "reproduced" in printed and demo.BENCHMARK_LINE in printed
+    comparison = tmp_path / "pictures" / f"synthetic_room_004_{demo.COMPARISON}.png"
+    assert f"picture: {comparison}" in printed
+    with Image.open(comparison) as image:
+        assert image.width > 3 * image.height  # three panels side by side and a legend

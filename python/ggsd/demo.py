@@ -49,7 +49,11 @@ CONFIG = Path(__file__).resolve().parent / "configs" / "synthetic_indoor.toml"
 
 @dataclass(frozen=True)
 class DemoSize:
-    """How big the demo is (scenes, points per scene, epochs)."""
+    """How big the demo is (scenes, points per scene, epochs) and what it trains.
+
+    ``overrides``: ``section.key=value`` settings applied on top of the packaged config (as
+    ``ggsd train --set``), e.g. a smaller network; the benchmark's presets have none.
+    """
 
     train_scenes: int
     val_scenes: int
@@ -57,12 +61,20 @@ class DemoSize:
     stage1_epochs: int
     stage2_epochs: int
     num_frames: int = 25
+    overrides: tuple[str, ...] = ()
 
+
+#: The demo's network: MinkUNet14S (a quarter of MinkUNet14A's multiply-adds) at 8 cm voxels.
+DEMO_NETWORK = ('model.backbone="MinkUNet14S"', "data.voxel_size=0.08")
 
 SIZES = {
-    "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6),
-    # Under 10 minutes on 2 cores (the stage-1 rows side by side, ~10 s per epoch each).
-    "default": DemoSize(16, 8, 10_000, 30, 10),
+    "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6, overrides=DEMO_NETWORK),
+    # Under 10 minutes on 2 cores: the benchmark's rooms and teacher, a network small enough to
+    # train stage 1 for 64 epochs (the students need them to learn the small classes, and then
+    # beat their teacher; with MinkUNet14A at 5 cm, 30 + 10 epochs fit and left them 11 mIoU
+    # below it) and a short stage 2. Its table quotes the benchmark for L_sp and L_sd, which
+    # its 8 validation rooms cannot resolve.
+    "default": DemoSize(16, 8, 10_000, 64, 4, overrides=DEMO_NETWORK),
     # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's 16 training
     # rooms, with a stage 1 long enough to converge (stage 2's self-training needs it), scored on
     # 32 validation rooms (~22 minutes on 2 cores). On 8 rooms, as the demo, a step between two
@@ -115,7 +127,39 @@ class DemoResult:
                 f"{self.stage2_epochs} stage-2 epochs without L_sd: {100 * c.miou:.1f} / "
                 f"{100 * c.macc:.1f}; GGSD − control {100 * (ggsd.miou - c.miou):+.1f} mIoU)"
             )
+        lines.append(self.verdict())
+        lines.append(BENCHMARK_LINE)
         return "\n".join(lines)
+
+    def student_gains(self) -> tuple[float, ...]:
+        """Each student row's mIoU (every row after the first) minus the teacher's, in points."""
+        teacher = self.rows[0][1].scores.miou
+        return tuple(100 * (report.scores.miou - teacher) for _, report in self.rows[1:])
+
+    def verdict(self) -> str:
+        """One line: whether every student scored above the fused teacher, by how much."""
+        gains = self.student_gains()
+        each = ", ".join(f"{g:+.1f}" for g in gains)
+        if gains and min(gains) > 0:
+            return (
+                f"reproduced: every 3D student beats its fused 2D teacher ({each} mIoU), the "
+                f"paper's first claim (the full benchmark: {BENCHMARK_STUDENTS})"
+            )
+        return (
+            f"NOT reproduced at this size: the students against their fused 2D teacher {each} "
+            f"mIoU (the full benchmark: {BENCHMARK_STUDENTS})"
+        )
+
+
+#: What the synthetic indoor benchmark (docs/synthetic_benchmark.md, 5 seeds, 32 validation
+#: rooms) measured; the demo's table quotes it, as its own 8 rooms cannot resolve these steps.
+BENCHMARK_STUDENTS = "pixel-point +12.5 ± 2.5 over the teacher, on 5/5 seeds"
+BENCHMARK_LINE = (
+    "L_sp and L_sd: the full benchmark (python benchmarks/bench_ablation.py --seeds 0 1 2 3 4, "
+    "32 validation rooms) measures L_sp −0.2 ± 0.8 and L_sd +0.1 ± 1.6 mIoU (GGSD − control): "
+    "within noise on this synthetic data (the paper: +0.6 and +3.0); the demo's steps between "
+    "the student rows are noise of its 8 rooms"
+)
 
 
 def run_demo(
@@ -181,6 +225,7 @@ def run_demo(
         f"experiment.seed={seed}",
         f"train.stage1_epochs={size.stage1_epochs}",
         f"train.stage2_epochs={size.stage2_epochs}",
+        *size.overrides,
     ]
 
     def prepare(
@@ -372,33 +417,65 @@ def _device_is_cpu(config: Config) -> bool:
 
 
 def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:
-    from ggsd.builders import build_source, label_set, label_texts
+    """Pictures of the first validation scene of ``config``'s run (GGSD's) into ``folder``.
+
+    The first is the :data:`COMPARISON` PNG: the model's prediction, the ground truth and the
+    fused teacher (the table's 2D fusion row) side by side, each with its mIoU on this room.
+    """
+    import torch
+
+    from ggsd.builders import build_source, class_embeddings, label_set, label_texts
+    from ggsd.eval.evaluate import predict_scene
+    from ggsd.eval.metrics import ConfusionMatrix
     from ggsd.predict import Segmentation, Segmenter, save_heatmap, save_segmentation
-    from ggsd.render import palette, render_labels_png
+    from ggsd.render import palette, render_comparison_png
 
     labels = label_set(config)
-    seg = Segmenter.from_checkpoint(ckpt.last_path(config.experiment.output_dir), encoder=encoder)
-    scene = build_source(config, config.data.val_split, teacher=False, superpoints=False).load(0)
-    # The texts the model was trained and is scored with; the picture's legend lists the classes
-    # (as the ground truth's does).
+    checkpoint = ckpt.last_path(config.experiment.output_dir)
+    model, _ = ckpt.load_model(checkpoint)
+    model.eval()
+    scene = build_source(config, config.data.val_split, teacher=True, superpoints=False).load(0)
+    if scene.labels is None:
+        raise ValueError(f"validation scene {scene.name} has no labels")
+    # The texts the model was trained and is scored with, and the table's prediction rule.
+    prompts = class_embeddings(config, label_texts(config), encoder=encoder)
+    with torch.no_grad():
+        student = predict_scene(model, scene, prompts, labels, config, "distill")
+    teacher = predict_scene(None, scene, prompts, labels, config, "fusion")
+    gt = np.asarray(scene.labels, np.int64)
+    truth = np.where(gt == labels.ignore_index, -1, gt)
+
+    def room_miou(pred: np.ndarray) -> float:
+        matrix = ConfusionMatrix(labels.class_names, ignore_index=labels.ignore_index)
+        keep = (pred >= 0) & (gt != labels.ignore_index)
+        matrix.update(pred[keep], gt[keep])
+        matrix.update_missed(gt[(pred < 0) & (gt != labels.ignore_index)])
+        return 100 * matrix.scores().miou
+
+    written = [
+        render_comparison_png(
+            folder / f"{scene.name}_{COMPARISON}.png",
+            scene.points,
+            (
+                (f"GGSD student: {room_miou(student):.1f} mIoU on this room", student),
+                ("ground truth (synthetic room)", truth),
+                (f"fused 2D teacher (grey: unseen): {room_miou(teacher):.1f} mIoU", teacher),
+            ),
+            labels.class_names,
+            palette(len(labels.class_names)),
+        )
+    ]
+    seg = Segmenter.from_checkpoint(checkpoint, encoder=encoder)
     by_prompt = seg.segment(scene.points, list(label_texts(config)), colors=scene.colors)
     result = Segmentation(
         labels.prompt_to_class_labels(by_prompt.labels), by_prompt.scores, labels.class_names
     )
-    written = list(save_segmentation(folder / f"{scene.name}_ggsd", scene.points, result))
-    if scene.labels is None:
-        raise ValueError(f"validation scene {scene.name} has no labels")
-    truth = np.where(scene.labels == labels.ignore_index, -1, scene.labels)
-    written.append(
-        render_labels_png(
-            folder / f"{scene.name}_ground_truth.png",
-            scene.points,
-            truth,
-            labels.class_names,
-            palette(len(labels.class_names)),
-            title="ground truth (synthetic)",
-        )
-    )
+    written.extend(save_segmentation(folder / f"{scene.name}_ggsd", scene.points, result))
     heat = seg.query(scene.points, "a chair in a scene", colors=scene.colors)
     written.extend(save_heatmap(folder / f"{scene.name}_query_chair", scene.points, heat, "chair"))
     return tuple(p for p in written if p.suffix in (".png", ".ply"))
+
+
+#: File name (after the scene's) of the demo's main picture: the GGSD student's prediction,
+#: the ground truth and the fused teacher side by side.
+COMPARISON = "ggsd_truth_teacher"

@@ -199,3 +199,90 @@ def render_heatmap_png(
     draw.text((58, bottom - 6), f"{low:.3f}", fill=(0, 0, 0))
     combined = np.concatenate([scene, np.asarray(panel)], axis=1)
     return _save_png(path, combined)
+
+
+#: Colour of points without a label in a panel (the teacher's unseen points, ignored classes).
+NO_LABEL_COLOR = (160, 160, 160)
+
+
+def render_comparison_png(
+    path: PathLike,
+    points: np.ndarray,
+    panels: Sequence[tuple[str, np.ndarray]],
+    names: Sequence[str],
+    colors: np.ndarray,
+    *,
+    panel_width: int = 640,
+    panel_height: int = 480,
+) -> Path:
+    """PNG of one scene labelled several ways, side by side, with one legend.
+
+    Every panel is the same oblique view of the same points (:func:`splat`), coloured by its
+    own labels with the same palette, so that the panels compare point by point.
+
+    Args:
+        path: output file (written atomically).
+        points: (N, 3) float positions, metres.
+        panels: ``(title, labels)`` pairs, left to right; labels are (N,) integers, class
+            indices in ``0..len(names)-1`` or −1 for no label (drawn grey).
+        names: the K class names.
+        colors: (K, 3) uint8 colour per class (e.g. :func:`palette`).
+        panel_width: width of each panel in pixels (>= 64).
+        panel_height: height of each panel's picture in pixels (>= 64), under its title.
+
+    Returns:
+        ``path``. The legend lists the classes that occur in any panel, with their share of
+        the first panel's points.
+    """
+    from PIL import Image, ImageDraw
+
+    pts = float_array("points", points, (None, 3), np.float64)
+    k = len(names)
+    if k == 0:
+        raise ValueError("names must name at least one class")
+    cols = np.asarray(colors)
+    if cols.shape != (k, 3):
+        raise ValueError(f"colors must have shape ({k}, 3) for {k} names, got {cols.shape}")
+    if not panels:
+        raise ValueError("panels must hold at least one (title, labels) pair")
+    if panel_width < 64 or panel_height < 64:
+        raise ValueError(f"panel size must be >= 64 pixels, got {panel_width}x{panel_height}")
+    checked = []
+    for title, labels in panels:
+        lab = np.asarray(labels)
+        if lab.shape != (len(pts),) or not np.issubdtype(lab.dtype, np.integer):
+            raise ValueError(
+                f"labels of panel {title!r} must be ({len(pts)},) integers, got "
+                f"{lab.shape} {lab.dtype}"
+            )
+        if lab.size and (lab.min() < -1 or lab.max() >= k):
+            raise ValueError(
+                f"labels of panel {title!r} must lie in -1..{k - 1}, got {lab.min()}..{lab.max()}"
+            )
+        checked.append((str(title), lab.astype(np.int64)))
+    table = np.vstack([cols.astype(np.uint8), np.asarray([NO_LABEL_COLOR], np.uint8)])
+    header = 28
+    images = []
+    for title, lab in checked:
+        scene = splat(
+            pts, table[np.where(lab >= 0, lab, k)], width=panel_width, height=panel_height
+        )
+        tile = Image.new("RGB", (panel_width, panel_height + header), "white")
+        tile.paste(Image.fromarray(scene), (0, header))
+        ImageDraw.Draw(tile).text((10, 8), title, fill=(0, 0, 0))
+        images.append(np.asarray(tile))
+    present = [i for i in range(k) if any((lab == i).any() for _, lab in checked)]
+    first = checked[0][1]
+    panel = Image.new("RGB", (240, panel_height + header), "white")
+    draw = ImageDraw.Draw(panel)
+    y = 8
+    for i in present:
+        draw.rectangle([10, y, 28, y + 14], fill=tuple(int(v) for v in cols[i]), outline=(0, 0, 0))
+        share = float((first == i).mean()) if len(first) else 0.0
+        draw.text((36, y + 1), f"{names[i]} ({100 * share:.1f}%)", fill=(0, 0, 0))
+        y += 20
+        if y > panel_height + header - 40:
+            break
+    draw.rectangle([10, y, 28, y + 14], fill=NO_LABEL_COLOR, outline=(0, 0, 0))
+    draw.text((36, y + 1), "no label / unseen", fill=(0, 0, 0))
+    return _save_png(path, np.concatenate([*images, np.asarray(panel)], axis=1))
