@@ -193,7 +193,7 @@ def main() -> int:
         lambda: numpy_fuse(points, views), args.repeats, medians
     )
     m_ours, m_single, m_numpy = medians
-    assert np.array_equal(ours.mask, ref_mask), "mask differs from the NumPy implementation"
+    assert np.array_equal(ours.feature_mask, ref_mask), "mask differs from the NumPy implementation"
     assert np.allclose(
         ours.features.astype(np.float32), ref_features.astype(np.float32), rtol=2e-3, atol=1e-3
     ), "features differ from the NumPy implementation"
@@ -211,7 +211,7 @@ def main() -> int:
     fresh = first_touch_rate()
 
     print(
-        f"seen points: {int(ours.mask.sum()):,} / {len(points):,}; "
+        f"seen points: {int(ours.feature_mask.sum()):,} / {len(points):,}; "
         f"{visible / len(views):,.0f} visible points per view"
     )
     print()

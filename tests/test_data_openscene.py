@@ -135,7 +135,7 @@ def test_fused_features_round_trip(tmp_path: Path, rng: np.random.Generator) -> 
     # OpenScene's two keys, plus the checksum ggsd adds (OpenScene's loader ignores it).
     assert set(raw) == {"feat", "mask_full", CHECKSUM_KEY} and raw["feat"].dtype == torch.float16
     back = O.read_fused_features(path, num_points=300)
-    np.testing.assert_array_equal(back.mask, mask)
+    np.testing.assert_array_equal(back.feature_mask, mask)
     np.testing.assert_array_equal(back.features, feat.astype(np.float16))
     with pytest.raises(
         DataError, match=r"s_0\.pt: mask_full covers 300 points but the scene has 301"
@@ -161,7 +161,7 @@ def test_legacy_three_key_features(tmp_path: Path, rng: np.random.Generator) -> 
         got = O.read_fused_features(tmp_path / "legacy_0.pt", n)
         expect_mask = np.zeros(n, bool)
         expect_mask[np.flatnonzero(mask_full)[visible]] = True
-        np.testing.assert_array_equal(got.mask, expect_mask)
+        np.testing.assert_array_equal(got.feature_mask, expect_mask)
         np.testing.assert_array_equal(got.features, feat[visible, :, 0])
 
 
@@ -264,8 +264,10 @@ def test_features_round_trip_property(n: int, c: int, p: float, seed: int) -> No
     with __import__("tempfile").TemporaryDirectory() as tmp:
         path = O.write_fused_features(Path(tmp) / "f_0.pt", feat, mask)
         back = O.read_fused_features(path, n)
-        scene = Scene(rng.normal(size=(n, 3)), features=back.features, feature_mask=back.mask)
-    np.testing.assert_array_equal(back.mask, mask)
+        scene = Scene(
+            rng.normal(size=(n, 3)), features=back.features, feature_mask=back.feature_mask
+        )
+    np.testing.assert_array_equal(back.feature_mask, mask)
     np.testing.assert_array_equal(back.features, feat.astype(np.float16))
     dense = scene.dense_features()
     np.testing.assert_array_equal(dense[~mask], 0)

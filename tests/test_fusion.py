@@ -111,7 +111,7 @@ class TestFuse:
         points, views = scene
         got = fusion.fuse(points, views, dtype=np.float32, border=2)
         mean, mask, counts = naive_fuse(points, views, border=2)
-        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.feature_mask, mask)
         np.testing.assert_array_equal(got.counts, counts)
         assert got.features.dtype == np.float32 and got.features.shape == (mask.sum(), 5)
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
@@ -137,7 +137,7 @@ class TestFuse:
             counts[idx] += 1
         mask = counts > 0
         want = sums[mask] / counts[mask, None].astype(np.float32)
-        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.feature_mask, mask)
         np.testing.assert_array_equal(got.features.view(np.uint32), want.view(np.uint32))
         assert counts.max() >= 3
 
@@ -235,7 +235,7 @@ class TestFuse:
         # Aspect 17/48 vs 23/64 differs by 1.4%: still accepted (≤ 2%).
         got = fusion.fuse(points, views, sampling="bilinear", dtype=np.float32)
         mean, mask, _ = naive_fuse(points, views, bilinear=True)
-        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.feature_mask, mask)
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-5)
 
     def test_same_resolution_features_and_generator_input(self, rng):
@@ -243,7 +243,7 @@ class TestFuse:
         views = random_views(rng, 4, feature_size=SIZE)
         got = fusion.fuse(points, (v for v in views), dtype=np.float32)
         mean, mask, _ = naive_fuse(points, views)
-        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.feature_mask, mask)
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
         dense = got.dense(fill=np.nan)
         assert dense.shape == (1000, 5) and np.isnan(dense[~mask]).all()
@@ -256,7 +256,7 @@ class TestFuse:
 
         got = fusion.fuse(points, views, dtype=np.float32, weighting=weighting)
         mean, mask, _ = naive_fuse(points, views, weighting=weighting)
-        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.feature_mask, mask)
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
         plain = fusion.fuse(points, views, dtype=np.float32)
         assert not np.allclose(plain.features, got.features)
@@ -277,11 +277,11 @@ class TestFuse:
             return naive_view_weights(points, normals, view, p.visible, weighting)
 
         mean, mask, counts = naive_fuse(points, views, border=2, weighting=want)
-        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.feature_mask, mask)
         np.testing.assert_array_equal(got.counts, counts)
         np.testing.assert_allclose(got.features, mean, rtol=1e-4, atol=1e-5)
         plain = fusion.fuse(points, views, dtype=np.float32, border=2)
-        np.testing.assert_array_equal(plain.mask, mask)
+        np.testing.assert_array_equal(plain.feature_mask, mask)
         assert not np.allclose(plain.features, got.features)
 
     def test_view_weights_match_numpy(self, scene, rng):
@@ -347,7 +347,7 @@ class TestFuse:
                 for v in halves
             ],
         )
-        np.testing.assert_array_equal(got.mask, mask)
+        np.testing.assert_array_equal(got.feature_mask, mask)
         np.testing.assert_allclose(got.features, mean, rtol=1e-5, atol=1e-6)
 
     def test_bad_inputs(self, scene):
@@ -462,16 +462,16 @@ class TestFuseScene:
         ]
         direct = fusion.fuse(points, views, border=1)
         np.testing.assert_array_equal(fused.features, direct.features)
-        np.testing.assert_array_equal(fused.mask, direct.mask)
+        np.testing.assert_array_equal(fused.feature_mask, direct.feature_mask)
         # Wall points at the camera height are seen; points inside the room's floor plane z = 0
         # lie on the floor surface and are seen from above too.
-        assert fused.mask[:60].mean() > 0.5
+        assert fused.feature_mask[:60].mean() > 0.5
         stored = torch.load(out, weights_only=True)
         assert {"feat", "mask_full"} <= set(stored)
         assert stored["feat"].dtype == torch.float16 and stored["mask_full"].dtype == torch.bool
-        assert stored["feat"].shape == (int(fused.mask.sum()), 8)
+        assert stored["feat"].shape == (int(fused.feature_mask.sum()), 8)
         np.testing.assert_array_equal(stored["feat"].numpy(), fused.features)
-        np.testing.assert_array_equal(stored["mask_full"].numpy(), fused.mask)
+        np.testing.assert_array_equal(stored["mask_full"].numpy(), fused.feature_mask)
         assert not list(tmp_path.glob(".*.tmp"))
 
     def test_frame_step_and_image_extractor(self, rng, tmp_path):
@@ -489,7 +489,7 @@ class TestFuseScene:
         axis = rng.integers(0, 2, 500)
         points[np.arange(500), axis] = rng.choice([-2.0, 2.0], 500)
         fused = fusion.fuse_scene(points, frames, extractor, frame_step=2, dtype=np.float32)
-        assert fused.mask.sum() > 30  # 3 views of 56° × 44° each
+        assert fused.feature_mask.sum() > 30  # 3 views of 56° × 44° each
         assert fused.num_views == 3 and seen == [(*SIZE, 3)] * 3
         assert np.all((fused.features >= 1) & (fused.features <= 3))
 
@@ -536,14 +536,14 @@ class TestFusionAccumulator:
         assert p.num_visible > 10
         acc = fusion.FusionAccumulator(len(points), 5)
         acc.add_view(dataclasses.replace(p, visible=np.zeros(len(points), bool)), view.features)
-        assert acc.num_views == 1 and not acc.means(np.float32).mask.any()
+        assert acc.num_views == 1 and not acc.means(np.float32).feature_mask.any()
         # Half of the visible points hidden: exactly those are not fused; their pixels (still
         # inside the image) do not matter.
         hidden = p.visible.copy()
         hidden[np.flatnonzero(p.visible)[::2]] = False
         acc = fusion.FusionAccumulator(len(points), 5)
         acc.add_view(dataclasses.replace(p, visible=hidden), view.features)
-        np.testing.assert_array_equal(acc.means(np.float32).mask, hidden)
+        np.testing.assert_array_equal(acc.means(np.float32).feature_mask, hidden)
         # A visible point at a pixel outside the image is an error naming it.
         first = int(np.flatnonzero(p.visible)[0])
         for pixel in [(-5, 3), (3, -1), (SIZE[0], 0), (0, SIZE[1])]:
@@ -589,7 +589,7 @@ class TestFusionAccumulator:
         got = acc.means(np.float32)
         want = fusion.fuse(points, views, dtype=np.float32)
         np.testing.assert_array_equal(got.features, want.features)
-        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.feature_mask, want.feature_mask)
         np.testing.assert_array_equal(got.counts, want.counts)
 
     @pytest.mark.parametrize("dtype", [np.float16, np.float32])
@@ -606,7 +606,7 @@ class TestFusionAccumulator:
         assert got.features.dtype == dtype and got.features.shape == want.features.shape
         bits = np.uint16 if dtype == np.float16 else np.uint32
         np.testing.assert_array_equal(got.features.view(bits), want.features.view(bits))
-        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.feature_mask, want.feature_mask)
         np.testing.assert_array_equal(got.counts, want.counts)
         assert got.num_views == len(views)
         view = views[0]
@@ -642,7 +642,7 @@ class TestFusionAccumulator:
             two_steps.add_view(p, view.features, sampling=sampling)
         got, want = one_call.means(np.float32), two_steps.means(np.float32)
         np.testing.assert_array_equal(got.features.view(np.uint32), want.features.view(np.uint32))
-        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.feature_mask, want.feature_mask)
         np.testing.assert_array_equal(got.counts, want.counts)
 
     def test_a_non_finite_channels_first_feature_closes_it(self, scene):

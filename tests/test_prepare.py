@@ -327,7 +327,7 @@ def test_fusion_and_chunks_match_fuse_scene(tmp_path, rng):
             frame_step=1,
         )
         assert direct.num_views == 4 and result.num_views == 4
-        seen = int(direct.mask.sum())
+        seen = int(direct.feature_mask.sum())
         assert seen > 300
         paths = fused_feature_paths(features_path(root, DATASET, "toy", "x").parent, result.name)
         assert len(paths) == result.num_feature_files == int(np.ceil(seen / 300))
@@ -335,12 +335,12 @@ def test_fusion_and_chunks_match_fuse_scene(tmp_path, rng):
         dense = direct.dense(np.nan)
         for path in paths:
             chunk = read_fused_features(path, scene.num_points)
-            assert not (union & chunk.mask).any()  # chunks are disjoint
-            union |= chunk.mask
+            assert not (union & chunk.feature_mask).any()  # chunks are disjoint
+            union |= chunk.feature_mask
             # Equal shares of the seen points, at most chunk_points each.
-            assert int(chunk.mask.sum()) in (seen // len(paths), -(-seen // len(paths)))
-            np.testing.assert_array_equal(chunk.features, dense[chunk.mask])
-        np.testing.assert_array_equal(union, direct.mask)
+            assert int(chunk.feature_mask.sum()) in (seen // len(paths), -(-seen // len(paths)))
+            np.testing.assert_array_equal(chunk.features, dense[chunk.feature_mask])
+        np.testing.assert_array_equal(union, direct.feature_mask)
     # Resumable too: a second run skips both scenes.
     again = prepare_dataset(root, DATASET, workers=1, **settings)
     assert again.count("skipped") == 2
@@ -429,7 +429,7 @@ def test_extractor_given_as_module_factory(tmp_path, rng, monkeypatch):
     argv += ["--splits", "val", "--frame-step", "1", "--workers", "1"]
     assert main(argv) == 0
     stored = read_fused_features(features_path(root, DATASET, "mine", "room", 0), 3000)
-    assert stored.mask.sum() > 100
+    assert stored.feature_mask.sum() > 100
     np.testing.assert_array_equal(stored.features, 64)  # the colour width, as the model says
     # Done scenes are skipped before any extractor is imported.
     assert main([*argv, "--extractor", "not_imported:make"]) == 0

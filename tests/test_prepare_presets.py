@@ -138,13 +138,14 @@ def test_cli_matterport_fuses_with_matterport_constants(tmp_path):
         relative_depth_tolerance=0.02, border=10,
     )  # fmt: skip
     assert expected.num_views == 4
-    np.testing.assert_array_equal(stored.mask, expected.mask)
+    np.testing.assert_array_equal(stored.feature_mask, expected.feature_mask)
     np.testing.assert_array_equal(stored.features, expected.features)
     scannet_like = direct_fusion(
         tmp_path, "matterport", frames, maps, frame_step=1, depth_scale=4000.0,
         relative_depth_tolerance=0.25, border=10,
     )  # fmt: skip
-    assert scannet_like.mask.sum() > stored.mask.sum()  # 0.25·D keeps occluded points too
+    # 0.25·D keeps occluded points too.
+    assert scannet_like.feature_mask.sum() > stored.feature_mask.sum()
     assert record(tmp_path, "matterport") == {
         "name": "matterport",
         "frame_step": 1,
@@ -247,11 +248,13 @@ def test_resume_with_other_settings_refuses(tmp_path, capsys):
     assert main([*argv, "--relative-depth-tolerance", "0.02"]) == 1
     err = capsys.readouterr().err
     assert "relative_depth_tolerance=0.25 (asked: 0.02)" in err and "--overwrite" in err
-    np.testing.assert_array_equal(stored_features(tmp_path, "scannet").mask, first.mask)
+    np.testing.assert_array_equal(
+        stored_features(tmp_path, "scannet").feature_mask, first.feature_mask
+    )
     # --overwrite recomputes with the new settings and records them.
     assert main([*argv, "--relative-depth-tolerance", "0.02", "--overwrite"]) == 0
     assert record(tmp_path, "scannet")["relative_depth_tolerance"] == 0.02
-    assert stored_features(tmp_path, "scannet").mask.sum() < first.mask.sum()
+    assert stored_features(tmp_path, "scannet").feature_mask.sum() < first.feature_mask.sum()
     # Features without a record (an older ggsd, another tool) are not trusted either.
     folder = features_path(tmp_path / "data", "scannet", "toy", NAME).parent
     (folder / f"{NAME}.fusion.json").unlink()
@@ -283,7 +286,7 @@ def test_cli_nuscenes_fuses_without_depth(tmp_path, spy):
         tmp_path, "nuscenes", frames, maps, frame_step=1, depth_scale=1000.0,
         relative_depth_tolerance=0.25, border=5,
     )  # fmt: skip
-    assert stored_features(tmp_path, "nuscenes").mask.sum() > with_depth.mask.sum()
+    assert stored_features(tmp_path, "nuscenes").feature_mask.sum() > with_depth.feature_mask.sum()
     assert record(tmp_path, "nuscenes")["use_depth"] is False
 
 

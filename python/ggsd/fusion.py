@@ -107,7 +107,8 @@ class FusedFeatures:
     Attributes:
         features: (M, C) float16 or float32 mean features of the seen points, ascending point
             order (OpenScene's ``feat``).
-        mask: (N,) bool, the points seen at least once (OpenScene's ``mask_full``); M of them.
+        feature_mask: (N,) bool, the points seen at least once, i.e. with a fused feature
+            (OpenScene's ``mask_full``; ``Scene.feature_mask``); M of them.
         counts: (N,) int64, views that saw each point; None when read from a file (the format
             does not store them).
         num_views: views fused; None when read from a file.
@@ -116,7 +117,7 @@ class FusedFeatures:
     """
 
     features: np.ndarray
-    mask: np.ndarray
+    feature_mask: np.ndarray
     counts: Optional[np.ndarray] = None
     num_views: Optional[int] = None
     skipped: tuple[str, ...] = field(default=())
@@ -125,7 +126,7 @@ class FusedFeatures:
     @property
     def num_points(self) -> int:
         """Number of points N of the cloud."""
-        return int(self.mask.shape[0])
+        return int(self.feature_mask.shape[0])
 
     @property
     def channels(self) -> int:
@@ -135,7 +136,7 @@ class FusedFeatures:
     def dense(self, fill: float = 0.0) -> np.ndarray:
         """(N, C) features of every point, ``fill`` for the unseen ones."""
         out = np.full((self.num_points, self.channels), fill, dtype=self.features.dtype)
-        out[self.mask] = self.features
+        out[self.feature_mask] = self.features
         return out
 
 
@@ -334,7 +335,7 @@ class FusionAccumulator:
         )
 
     def means(self, dtype: Any = np.float16) -> FusedFeatures:
-        """The mean features of the points seen so far and their mask; the accumulator goes on.
+        """The mean features of the points seen so far and their feature mask; it goes on.
 
         Args:
             dtype: float16 (OpenScene's files; rounded in Rust, ties to even, exactly NumPy's
@@ -421,7 +422,7 @@ def fuse(
             sign), for the viewing-angle weightings; e.g. :func:`ggsd.geom.estimate_normals`.
 
     Returns:
-        The fused features of the seen points, the mask, and per-point view counts.
+        The fused features of the seen points, the feature mask, and per-point view counts.
 
     Raises:
         GeomError: no views, bad cameras or depth (see ``project_points``), negative weights, a
@@ -682,7 +683,7 @@ def save_fused_features(path: PathLike, fused: FusedFeatures) -> Path:
     """
     from ggsd.data.openscene import write_fused_features
 
-    return write_fused_features(path, fused.features, fused.mask)
+    return write_fused_features(path, fused.features, fused.feature_mask)
 
 
 def fuse_scene(
@@ -764,7 +765,9 @@ def fuse_scene(
         weighting=weighting,
         normals=normals,
     )
-    fused = FusedFeatures(fused.features, fused.mask, fused.counts, fused.num_views, tuple(skipped))
+    fused = FusedFeatures(
+        fused.features, fused.feature_mask, fused.counts, fused.num_views, tuple(skipped)
+    )
     if output is not None:
         save_fused_features(output, fused)
     return fused

@@ -207,7 +207,7 @@ proptest! {
         prop_assert_eq!(&acc_last.means().unwrap(), &fused);
         let mut row = 0;
         for i in 0..n {
-            prop_assert_eq!(fused.mask[i], counts[i] > 0);
+            prop_assert_eq!(fused.feature_mask[i], counts[i] > 0);
             if counts[i] > 0 {
                 for ch in 0..c {
                     let expected = sums[i * c + ch] / f64::from(counts[i]);

@@ -359,11 +359,11 @@ def _fuse(
         border=preset.border,
     )
     if fusion.chunk_points is not None and task.split in fusion.chunk_splits:
-        masks = _chunk_masks(fused.mask, fusion.chunk_points, fusion.seed, task.name)
+        masks = _chunk_masks(fused.feature_mask, fusion.chunk_points, fusion.seed, task.name)
     else:
-        masks = [fused.mask]
+        masks = [fused.feature_mask]
     dense_rows = np.full(fused.num_points, -1, np.int64)
-    dense_rows[fused.mask] = np.arange(int(fused.mask.sum()))
+    dense_rows[fused.feature_mask] = np.arange(int(fused.feature_mask.sum()))
     feature_dir = features_path(root, dataset, fusion.teacher, task.name).parent
     # Stale chunks of an earlier run with more chunks would be read as this scene's (only the
     # <scene>_<k>.pt files this writes; a <scene>.pt is never deleted).

@@ -287,7 +287,7 @@ def fuse_synthetic(
             )
 
     fused = fuse(scene.points, views(), relative_depth_tolerance=0.05, dtype=np.float16)
-    return fused.features, fused.mask
+    return fused.features, fused.feature_mask
 
 
 def outdoor_teacher(encoder: TextEncoder, noise: Optional[TeacherNoise] = None) -> SimulatedTeacher:
@@ -341,7 +341,7 @@ def fuse_outdoor(
             yield View(features, k, geom.invert_pose(pose), image_size=image_size)
 
     fused = fuse(scene.points, views(), dtype=np.float16)
-    return fused.features, fused.mask
+    return fused.features, fused.feature_mask
 
 
 __all__ = [

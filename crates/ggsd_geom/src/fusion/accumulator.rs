@@ -760,7 +760,7 @@ mod tests {
         )
         .unwrap();
         let fused = acc.means().unwrap();
-        assert_eq!(fused.mask, vec![true, false, true]);
+        assert_eq!(fused.feature_mask, vec![true, false, true]);
         assert_eq!(fused.features, vec![1.0, 10.0, 5.5, 55.0]);
         assert_eq!(acc.counts(), &[1, 0, 2]);
     }
@@ -816,7 +816,7 @@ mod tests {
             }
             assert_eq!(first.counts(), last.counts());
             let (a, b) = (first.means().unwrap(), last.means().unwrap());
-            assert_eq!(a.mask, b.mask);
+            assert_eq!(a.feature_mask, b.feature_mask);
             let bits = |f: &[f32]| f.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&a.features), bits(&b.features));
         }

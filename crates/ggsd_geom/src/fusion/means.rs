@@ -16,7 +16,7 @@ pub struct Fused {
     /// `(M, C)` row-major mean features of the seen points, in ascending point order.
     pub features: Vec<f32>,
     /// `(N,)` whether each point was seen by at least one view (M of them are).
-    pub mask: Vec<bool>,
+    pub feature_mask: Vec<bool>,
 }
 
 /// The fused features rounded to IEEE half precision, as the raw bits of `M·C` halves packed
@@ -31,7 +31,7 @@ pub struct FusedHalf {
     /// `M·C`, the number of halves.
     pub len: usize,
     /// `(N,)` whether each point was seen by at least one view (M of them are).
-    pub mask: Vec<bool>,
+    pub feature_mask: Vec<bool>,
 }
 
 impl FusedHalf {
@@ -48,11 +48,14 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added; the accumulator is closed.
     pub fn means(&self) -> Result<Fused> {
-        let (mask, seen) = self.seen()?;
+        let (feature_mask, seen) = self.seen()?;
         let c = self.channels;
         let mut features = memory::zeroed("num_points", "the (M, C) means", seen.len() * c)?;
         convert_rows(&mut features, &self.sums, 0, &seen, &self.weights, c);
-        Ok(Fused { features, mask })
+        Ok(Fused {
+            features,
+            feature_mask,
+        })
     }
 
     /// [`Self::means`] rounded to IEEE half precision (round to nearest, ties to even, as
@@ -61,13 +64,17 @@ impl FusionAccumulator {
     ///
     /// Errors: those of [`Self::means`].
     pub fn means_f16(&self) -> Result<FusedHalf> {
-        let (mask, seen) = self.seen()?;
+        let (feature_mask, seen) = self.seen()?;
         let c = self.channels;
         let len = seen.len() * c;
         let mut words = memory::zeroed("num_points", "the (M, C) half means", len.div_ceil(2))?;
         let halves: &mut [u16] = bytemuck::cast_slice_mut(&mut words);
         convert_rows(&mut halves[..len], &self.sums, 0, &seen, &self.weights, c);
-        Ok(FusedHalf { words, len, mask })
+        Ok(FusedHalf {
+            words,
+            len,
+            feature_mask,
+        })
     }
 
     /// [`Self::means`] written over the sums' own memory instead of a new buffer: the sums are
@@ -80,14 +87,17 @@ impl FusionAccumulator {
     ///
     /// Errors: no view was added; the accumulator is closed (the sums were already taken).
     pub fn take_means(&mut self) -> Result<Fused> {
-        let (mask, seen) = self.seen()?;
+        let (feature_mask, seen) = self.seen()?;
         let mut features = std::mem::take(&mut self.sums);
         self.closed = Some(Closed::Taken);
         let len = take_rows::<f32>(&mut features, &seen, &self.weights, self.channels);
         features.truncate(len);
         // Gives the tail back to the allocator (for large buffers an in-place `mremap`).
         features.shrink_to_fit();
-        Ok(Fused { features, mask })
+        Ok(Fused {
+            features,
+            feature_mask,
+        })
     }
 
     /// [`Self::means_f16`] written over the sums' own memory, as [`Self::take_means`]: bitwise
@@ -95,7 +105,7 @@ impl FusionAccumulator {
     ///
     /// Errors: those of [`Self::take_means`].
     pub fn take_means_f16(&mut self) -> Result<FusedHalf> {
-        let (mask, seen) = self.seen()?;
+        let (feature_mask, seen) = self.seen()?;
         let mut words = std::mem::take(&mut self.sums);
         self.closed = Some(Closed::Taken);
         let len = take_rows::<u16>(&mut words, &seen, &self.weights, self.channels);
@@ -105,7 +115,11 @@ impl FusionAccumulator {
         }
         words.truncate(len.div_ceil(2));
         words.shrink_to_fit();
-        Ok(FusedHalf { words, len, mask })
+        Ok(FusedHalf {
+            words,
+            len,
+            feature_mask,
+        })
     }
 
     /// The mask of the points seen at least once (positive total weight) and their indices.
@@ -290,10 +304,10 @@ mod tests {
             }
             let full = acc.means().unwrap();
             let half = acc.means_f16().unwrap();
-            assert_eq!(half.mask, full.mask);
+            assert_eq!(half.feature_mask, full.feature_mask);
             let mut copy = acc.clone();
             let taken = acc.take_means().unwrap();
-            assert_eq!(taken.mask, full.mask);
+            assert_eq!(taken.feature_mask, full.feature_mask);
             assert_eq!(
                 taken
                     .features
@@ -306,7 +320,7 @@ mod tests {
                     .collect::<Vec<_>>()
             );
             let taken = copy.take_means_f16().unwrap();
-            assert_eq!(taken.mask, half.mask);
+            assert_eq!(taken.feature_mask, half.feature_mask);
             assert_eq!(taken.len, half.len);
             assert_eq!(taken.words.len(), half.len.div_ceil(2));
             assert_eq!(unpack_halves(&taken.words, half.len), half.halves());

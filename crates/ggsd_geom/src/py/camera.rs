@@ -294,22 +294,22 @@ impl FusionAccumulator {
         }
     }
 
-    /// `(features (M, C) float32 mean of the seen points, mask (N,) bool)`.
+    /// `(features (M, C) float32 mean of the seen points, feature_mask (N,) bool)`.
     fn means<'py>(&self, py: Python<'py>) -> PyResult<(Array2<'py, f32>, Array1<'py, bool>)> {
         let inner = &self.inner;
         let fused = detached(py, || inner.means())?;
         Ok((
             matrix(py, fused.features, inner.channels())?,
-            vector(py, fused.mask),
+            vector(py, fused.feature_mask),
         ))
     }
 
-    /// `(words (K,) float32, mask (N,) bool)`: `means` rounded to half, `M·C` halves packed two
+    /// `(words (K,) float32, feature_mask (N,) bool)`: `means` rounded to half, `M·C` halves packed two
     /// per word in memory order, so that `words.view(np.float16)[:M·C]` reads them.
     fn means_f16<'py>(&self, py: Python<'py>) -> PyResult<(Array1<'py, f32>, Array1<'py, bool>)> {
         let inner = &self.inner;
         let fused = detached(py, || inner.means_f16())?;
-        Ok((vector(py, fused.words), vector(py, fused.mask)))
+        Ok((vector(py, fused.words), vector(py, fused.feature_mask)))
     }
 
     /// `means` written over the sums' memory, which the result takes over: afterwards only
@@ -323,7 +323,7 @@ impl FusionAccumulator {
         let channels = self.inner.channels();
         Ok((
             matrix(py, fused.features, channels)?,
-            vector(py, fused.mask),
+            vector(py, fused.feature_mask),
         ))
     }
 
@@ -334,7 +334,7 @@ impl FusionAccumulator {
     ) -> PyResult<(Array1<'py, f32>, Array1<'py, bool>)> {
         let inner = &mut self.inner;
         let fused = detached(py, || inner.take_means_f16())?;
-        Ok((vector(py, fused.words), vector(py, fused.mask)))
+        Ok((vector(py, fused.words), vector(py, fused.feature_mask)))
     }
 
     /// (N,) int64 number of views that saw each point.
