@@ -181,3 +181,22 @@ def test_clip_openai_torchscript_archive(tmp_path: Path) -> None:
         ref = model.encode_text(open_clip.tokenize([PROMPT_TEMPLATE.format(n) for n in names]))
     torch.testing.assert_close(enc.embed(names), ref / ref.norm(dim=1, keepdim=True), atol=1e-5,
                                rtol=1e-5)  # fmt: skip
+
+
+def test_cache_and_embedding_files_with_changed_values_are_not_used(tmp_path: Path) -> None:
+    # A flipped value inside an otherwise readable file: the stored checksum no longer fits.
+    enc = _Counting()
+    a = T.EmbeddingCache(tmp_path / "cache").get(enc, ["chair", "desk"])
+    (path,) = (tmp_path / "cache").glob("*.pt")
+    raw = torch.load(path, weights_only=True)
+    raw["embeddings"][0, 0] += 0.5
+    torch.save(raw, path)
+    b = T.EmbeddingCache(tmp_path / "cache").get(enc, ["chair", "desk"])
+    assert enc.calls == 2  # recomputed, not read
+    torch.testing.assert_close(a, b)
+    file = T.write_embedding_file(tmp_path / "e.pt", ["a", "b"], np.eye(2, 3))
+    raw = torch.load(file, weights_only=True)
+    raw["embeddings"][1, 1] = 0.25
+    torch.save(raw, file)
+    with pytest.raises(DataError, match=r"e\.pt: checksum mismatch"):
+        T.EmbeddingFile(file)
