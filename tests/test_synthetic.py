@@ -9,7 +9,7 @@ import pytest
 
 from ggsd.errors import ConfigError
 from ggsd.synthetic.lidar import LidarSpec
-from ggsd.synthetic.mesh import sample_surface
+from ggsd.synthetic.mesh import MeshBuilder, face_normals, sample_surface
 from ggsd.synthetic.rooms import (
     BOX_ROOM,
     box_room_mesh,
@@ -104,3 +104,21 @@ def test_box_room_mesh_and_cameras() -> None:
         assert 1.2 <= pose[2, 3] <= 1.8
     with pytest.raises(ConfigError, match="num_triangles"):
         box_room_mesh(0)
+
+
+def test_tessellated_box_faces_outwards_and_keeps_its_area() -> None:
+    lo, hi = np.array([1.0, 2.0, 0.0]), np.array([2.0, 2.5, 0.8])
+    for spacing in (None, 0.1):
+        mb = MeshBuilder()
+        mb.box(tuple(lo), tuple(hi), 3, np.ones(3), 1, spacing=spacing)
+        vertices, faces, ids, _, instances = mb.build()
+        tri = vertices[faces].astype(np.float64)
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        np.testing.assert_allclose(0.5 * np.linalg.norm(cross, axis=1).sum(), 3.4, rtol=1e-6)
+        outward = ((tri.mean(1) - (lo + hi) / 2) * cross).sum(1)
+        assert (outward > 0).all()
+        assert (ids == 3).all() and (instances == 1).all()
+    assert len(faces) > 200  # 0.1 m quads: (10·5 + 5·8 + 10·8)·2 sides·2 triangles
+    np.testing.assert_allclose(face_normals(vertices, faces)[:1], [[0.0, 0.0, -1.0]], atol=1e-6)
+    with pytest.raises(ConfigError, match="spacing"):
+        MeshBuilder().box((0, 0, 0), (1, 1, 1), 0, np.ones(3), 0, spacing=0.0)

@@ -93,6 +93,40 @@ _CUBE_F = np.array(
 )  # fmt: skip
 
 
+def _grid(
+    origin: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A rectangle as a grid of quads of about ``spacing`` metres, two triangles each.
+
+    Triangles run counter-clockwise seen from the side ``edge_u × edge_v`` points to.
+    """
+    if not spacing > 0:
+        raise ConfigError(f"spacing must be > 0, got {spacing}")
+    nu = max(1, round(np.linalg.norm(edge_u) / spacing))
+    nv = max(1, round(np.linalg.norm(edge_v) / spacing))
+    a, b = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="ij")
+    vertices = origin + a.reshape(-1, 1) * edge_u + b.reshape(-1, 1) * edge_v
+    idx = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
+    q0, q1 = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
+    q2, q3 = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([q0, q1, q2], 1), np.stack([q0, q2, q3], 1)])
+    return vertices, faces.astype(np.int64)
+
+
+def _grid_box(lo: np.ndarray, hi: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """The six sides of the box ``lo``–``hi`` as grids (:func:`_grid`), facing outwards."""
+    dx, dy, dz = np.diag(hi - lo)
+    sides = ((lo, dy, dx), (lo + dz, dx, dy), (lo, dx, dz), (lo + dy, dz, dx), (lo, dz, dy),
+             (lo + dx, dy, dz))  # fmt: skip
+    vertices, faces, offset = [], [], 0
+    for origin, u, v in sides:
+        grid_v, grid_f = _grid(origin, u, v, spacing)
+        vertices.append(grid_v)
+        faces.append(grid_f + offset)
+        offset += len(grid_v)
+    return np.concatenate(vertices), np.concatenate(faces)
+
+
 class MeshBuilder:
     """Accumulates boxes and quads into one mesh with a class id, colour and instance per face."""
 
@@ -124,16 +158,26 @@ class MeshBuilder:
         inst: int,
         yaw: float = 0.0,
         center: Optional[tuple[float, float]] = None,
+        *,
+        spacing: Optional[float] = None,
     ) -> None:
-        """A box from ``lo`` to ``hi`` (metres), turned by ``yaw`` about ``center``."""
+        """A box from ``lo`` to ``hi`` (metres), turned by ``yaw`` about ``center``.
+
+        ``spacing``: split each side into a grid of quads of about this many metres (a mesh of
+        a chosen triangle count, :func:`ggsd.synthetic.rooms.box_room_mesh`); ``None``: two
+        triangles per side.
+        """
         lo_a, hi_a = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-        v = lo_a + _CUBE_V * (hi_a - lo_a)
+        if spacing is None:
+            v, f = lo_a + _CUBE_V * (hi_a - lo_a), _CUBE_F
+        else:
+            v, f = _grid_box(lo_a, hi_a, spacing)
         if yaw and center is not None:
             c, s = np.cos(yaw), np.sin(yaw)
             xy = v[:, :2] - center
             v[:, :2] = np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], 1)
             v[:, :2] += center
-        self.add(v, _CUBE_F, dataset_id, color, inst)
+        self.add(v, f, dataset_id, color, inst)
 
     def quad(self, corners: np.ndarray, dataset_id: int, color: np.ndarray, inst: int) -> None:
         """A planar quad (4, 3) whose corners run counter-clockwise seen from its front side."""

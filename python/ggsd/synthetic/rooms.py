@@ -450,60 +450,26 @@ BOX_ROOM = (6.0, 5.0, 3.0)
 BOX_ROOM_BOXES = (((1.0, 1.0, 0.0), (2.2, 1.8, 0.8)), ((3.8, 2.8, 0.0), (4.6, 4.2, 1.6)))
 
 
-def _grid(origin, edge_u, edge_v, spacing):
-    """A rectangle split into a grid of quads of about ``spacing`` metres (two triangles each)."""
-    origin, edge_u, edge_v = (np.asarray(a, np.float64) for a in (origin, edge_u, edge_v))
-    nu = max(1, round(np.linalg.norm(edge_u) / spacing))
-    nv = max(1, round(np.linalg.norm(edge_v) / spacing))
-    a, b = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="ij")
-    vertices = origin + a.reshape(-1, 1) * edge_u + b.reshape(-1, 1) * edge_v
-    idx = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
-    q0, q1 = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
-    q2, q3 = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    faces = np.concatenate([np.stack([q0, q1, q2], 1), np.stack([q0, q2, q3], 1)])
-    return vertices, faces
-
-
-def _grid_box(lo, hi, spacing):
-    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    dx, dy, dz = np.diag(hi - lo)
-    return [
-        _grid(lo, dx, dy, spacing),
-        _grid(lo + dz, dx, dy, spacing),
-        _grid(lo, dx, dz, spacing),
-        _grid(lo + dy, dx, dz, spacing),
-        _grid(lo, dy, dz, spacing),
-        _grid(lo + dx, dy, dz, spacing),
-    ]
-
-
 def box_room_mesh(num_triangles: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
     """A SYNTHETIC :data:`BOX_ROOM` room with the :data:`BOX_ROOM_BOXES`, tessellated uniformly.
 
     Args:
         num_triangles: about how many triangles F to make (the walls, floor, ceiling and both
-            boxes, all six faces of each, split into a grid of equal quads).
+            boxes, all six sides of each, split into a grid of equal quads).
 
     Returns:
         ``(vertices (V, 3) float64 metres, faces (F, 3) int64)``.
     """
     if num_triangles < 1:
         raise ConfigError(f"num_triangles must be >= 1, got {num_triangles}")
-
-    def parts(spacing: float) -> list[tuple[np.ndarray, np.ndarray]]:
-        boxes = [p for lo, hi in BOX_ROOM_BOXES for p in _grid_box(lo, hi, spacing)]
-        return _grid_box((0, 0, 0), BOX_ROOM, spacing) + boxes
-
-    area = sum(
-        np.linalg.norm(np.cross(*(v[f[:, 1:]] - v[f[:, :1]]).transpose(1, 0, 2)), axis=1).sum() / 2
-        for v, f in parts(1.0)
-    )
-    vertices, faces, offset = [], [], 0
-    for v, f in parts(np.sqrt(2 * area / num_triangles)):
-        vertices.append(v)
-        faces.append(f + offset)
-        offset += len(v)
-    return np.concatenate(vertices), np.concatenate(faces).astype(np.int64)
+    boxes = (((0.0, 0.0, 0.0), BOX_ROOM), *BOX_ROOM_BOXES)
+    area = sum(2 * (x * y + y * z + z * x) for x, y, z in (np.subtract(hi, lo) for lo, hi in boxes))
+    mb = MeshBuilder()
+    grey = np.full(3, 0.5)
+    for i, (lo, hi) in enumerate(boxes):
+        mb.box(lo, hi, i, grey, i, spacing=float(np.sqrt(2 * area / num_triangles)))
+    vertices, faces, *_ = mb.build()
+    return vertices.astype(np.float64), faces
 
 
 def room_cameras(n: int, seed: int = 0) -> list[np.ndarray]:
