@@ -479,7 +479,7 @@ def room_cameras(n: int, seed: int = 0) -> list[np.ndarray]:
     horizontally (pitch −0.5…0.1 rad); x right, y down, z ahead.
     """
     rng = np.random.default_rng(seed)
-    poses = []
+    poses: list[np.ndarray] = []
     while len(poses) < n:
         position = rng.uniform([0.6, 0.6, 1.2], [BOX_ROOM[0] - 0.6, BOX_ROOM[1] - 0.6, 1.8])
         if any(
