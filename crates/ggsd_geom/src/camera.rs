@@ -17,6 +17,7 @@
 use rayon::prelude::*;
 
 use crate::error::{check_finite, rows_of, GeomError, Result};
+use crate::memory;
 use crate::parallel::{self, CHUNK};
 use crate::point_blocks::{PointBlocks, BLOCK_POINTS};
 use crate::sort::radix_sort;
@@ -314,9 +315,10 @@ pub fn project_points(
     border: usize,
 ) -> Result<Projection> {
     let n = check_projection(points, camera, depth)?;
-    let mut pixels = vec![-1_i64; 2 * n];
-    let mut visible = vec![false; n];
-    let mut z_out = vec![0.0_f32; n];
+    // Fallible: the sizes come from the caller.
+    let mut pixels = memory::try_filled("points", "the (N, 2) pixels", 2 * n, -1_i64)?;
+    let mut visible = memory::try_filled("points", "the (N,) visibility", n, false)?;
+    let mut z_out = memory::try_filled("points", "the (N,) depths", n, 0.0_f32)?;
     let finite = parallel::install(|| {
         pixels
             .par_chunks_mut(2 * CHUNK)

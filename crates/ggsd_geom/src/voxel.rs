@@ -9,6 +9,7 @@ use rayon::prelude::*;
 
 use crate::error::{check_finite, check_positive, rows_of, GeomError, Result};
 use crate::hash::KeyMap;
+use crate::memory;
 use crate::parallel::{self, CHUNK};
 
 /// Bits per spatial coordinate in a packed key.
@@ -148,27 +149,30 @@ pub fn voxelize(points: &[f64], voxel_size: f64, batch: Option<&[i64]>) -> Resul
             ));
         }
     }
-    let keys: Vec<u64> = parallel::install(|| {
-        points
-            .par_chunks(3)
-            .enumerate()
-            .with_min_len(CHUNK)
-            .map(|(i, p)| {
-                let cell = |v: f64| {
-                    let c = (v / voxel_size).floor();
-                    if c >= COORD_MIN as f64 && c <= COORD_MAX as f64 {
-                        Some(c as i64)
-                    } else {
-                        None
+    // Reserved fallibly (the size comes from the caller); filled in place by `par_extend`.
+    let mut keys: Vec<u64> = memory::try_with_capacity("points", "the (N,) voxel keys", n)?;
+    parallel::install(|| {
+        keys.par_extend(
+            points
+                .par_chunks(3)
+                .enumerate()
+                .with_min_len(CHUNK)
+                .map(|(i, p)| {
+                    let cell = |v: f64| {
+                        let c = (v / voxel_size).floor();
+                        if c >= COORD_MIN as f64 && c <= COORD_MAX as f64 {
+                            Some(c as i64)
+                        } else {
+                            None
+                        }
+                    };
+                    let b = batch.map_or(0, |b| b[i]);
+                    match (cell(p[0]), cell(p[1]), cell(p[2])) {
+                        (Some(x), Some(y), Some(z)) => pack(b, x, y, z).unwrap_or(INVALID_KEY),
+                        _ => INVALID_KEY,
                     }
-                };
-                let b = batch.map_or(0, |b| b[i]);
-                match (cell(p[0]), cell(p[1]), cell(p[2])) {
-                    (Some(x), Some(y), Some(z)) => pack(b, x, y, z).unwrap_or(INVALID_KEY),
-                    _ => INVALID_KEY,
-                }
-            })
-            .collect()
+                }),
+        );
     });
     if let Some(i) = keys.iter().position(|&k| k == INVALID_KEY) {
         let p = &points[3 * i..3 * i + 3];
