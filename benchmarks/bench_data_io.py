@@ -39,7 +39,8 @@ def main() -> None:
     rows = []
     indoor = _time(lambda i: generate_indoor_scene(i, args.points), n)
     rows.append(("generate indoor (SYNTHETIC)", indoor, None))
-    outdoor = _time(lambda i: generate_outdoor_scene(i, 35_000), max(n // 4, 1))
+    # One sweep of the default 32-beam LiDAR (~35k returns; the sensor sets the count).
+    outdoor = _time(lambda i: generate_outdoor_scene(i), max(n // 4, 1))
     rows.append(("generate outdoor (SYNTHETIC)", outdoor, None))
     scenes = [generate_indoor_scene(i, args.points).to_scene() for i in range(n)]
     rng = np.random.default_rng(0)
