@@ -58,13 +58,7 @@ LAYER_OF = {
 
 #: (importer, imported) pairs that still point up, each with why it is not fixed yet. Keep this
 #: short: fix a violation rather than add it here.
-KNOWN_EXCEPTIONS: dict[tuple[str, str], str] = {
-    ("ggsd.fusion", "ggsd.data.openscene"): (
-        "fusion.save_fused_features writes through data.openscene.write_fused_features, the "
-        "fused-feature format's one writer; moving that format (reader and writer) down into "
-        "fusion is left to fusion's owner"
-    ),
-}
+KNOWN_EXCEPTIONS: dict[tuple[str, str], str] = {}
 
 #: Modules that must not import the compiled extension, and the extension's name.
 NO_COMPILED = ("ggsd.errors",)

@@ -64,6 +64,7 @@ from ggsd.geom.camera import (
     project_points,
     view_weights,
 )
+from ggsd.io import safe_load, torch_save
 
 #: Frame step of OpenScene's ScanNet fusion (every 20th frame).
 SCANNET_FRAME_STEP = 20
@@ -653,8 +654,6 @@ class PrecomputedFeatures:
             if path.suffix == ".npy":
                 array = np.load(path, allow_pickle=False)
             else:
-                from ggsd.io import safe_load  # DataError for any unreadable file
-
                 array = to_numpy(safe_load(path))
         except (OSError, ValueError, RuntimeError) as err:
             raise DataError(f"cannot read feature map {path}: {err}") from err
@@ -671,18 +670,53 @@ class PrecomputedFeatures:
         raise DataError(f"no feature map for frame {frame.name!r} in {self.folder} (.npy or .pt)")
 
 
+def write_fused_features(path: PathLike, features: Any, feature_mask: Any) -> Path:
+    """Writes ``{"feat": float16 (M, C) tensor, "mask_full": bool (N,) tensor}`` atomically.
+
+    OpenScene's fused-feature file (``feat`` rows for the true entries of ``mask_full``), with
+    ggsd's checksum entry; :func:`ggsd.data.openscene.read_fused_features` reads it back.
+
+    Args:
+        path: the ``.pt`` file.
+        features: (M, C) float features (NumPy or torch), stored as float16.
+        feature_mask: (N,) bool, the points with a feature; M of them true.
+
+    Raises:
+        DataError: ``feature_mask`` not a bool (N,) array, or ``features`` not (M, C).
+    """
+    import torch
+
+    feat = np.asarray(features.detach().cpu() if hasattr(features, "detach") else features)
+    mask = np.asarray(
+        feature_mask.detach().cpu() if hasattr(feature_mask, "detach") else feature_mask
+    )
+    if mask.ndim != 1 or mask.dtype != np.bool_:
+        raise DataError(f"feature_mask must be a bool (N,) array, got {mask.dtype} {mask.shape}")
+    if feat.ndim != 2 or feat.shape[0] != int(mask.sum()):
+        raise DataError(
+            f"features must have shape ({int(mask.sum())}, C) for this mask, got {feat.shape}"
+        )
+    # The extra checksum entry is ignored by OpenScene's loader, which reads the two keys.
+    return torch_save(
+        {
+            "feat": torch.from_numpy(np.ascontiguousarray(feat, dtype=np.float16)),
+            "mask_full": torch.from_numpy(np.ascontiguousarray(mask)),
+        },
+        path,
+        checksum=True,
+    )
+
+
 def save_fused_features(path: PathLike, fused: FusedFeatures) -> Path:
     """Writes OpenScene's fused-feature file, atomically (temp file + ``os.replace``).
 
     The file is ``torch.save`` of ``{"feat": float16 tensor (M, C), "mask_full": bool tensor
     (N,)}``; it loads with ``torch.load(path, weights_only=True)``. The format is written in one
-    place, :func:`ggsd.data.openscene.write_fused_features`.
+    place, :func:`write_fused_features` (read by :func:`ggsd.data.openscene.read_fused_features`).
 
     Returns:
         ``path`` as a :class:`Path`.
     """
-    from ggsd.data.openscene import write_fused_features
-
     return write_fused_features(path, fused.features, fused.feature_mask)
 
 
@@ -787,4 +821,5 @@ __all__ = [
     "fuse",
     "fuse_scene",
     "save_fused_features",
+    "write_fused_features",
 ]

@@ -26,7 +26,7 @@ from ggsd._types import PathLike
 from ggsd.data.labels import IGNORE_INDEX
 from ggsd.data.scene import Scene
 from ggsd.errors import DataError
-from ggsd.fusion import FusedFeatures
+from ggsd.fusion import FusedFeatures, write_fused_features  # the writer re-exported here
 from ggsd.io import load_verified, safe_load, torch_save  # the loaders re-exported here
 
 #: ScanNet's OpenScene 3D files carry this suffix after the scene name.
@@ -220,31 +220,6 @@ def read_fused_features(path: PathLike, num_points: Optional[int] = None) -> Fus
         mask_full[rows[~visible]] = False
         feat = feat[visible]
     return FusedFeatures(np.ascontiguousarray(feat), mask_full, path=p)
-
-
-def write_fused_features(path: PathLike, features: Any, feature_mask: Any) -> Path:
-    """Writes ``{"feat": float16 (M, C) tensor, "mask_full": bool (N,) tensor}`` atomically."""
-    import torch
-
-    feat = np.asarray(features.detach().cpu() if hasattr(features, "detach") else features)
-    mask = np.asarray(
-        feature_mask.detach().cpu() if hasattr(feature_mask, "detach") else feature_mask
-    )
-    if mask.ndim != 1 or mask.dtype != np.bool_:
-        raise DataError(f"feature_mask must be a bool (N,) array, got {mask.dtype} {mask.shape}")
-    if feat.ndim != 2 or feat.shape[0] != int(mask.sum()):
-        raise DataError(
-            f"features must have shape ({int(mask.sum())}, C) for this mask, got {feat.shape}"
-        )
-    # The extra checksum entry is ignored by OpenScene's loader, which reads the two keys.
-    return torch_save(
-        {
-            "feat": torch.from_numpy(np.ascontiguousarray(feat, dtype=np.float16)),
-            "mask_full": torch.from_numpy(np.ascontiguousarray(mask)),
-        },
-        path,
-        checksum=True,
-    )
 
 
 def fused_feature_paths(feature_dir: PathLike, scene_name: str) -> list[Path]:
