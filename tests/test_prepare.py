@@ -235,7 +235,9 @@ def test_folder_of_scans_becomes_a_dataset(tmp_path):
         synthetic = generate_indoor_scene(10 + i, 2000)
         _write_ply(scans / f"room{i}.ply", synthetic.points, synthetic.colors)
     out = tmp_path / "out"
+    # One worker: in-process (the worker processes are test_outputs_match_vccs_run_directly's).
     argv = ["prepare", str(scans), "--output", str(out), "--quiet", "--voxel-size", "0.05"]
+    argv += ["--workers", "1"]
     assert main(argv) == 0
     loaded = OpenSceneDataset(out, "custom", "train", superpoints=True)
     assert loaded.names == ["room0", "room1", "room2"]
