@@ -154,7 +154,8 @@ class _Plan:
     Attributes:
         counts: (K,) logical pairs per offset (the identity offset: ``num_in``).
         pairs: ``(k, in_rows, out_rows)`` of every non-empty offset but the identity (views of the
-            map's tensors; a mirrored offset's are its partner's, swapped).
+            map's tensors, a mirrored offset's being its partner's swapped; int64 copies on the
+            CPU).
         params: the grouping constants the groups were built with.
         groups: the grouped strategy's padded index tensors, built on first use.
     """
@@ -186,6 +187,10 @@ def _plan(kmap: TorchKernelMap) -> _Plan:
         in_rows, out_rows = kmap.pairs(k)
         counts.append(int(in_rows.shape[0]))
         if in_rows.shape[0]:
+            if in_rows.device.type == "cpu":
+                # The CPU's index_add_ is about twice as slow with int32 indices: one int64 copy
+                # per map, kept in the plan.
+                in_rows, out_rows = in_rows.long(), out_rows.long()
             pairs.append((k, in_rows, out_rows))
     plan = _Plan(tuple(counts), pairs)
     try:
