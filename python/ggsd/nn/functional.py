@@ -281,19 +281,27 @@ def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
 
 
 def _identity_start(
-    source: torch.Tensor, weight: torch.Tensor, kmap: TorchKernelMap, rows: int, transpose: bool
+    source: torch.Tensor,
+    weight: torch.Tensor,
+    kmap: TorchKernelMap,
+    rows: int,
+    transpose: bool,
+    dump_row: bool,
 ) -> torch.Tensor:
-    """(rows + 1, C_out) accumulator holding the identity offset's product (or zeros)."""
+    """(rows (+ 1 with ``dump_row``), C_out) accumulator holding the identity offset's product."""
     c_out = weight.shape[1] if transpose else weight.shape[2]
     acc = _accumulator_dtype(source.dtype)
     identity = kmap.identity_offset
     if identity < 0:
-        return source.new_zeros((rows + 1, c_out), dtype=acc)
+        return source.new_zeros((rows + dump_row, c_out), dtype=acc)
+    w = weight[identity].t() if transpose else weight[identity]
+    # Every site pairs with itself: no gather, no scatter.
+    if not dump_row:
+        return _matmul(source, w, acc)
     out = source.new_empty((rows + 1, c_out), dtype=acc)
     out[rows:].zero_()
-    w = weight[identity].t() if transpose else weight[identity]
     if acc == source.dtype:
-        torch.mm(source, w, out=out[:rows])  # every site pairs with itself: no gather, no scatter
+        torch.mm(source, w, out=out[:rows])
     else:
         out[:rows].copy_(_matmul(source, w, acc))
     return out
@@ -309,9 +317,9 @@ def _sum_loop(
 ) -> torch.Tensor:
     """``out[o] += source[i] @ W[k]`` offset by offset (``transpose``: i ↔ o and Wᵀ).
 
-    Returns the (rows + 1, C_out) accumulator; its last (dump) row is not part of the result.
+    Returns the (rows, C_out) accumulator.
     """
-    out = _identity_start(source, weight, kmap, rows, transpose)
+    out = _identity_start(source, weight, kmap, rows, transpose, dump_row=False)
     acc = out.dtype
     for k, in_rows, out_rows in plan.pairs:
         src_rows, dst_rows = (out_rows, in_rows) if transpose else (in_rows, out_rows)
@@ -334,7 +342,7 @@ def _sum_grouped(
 
     ``fused``: each group is one Triton kernel instead (:mod:`ggsd.nn.triton_conv`).
     """
-    out = _identity_start(source, weight, kmap, rows, transpose)
+    out = _identity_start(source, weight, kmap, rows, transpose, dump_row=True)
     acc = out.dtype
     groups = _groups(plan, kmap)
     if not groups:
@@ -409,9 +417,11 @@ def _apply(
         # The Triton kernel's atomics add in any order: the deterministic mode stays with torch.
         fused = strategy == "triton" and not deterministic
         out = _sum_grouped(source, weight, kmap, plan, rows, transpose, deterministic, fused)
-    # Drop the dump row in place (a contiguous buffer's first rows): the result must not be a
-    # view, or autograd would forbid the caller's in-place bias addition.
-    return out.resize_(rows, out.shape[1]).to(source.dtype)
+    if out.shape[0] != rows:
+        # Drop the grouped sums' dump row in place (a contiguous buffer's first rows): the result
+        # must not be a view, or autograd would forbid the caller's in-place bias addition.
+        out = out.resize_(rows, out.shape[1])
+    return out.to(source.dtype)
 
 
 class _SparseConv(torch.autograd.Function):
