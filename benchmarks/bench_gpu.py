@@ -467,8 +467,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         args.repeats, args.warmup, args.steps = 1, 1, 1
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
-        print("bench_gpu: no CUDA device (use --device cpu --quick for a smoke run)")
-        return 2
+        print("bench_gpu: skipped, no CUDA device (--device cpu --quick runs it at toy size)")
+        return 0
     started = time.perf_counter()
     results: dict[str, Any] = {
         "torch": torch.__version__,
