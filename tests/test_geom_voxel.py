@@ -14,6 +14,7 @@ from hypothesis.extra import numpy as hnp
 
 from ggsd import geom
 from ggsd.errors import GeomError, ShapeError
+from ggsd.geom.voxel import BATCH_MAX, COORD_MAX, COORD_MIN
 
 
 def reference_voxelize(points, voxel_size, batch=None):
@@ -58,6 +59,28 @@ class TestVoxelize:
         # 2,000 km at 20 m voxels (±100k voxels): still exact.
         points = np.array([[2.0e6, -2.0e6, 0.0], [2.0e6 + 19.9, -2.0e6, 1.0], [-1e6, 3.3, 7.7]])
         assert_matches_reference(points, 20.0)
+
+    def test_room_and_adversarial_clouds(self, rng):
+        # A room at 2 cm (radix-sorted compact keys), all points in one voxel, one point, and the
+        # corners of the packable range in two far-apart batches (no room for compact keys).
+        assert_matches_reference(rng.uniform([-1, -2, 0], [5.5, 3.2, 2.8], (60_000, 3)), 0.02)
+        assert_matches_reference(np.full((3000, 3), -0.013), 0.02)
+        assert_matches_reference(np.array([[-7.5, 0.0, 1e-9]]), 0.02)
+        size = 0.01
+        lo, hi = COORD_MIN * size + 1e-4, COORD_MAX * size + 1e-4
+        corners = np.array(np.meshgrid([lo, hi], [lo, hi], [lo, hi])).reshape(3, -1).T
+        corners = np.concatenate([corners, corners[::-1]])
+        assert_matches_reference(corners, size)
+        assert_matches_reference(corners, size, batch=np.repeat([BATCH_MAX, 0], 8))
+
+    def test_float32_is_binned_without_a_float64_copy(self, rng):
+        points = rng.uniform(-3, 3, size=(20_000, 3)).astype(np.float32)
+        a, b = geom.voxelize(points, 0.02), geom.voxelize(points.astype(np.float64), 0.02)
+        np.testing.assert_array_equal(a.batch_coords, b.batch_coords)
+        np.testing.assert_array_equal(a.inverse, b.inverse)
+        np.testing.assert_array_equal(a.counts, b.counts)
+        with pytest.raises(GeomError, match="finite"):
+            geom.voxelize(np.array([[0.0, np.nan, 0.0]], np.float32), 0.1)
 
     def test_batches_never_collide(self, rng):
         points = rng.uniform(0, 1, size=(3000, 3))

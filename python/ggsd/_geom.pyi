@@ -3,7 +3,7 @@
 # C-contiguous arrays of exactly the dtypes below.
 
 import typing
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -113,7 +113,7 @@ class MeshRaycaster:
 
 # --- voxel hashing and kernel maps ---------------------------------------------------------
 def voxelize(
-    points: npt.NDArray[np.float64],
+    points: Union[npt.NDArray[np.float32], npt.NDArray[np.float64]],
     voxel_size: float,
     *,
     batch: Optional[npt.NDArray[np.int64]] = None,

@@ -274,8 +274,7 @@ impl VoxelData {
         normals: Option<&[f32]>,
         params: &VccsParams,
     ) -> Result<Self> {
-        let wide: Vec<f64> = points.iter().map(|&v| f64::from(v)).collect();
-        let v = crate::voxelize(&wide, params.voxel_size.into(), None)?;
+        let v = crate::voxelize(points, params.voxel_size.into(), None)?;
         let m = v.counts.len();
         let mut sums = vec![Sums::default(); m];
         for (i, &row) in v.inverse.iter().enumerate() {

@@ -113,13 +113,19 @@ pub struct Voxelization {
     pub counts: Vec<i64>,
 }
 
+/// Point coordinates [`voxelize`] takes: `f32` or `f64`, binned in `f64` (`f32` widens exactly).
+pub trait Coordinate: Copy + Send + Sync + Into<f64> + std::fmt::Debug {}
+impl Coordinate for f32 {}
+impl Coordinate for f64 {}
+
 /// Voxelizes `points` (`(N, 3)` row-major, metres) at `voxel_size` metres: voxel `floor(p / s)`.
 ///
 /// `batch` (`(N,)`, values `0..=BATCH_MAX`) hashes several scenes at once without collisions; without
 /// it every point is in batch 0. Empty input gives empty output.
 ///
-/// Computed in `f64` so that the bins are exactly NumPy's `floor(points / voxel_size)` even for
-/// large (georeferenced) coordinates; `f32` input converts to `f64` exactly.
+/// Each coordinate is binned in `f64`, so the bins are exactly NumPy's `floor(points / voxel_size)`
+/// in float64 even for large (georeferenced) coordinates; `f32` points widen exactly, one value
+/// at a time (no float64 copy of the cloud).
 ///
 /// ```
 /// let v = ggsd_geom::voxelize(&[0.01, 0.0, 0.0, -0.01, 0.0, 0.0, 0.015, 0.0, 0.0], 0.02, None).unwrap();
@@ -127,10 +133,13 @@ pub struct Voxelization {
 /// assert_eq!(v.inverse, vec![1, 0, 1]);
 /// assert_eq!(v.counts, vec![1, 2]);
 /// ```
-pub fn voxelize(points: &[f64], voxel_size: f64, batch: Option<&[i64]>) -> Result<Voxelization> {
+pub fn voxelize<T: Coordinate>(
+    points: &[T],
+    voxel_size: f64,
+    batch: Option<&[i64]>,
+) -> Result<Voxelization> {
     check_positive("voxel_size", voxel_size)?;
     let n = rows_of("points", points.len(), 3)?;
-    check_finite("points", points)?;
     if let Some(b) = batch {
         if b.len() != n {
             return Err(GeomError::shape(
@@ -149,6 +158,30 @@ pub fn voxelize(points: &[f64], voxel_size: f64, batch: Option<&[i64]>) -> Resul
             ));
         }
     }
+    let keys = point_keys(points, voxel_size, batch)?;
+    if let Some(compact) = CompactKeys::of(&keys) {
+        return compact.voxelization(keys);
+    }
+    let (unique, inverse) = unique_with_inverse(&keys);
+    let mut counts = vec![0i64; unique.len()];
+    for &row in &inverse {
+        counts[row as usize] += 1;
+    }
+    Ok(Voxelization {
+        batch_coords: unpack_all(&unique),
+        inverse,
+        counts,
+    })
+}
+
+/// The packed key of every point's voxel. A non-finite coordinate or a voxel outside the packable
+/// range packs to [`INVALID_KEY`] and is reported after the pass (non-finite values first).
+fn point_keys<T: Coordinate>(
+    points: &[T],
+    voxel_size: f64,
+    batch: Option<&[i64]>,
+) -> Result<Vec<u64>> {
+    let n = points.len() / 3;
     // Reserved fallibly (the size comes from the caller); filled in place by `par_extend`.
     let mut keys: Vec<u64> = memory::try_with_capacity("points", "the (N,) voxel keys", n)?;
     parallel::install(|| {
@@ -158,8 +191,9 @@ pub fn voxelize(points: &[f64], voxel_size: f64, batch: Option<&[i64]>) -> Resul
                 .enumerate()
                 .with_min_len(CHUNK)
                 .map(|(i, p)| {
-                    let cell = |v: f64| {
-                        let c = (v / voxel_size).floor();
+                    // NaN fails both comparisons, so a non-finite value gives `None` too.
+                    let cell = |v: T| {
+                        let c = (v.into() / voxel_size).floor();
                         if c >= COORD_MIN as f64 && c <= COORD_MAX as f64 {
                             Some(c as i64)
                         } else {
@@ -175,6 +209,7 @@ pub fn voxelize(points: &[f64], voxel_size: f64, batch: Option<&[i64]>) -> Resul
         );
     });
     if let Some(i) = keys.iter().position(|&k| k == INVALID_KEY) {
+        check_finite("points", points)?;
         let p = &points[3 * i..3 * i + 3];
         return Err(GeomError::value(
             "points",
@@ -185,16 +220,153 @@ pub fn voxelize(points: &[f64], voxel_size: f64, batch: Option<&[i64]>) -> Resul
             ),
         ));
     }
-    let (unique, inverse) = unique_with_inverse(&keys);
-    let mut counts = vec![0i64; unique.len()];
-    for &row in &inverse {
-        counts[row as usize] += 1;
+    Ok(keys)
+}
+
+/// The packed keys of one cloud re-packed into as few bits as its extent needs: each of the
+/// fields batch, x, y, z (in that order, most significant first) minus its minimum over the
+/// cloud, in just enough bits for its range. Subtracting a per-field constant and narrowing the
+/// fields keeps the lexicographic order, so the compact keys sort as the packed ones; a room at
+/// 2 cm needs ~26 bits, which leave the low bits free for the point's index.
+struct CompactKeys {
+    /// Per field (batch, x, y, z): minimum of the packed field, bit width of its range and
+    /// position of its lowest bit in the compact value.
+    min: [u64; 4],
+    width: [u32; 4],
+    shift: [u32; 4],
+    /// Bits of the point index in the low end of a compact value.
+    index_bits: u32,
+    /// Bits of the compact key above `index_bits`.
+    key_bits: u32,
+}
+
+/// Position of the lowest bit and width of the packed fields batch, x, y, z.
+const FIELDS: [(u32, u32); 4] = [
+    (3 * COORD_BITS, BATCH_BITS),
+    (2 * COORD_BITS, COORD_BITS),
+    (COORD_BITS, COORD_BITS),
+    (0, COORD_BITS),
+];
+
+fn field(key: u64, f: usize) -> u64 {
+    let (low, width) = FIELDS[f];
+    (key >> low) & ((1_u64 << width) - 1)
+}
+
+fn bit_width(v: u64) -> u32 {
+    u64::BITS - v.leading_zeros()
+}
+
+impl CompactKeys {
+    /// The compact layout of `keys`, or `None` when key and index do not fit in 64 bits
+    /// (clouds of huge extent and many points: [`voxelize`] then sorts the packed keys).
+    fn of(keys: &[u64]) -> Option<Self> {
+        let n = keys.len();
+        if n == 0 || n > u32::MAX as usize {
+            return None;
+        }
+        let full = ([u64::MAX; 4], [0; 4]);
+        let (min, max) = parallel::install(|| {
+            keys.par_chunks(CHUNK)
+                .map(|chunk| {
+                    let mut acc = full;
+                    for &k in chunk {
+                        for f in 0..4 {
+                            let v = field(k, f);
+                            acc.0[f] = acc.0[f].min(v);
+                            acc.1[f] = acc.1[f].max(v);
+                        }
+                    }
+                    acc
+                })
+                .reduce(
+                    || full,
+                    |a, b| {
+                        (
+                            std::array::from_fn(|f| a.0[f].min(b.0[f])),
+                            std::array::from_fn(|f| a.1[f].max(b.1[f])),
+                        )
+                    },
+                )
+        });
+        let width: [u32; 4] = std::array::from_fn(|f| bit_width(max[f] - min[f]));
+        let index_bits = bit_width(n as u64 - 1);
+        let key_bits: u32 = width.iter().sum();
+        if key_bits + index_bits > 64 {
+            return None;
+        }
+        let mut shift = [0; 4];
+        let mut at = index_bits;
+        for f in (0..4).rev() {
+            shift[f] = at;
+            at += width[f];
+        }
+        Some(Self {
+            min,
+            width,
+            shift,
+            index_bits,
+            key_bits,
+        })
     }
-    Ok(Voxelization {
-        batch_coords: unpack_all(&unique),
-        inverse,
-        counts,
-    })
+
+    /// The voxelization of the points whose packed keys are `keys` (reused as the sort buffer).
+    fn voxelization(&self, mut keys: Vec<u64>) -> Result<Voxelization> {
+        let n = keys.len();
+        let mut scratch = memory::try_filled("points", "the (N,) voxel sort buffer", n, 0_u64)?;
+        let mut inverse = memory::try_filled("points", "the (N,) inverse map", n, 0_i64)?;
+        parallel::install(|| {
+            keys.par_iter_mut()
+                .with_min_len(CHUNK)
+                .enumerate()
+                .for_each(|(i, k)| {
+                    let mut c = i as u64;
+                    for f in 0..4 {
+                        c |= (field(*k, f) - self.min[f]) << self.shift[f];
+                    }
+                    *k = c;
+                });
+            crate::sort::par_radix_sort_bits(
+                &mut keys,
+                &mut scratch,
+                self.index_bits,
+                self.key_bits,
+            );
+        });
+        drop(scratch);
+        // Sorted by (voxel, point index): each run of one voxel is a row, in packed-key order.
+        let index_mask = (1_u64 << self.index_bits) - 1;
+        let mut batch_coords = Vec::new();
+        let mut counts: Vec<i64> = Vec::new();
+        let mut previous = 0; // Read only once `counts` has a row.
+        for &c in &keys {
+            let key = c >> self.index_bits;
+            if counts.is_empty() || key != previous {
+                batch_coords.extend_from_slice(&unpack(self.unpack(key)));
+                counts.push(0);
+                previous = key;
+            }
+            let row = counts.len() - 1;
+            counts[row] += 1;
+            inverse[(c & index_mask) as usize] = row as i64;
+        }
+        Ok(Voxelization {
+            batch_coords,
+            inverse,
+            counts,
+        })
+    }
+
+    /// The packed key of a compact key (without its index bits).
+    fn unpack(&self, compact: u64) -> u64 {
+        let mut key = 0;
+        for (f, &(low, _)) in FIELDS.iter().enumerate() {
+            let v =
+                ((compact << self.index_bits) >> self.shift[f]) & ((1_u64 << self.width[f]) - 1);
+            key |= (v + self.min[f]) << low;
+        }
+        key
+    }
 }
 
 /// Checks `(M, 4)` batch coordinates whose x, y, z must be multiples of `tensor_stride`.
@@ -296,6 +468,80 @@ mod tests {
         let v = voxelize(&[0.0; 6], 0.1, Some(&[1, 0])).unwrap();
         assert_eq!(v.batch_coords, vec![0, 0, 0, 0, 1, 0, 0, 0]);
         assert_eq!(v.inverse, vec![1, 0]);
+    }
+
+    /// The comparison-sort path (what every cloud took before the radix sort), as the oracle.
+    fn by_comparison_sort(points: &[f64], size: f64, batch: Option<&[i64]>) -> Voxelization {
+        let keys = point_keys(points, size, batch).unwrap();
+        let (unique, inverse) = unique_with_inverse(&keys);
+        let mut counts = vec![0i64; unique.len()];
+        for &row in &inverse {
+            counts[row as usize] += 1;
+        }
+        Voxelization {
+            batch_coords: unpack_all(&unique),
+            inverse,
+            counts,
+        }
+    }
+
+    fn check_against_oracle(points: &[f64], size: f64, batch: Option<&[i64]>) {
+        let expected = by_comparison_sort(points, size, batch);
+        assert_eq!(voxelize(points, size, batch).unwrap(), expected);
+        let narrow: Vec<f32> = points.iter().map(|&v| v as f32).collect();
+        let wide: Vec<f64> = narrow.iter().map(|&v| f64::from(v)).collect();
+        assert_eq!(
+            voxelize(&narrow, size, batch).unwrap(),
+            by_comparison_sort(&wide, size, batch)
+        );
+    }
+
+    #[test]
+    fn radix_path_matches_comparison_sort() {
+        let mut uniform = crate::test_rng::unit(7);
+        // A room-sized uniform cloud (several radix chunks, two passes), with negative
+        // coordinates, in one batch and in several.
+        let n = 100_000;
+        let points: Vec<f64> = (0..3 * n).map(|_| uniform() * 6.0 - 2.0).collect();
+        let batch: Vec<i64> = (0..n).map(|i| i64::from(i % 5) * 200).collect();
+        check_against_oracle(&points, 0.02, None);
+        check_against_oracle(&points, 0.02, Some(&batch));
+        check_against_oracle(&points, 0.5, Some(&batch));
+        // One point; all points in one voxel (no key bits); duplicates in input order.
+        check_against_oracle(&[-0.3, 0.1, 7.0], 0.02, None);
+        let same: Vec<f64> = (0..3 * 5000).map(|i| 0.001 * f64::from(i % 7)).collect();
+        check_against_oracle(&same, 0.1, None);
+        // Extents at the packing limit: 18 bits per axis and 10 batch bits leave no index
+        // bits, so the comparison sort runs; with one batch (54 key bits) the radix sort does.
+        let s = 0.01;
+        let lo = COORD_MIN as f64 * s + 1e-4;
+        let hi = COORD_MAX as f64 * s + 1e-4;
+        let corners: Vec<f64> = (0..64)
+            .flat_map(|i| {
+                [
+                    if i & 1 == 0 { lo } else { hi },
+                    if i & 2 == 0 { lo } else { hi },
+                    if i & 4 == 0 { lo } else { hi },
+                ]
+            })
+            .collect();
+        let batch: Vec<i64> = (0..64)
+            .map(|i| if i & 8 == 0 { 0 } else { BATCH_MAX })
+            .collect();
+        check_against_oracle(&corners, s, None);
+        check_against_oracle(&corners, s, Some(&batch));
+        let keys = point_keys(&corners, s, Some(&batch)).unwrap();
+        assert!(CompactKeys::of(&keys).is_none());
+        let keys = point_keys(&corners, s, None).unwrap();
+        assert!(CompactKeys::of(&keys).is_some());
+    }
+
+    #[test]
+    fn non_finite_is_reported_before_range() {
+        let err = voxelize(&[1e9, 0.0, 0.0, f64::NAN, 0.0, 0.0], 0.01, None).unwrap_err();
+        assert!(err.to_string().contains("finite"), "{err}");
+        let err = voxelize(&[1e9_f32, 0.0, 0.0], 0.01, None).unwrap_err();
+        assert!(err.to_string().contains("packable"), "{err}");
     }
 
     #[test]

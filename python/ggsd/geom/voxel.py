@@ -60,7 +60,8 @@ def voxelize(points: Any, voxel_size: float, *, batch: Optional[Any] = None) -> 
 
     Returns:
         The occupied voxels, the point → voxel inverse map and the per-voxel counts. Bins are
-        computed in float64, so they equal NumPy's ``np.floor(points.astype(np.float64) /
+        computed in float64 (float32 points widen exactly, one value at a time, without a
+        float64 copy), so they equal NumPy's ``np.floor(points.astype(np.float64) /
         voxel_size)`` exactly.
 
     Raises:
@@ -69,7 +70,10 @@ def voxelize(points: Any, voxel_size: float, *, batch: Optional[Any] = None) -> 
             whose voxel index falls outside ``COORD_MIN..COORD_MAX`` (about ±131k voxels).
         TypeError: non-numeric dtypes.
     """
-    array = float_array("points", points, (None, 3), np.float64)
+    # float32 and float64 go to the core as they are (it bins in float64 one value at a time);
+    # other dtypes widen to float64. The core checks finiteness in its binning pass.
+    dtype = np.float32 if getattr(points, "dtype", None) == np.float32 else np.float64
+    array = float_array("points", points, (None, 3), dtype, finite=False)
     size = positive("voxel_size", voxel_size)
     batch_array = None
     if batch is not None:

@@ -9,21 +9,36 @@ use crate::KernelMap;
 type Array2<'py, T> = Bound<'py, PyArray2<T>>;
 type Array1<'py, T> = Bound<'py, PyArray1<T>>;
 
+/// `(N, 3)` float32 or float64 points, taken as they are (no conversion).
+#[derive(FromPyObject)]
+pub enum Points<'py> {
+    F32(PyReadonlyArray2<'py, f32>),
+    F64(PyReadonlyArray2<'py, f64>),
+}
+
 /// `(batch_coords (M, 4) int32, inverse (N,) int64, counts (M,) int64)`.
 #[pyfunction]
 #[pyo3(signature = (points, voxel_size, *, batch=None))]
 pub fn voxelize<'py>(
     py: Python<'py>,
-    points: PyReadonlyArray2<'py, f64>,
+    points: Points<'py>,
     voxel_size: f64,
     batch: Option<PyReadonlyArray1<'py, i64>>,
 ) -> PyResult<(Array2<'py, i32>, Array1<'py, i64>, Array1<'py, i64>)> {
-    let p = slice("points", &points, Some(3))?;
     let b = batch
         .as_ref()
         .map(|b| slice("batch", b, None))
         .transpose()?;
-    let v = detached(py, || crate::voxelize(p, voxel_size, b))?;
+    let v = match &points {
+        Points::F32(a) => {
+            let p = slice("points", a, Some(3))?;
+            detached(py, || crate::voxelize(p, voxel_size, b))?
+        }
+        Points::F64(a) => {
+            let p = slice("points", a, Some(3))?;
+            detached(py, || crate::voxelize(p, voxel_size, b))?
+        }
+    };
     Ok((
         matrix(py, v.batch_coords, 4)?,
         vector(py, v.inverse),
