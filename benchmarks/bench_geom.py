@@ -1,7 +1,7 @@
 """Voxel hashing and kernel maps: ggsd.geom vs the NumPy path (MinkowskiEngine/OpenScene style)
 vs Open3D, all measured in this run on the same clouds.
 
-    python benchmarks/bench_geom.py [--repeats 5] [--only voxelize]
+    python benchmarks/bench_geom.py [--repeats 5] [--only voxelize|projection|kernel_map]
 
 Clouds are generated surface samples of a synthetic room (seeded), not real scans.
 """
@@ -16,7 +16,7 @@ import torch
 
 from ggsd import geom
 from ggsd.synthetic.mesh import sample_surface
-from ggsd.synthetic.rooms import box_room_mesh
+from ggsd.synthetic.rooms import box_room_mesh, room_cameras
 
 
 def generated_room(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -105,10 +105,85 @@ def torch_kernel_map(coords: torch.Tensor, offsets: torch.Tensor):
     return pairs
 
 
+def openscene_mapping(points, intrinsics, world_to_camera, depth, border=10, rel=0.25):
+    """OpenScene's ``PointCloudToImageMapper.compute_mapping``, vectorised NumPy (written anew):
+    homogeneous matmul, pinhole, ``np.round``, border cut, ``|D − z| ≤ rel·D`` on float depth in
+    metres. Returns the (N, 3) int64 ``[row, col, visible]`` mapping it returns; ggsd's rule adds
+    ``z > 0`` and ``D > 0`` (0 = no depth), which this copy applies too so that both agree."""
+    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1).T
+    p = world_to_camera @ homogeneous
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p[0] = (p[0] * intrinsics[0, 0]) / p[2] + intrinsics[0, 2]
+        p[1] = (p[1] * intrinsics[1, 1]) / p[2] + intrinsics[1, 2]
+    pi = np.round(p).astype(np.int64)
+    h, w = depth.shape
+    inside = (pi[0] >= border) & (pi[1] >= border) & (pi[0] < w - border) & (pi[1] < h - border)
+    inside &= p[2] > 0
+    d = depth[pi[1][inside], pi[0][inside]]
+    inside[inside] = (d > 0) & (np.abs(d - p[2][inside]) <= rel * d)
+    mapping = np.zeros((3, len(points)), dtype=np.int64)
+    mapping[0][inside] = pi[1][inside]
+    mapping[1][inside] = pi[0][inside]
+    mapping[2][inside] = 1
+    return mapping.T
+
+
+def bench_projection(rng: np.random.Generator, repeats: int, views: int, n: int) -> None:
+    """``views`` views × ``n`` points of a generated room, projected one view at a time."""
+    size = (240, 320)
+    vertices, faces = box_room_mesh(20_000)
+    points = sample_surface(vertices, faces, n, rng)[0]
+    k = geom.scale_intrinsics(
+        geom.intrinsics_matrix(577.870605, 577.870605, 319.5, 239.5), (480, 640), size
+    )
+    mesh = geom.MeshRaycaster(vertices, faces)
+    cams = []
+    for pose in room_cameras(views, seed=2):
+        w2c = geom.invert_pose(pose)
+        # Millimetre depth in metres, as OpenScene reads it (uint16 / depth_scale).
+        depth = np.round(mesh.render_depth(k, w2c, size).depth * 1000).astype(np.float32) / 1000
+        cams.append((w2c, depth))
+
+    def full():
+        return [geom.project_points(points, k, w2c, size, depth=d, border=10) for w2c, d in cams]
+
+    def compact():
+        return [
+            geom.project_visible_points(points, k, w2c, size, depth=d, border=10) for w2c, d in cams
+        ]
+
+    def mapper():
+        return [openscene_mapping(points, k, w2c, d) for w2c, d in cams]
+
+    seen = 0
+    for f, c, m in zip(full(), compact(), mapper()):
+        assert np.array_equal(f.visible, m[:, 2] == 1)
+        assert np.array_equal(c.indices, np.flatnonzero(m[:, 2]))
+        assert np.array_equal(c.pixels, m[c.indices, :2])
+        seen += c.num_visible
+    t_full, t_compact, t_np = (best_of(fn, repeats) for fn in (full, compact, mapper))
+    print(
+        f"\n## project_points per view: {views} views × {n:,} points of a generated room, "
+        f"{size[0]}×{size[1]} depth, border 10 (best ms of {repeats} for all views; "
+        f"{seen / views:,.0f} visible per view)"
+    )
+    print(f"{'form':<40}{'ms':>9}{'ms/view':>9}{'numpy/ggsd':>12}")
+    print(f"{'OpenScene mapper (NumPy)':<40}{t_np:>9.1f}{t_np / views:>9.2f}{1.0:>11.1f}x")
+    print(
+        f"{'project_points (N-row outputs)':<40}{t_full:>9.1f}{t_full / views:>9.2f}"
+        f"{t_np / t_full:>11.1f}x"
+    )
+    print(
+        f"{'project_visible_points (V rows, int32)':<40}{t_compact:>9.1f}"
+        f"{t_compact / views:>9.2f}{t_np / t_compact:>11.1f}x"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--only", choices=("voxelize", "kernel_map"), default=None)
+    parser.add_argument("--only", choices=("voxelize", "projection", "kernel_map"), default=None)
+    parser.add_argument("--views", type=int, default=50)
     args = parser.parse_args()
     try:
         import open3d as o3d
@@ -119,19 +194,21 @@ def main() -> None:
     voxel = 0.02
     rng = np.random.default_rng(0)
     print(f"threads: ggsd core {geom.num_threads()}, torch {torch.get_num_threads()}")
-    print(
-        f"\n## voxelize at {voxel * 100:g} cm (best ms of {args.repeats}; generated clouds; "
-        "packed = NumPy packed int64 keys + np.unique(return_index, return_inverse), "
-        "axis0 = np.unique(axis=0))"
-    )
-    header = (
-        f"{'cloud':>8} {'dtype':>7} {'points':>9} {'voxels':>9} {'ggsd':>7} {'packed':>7} "
-        f"{'axis0':>7} {'open3d':>7} {'packed/ggsd':>12} {'axis0/ggsd':>11} {'o3d/ggsd':>9}"
-    )
-    print(header)
+    run_voxelize = args.only in (None, "voxelize")
+    if run_voxelize:
+        print(
+            f"\n## voxelize at {voxel * 100:g} cm (best ms of {args.repeats}; generated clouds; "
+            "packed = NumPy packed int64 keys + np.unique(return_index, return_inverse), "
+            "axis0 = np.unique(axis=0))"
+        )
+        header = (
+            f"{'cloud':>8} {'dtype':>7} {'points':>9} {'voxels':>9} {'ggsd':>7} {'packed':>7} "
+            f"{'axis0':>7} {'open3d':>7} {'packed/ggsd':>12} {'axis0/ggsd':>11} {'o3d/ggsd':>9}"
+        )
+        print(header)
     clouds = (
         []
-        if args.only == "kernel_map"
+        if not run_voxelize
         else [
             ("box", uniform_box(rng, 200_000)),
             ("room", generated_room(rng, 200_000)),
@@ -157,7 +234,9 @@ def main() -> None:
                 f"{t_packed / t_ggsd:>11.1f}x {t_np / t_ggsd:>10.1f}x {t_o3d / t_ggsd:>8.1f}x"
             )
 
-    if args.only == "voxelize":
+    if args.only in (None, "projection"):
+        bench_projection(rng, args.repeats, args.views, 200_000)
+    if args.only not in (None, "kernel_map"):
         return
     print("\n## 3x3x3 submanifold kernel map (27 offsets), best ms")
     print(

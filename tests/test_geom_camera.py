@@ -63,7 +63,17 @@ def assert_same(points, k, pose, size, **kwargs):
     np.testing.assert_array_equal(got.visible, visible)
     np.testing.assert_array_equal(got.pixels, pixels)
     assert got.pixels.dtype == np.int64 and got.visible.dtype == np.bool_
+    assert_compact_matches_full(got, geom.project_visible_points(points, k, pose, size, **kwargs))
     return got
+
+
+def assert_compact_matches_full(full, compact):
+    """The compact form lists exactly the full form's visible points, with their pixels."""
+    assert compact.indices.dtype == np.int64 and compact.pixels.dtype == np.int32
+    np.testing.assert_array_equal(compact.indices, np.flatnonzero(full.visible))
+    np.testing.assert_array_equal(compact.pixels, full.pixels[full.visible])
+    assert compact.pixels.shape == (compact.num_visible, 2)
+    assert compact.image_size == full.image_size
 
 
 K_SCANNET = geom.intrinsics_matrix(577.870605, 577.870605, 319.5, 239.5)
@@ -218,6 +228,27 @@ class TestProjectPoints:
     def test_empty_points(self):
         got = geom.project_points(np.zeros((0, 3)), K_SCANNET, np.eye(4), (480, 640))
         assert got.pixels.shape == (0, 2) and got.visible.shape == (0,)
+        compact = geom.project_visible_points(np.zeros((0, 3)), K_SCANNET, np.eye(4), (480, 640))
+        assert compact.indices.shape == (0,) and compact.pixels.shape == (0, 2)
+
+    def test_compact_form_over_many_chunks_and_its_errors(self, rng):
+        # Many parallel chunks, most points invisible; float32 and torch-free sequences coerce.
+        points = rng.uniform(-4, 4, size=(50_000, 3)).astype(np.float32)
+        pose = random_pose(rng)
+        full = geom.project_points(points, K_SCANNET, pose, (480, 640), border=10)
+        compact = geom.project_visible_points(points, K_SCANNET, pose, (480, 640), border=10)
+        assert 0 < compact.num_visible < len(points)
+        assert_compact_matches_full(full, compact)
+        with pytest.raises(GeomError, match="points must be finite"):
+            geom.project_visible_points(
+                np.array([[0, 0, 1.0], [0, np.inf, 1.0]]), K_SCANNET, np.eye(4), (480, 640)
+            )
+        with pytest.raises(ShapeError, match="points"):
+            geom.project_visible_points(np.zeros((3, 2)), K_SCANNET, np.eye(4), (480, 640))
+        with pytest.raises(ShapeError, match="depth must have shape image_size"):
+            geom.project_visible_points(
+                np.zeros((3, 3)), K_SCANNET, np.eye(4), (480, 640), depth=np.ones((2, 2))
+            )
 
     def test_bad_inputs(self):
         points = np.zeros((3, 3))

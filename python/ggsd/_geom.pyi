@@ -3,7 +3,7 @@
 # C-contiguous arrays of exactly the dtypes below.
 
 import typing
-from typing import Optional, Union
+from typing import Optional
 
 import numpy as np
 import numpy.typing as npt
@@ -30,6 +30,18 @@ def project_points(
     absolute_depth_tolerance: float = 0.0,
     border: int = 0,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float32]]: ...
+def project_visible_points(
+    points: npt.NDArray[np.float64],
+    intrinsics: npt.NDArray[np.float64],
+    world_to_camera: npt.NDArray[np.float64],
+    image_size: tuple[int, int],
+    *,
+    depth: Optional[typing.Union[npt.NDArray[np.uint16], npt.NDArray[np.float32]]] = None,
+    depth_scale: float = 1000.0,
+    relative_depth_tolerance: float = 0.25,
+    absolute_depth_tolerance: float = 0.0,
+    border: int = 0,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int32]]: ...
 def view_weights(
     points: npt.NDArray[np.float64],
     intrinsics: npt.NDArray[np.float64],
@@ -113,7 +125,7 @@ class MeshRaycaster:
 
 # --- voxel hashing and kernel maps ---------------------------------------------------------
 def voxelize(
-    points: Union[npt.NDArray[np.float32], npt.NDArray[np.float64]],
+    points: typing.Union[npt.NDArray[np.float32], npt.NDArray[np.float64]],
     voxel_size: float,
     *,
     batch: Optional[npt.NDArray[np.int64]] = None,

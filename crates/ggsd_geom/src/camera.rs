@@ -350,6 +350,77 @@ pub fn project_points(
     })
 }
 
+/// The visible points of one view only (see [`project_visible_points`]).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct VisiblePoints {
+    /// `(V,)` ascending indices of the visible points into the projected cloud.
+    pub indices: Vec<i64>,
+    /// `(V, 2)` row-major `(row, col)` of each visible point's pixel.
+    pub pixels: Vec<i32>,
+}
+
+/// [`project_points`] reduced to its visible points: their indices and `int32` pixels, the same
+/// points and pixels as the full form's `visible` mask and `pixels`, without its `(N, 2)` int64
+/// pixels, `(N,)` mask and depths (what a caller projecting a cloud into many views, one at a
+/// time, keeps anyway). Same visibility rule and errors as [`project_points`].
+pub fn project_visible_points(
+    points: &[f64],
+    camera: &Camera,
+    depth: Option<&DepthTest<'_>>,
+    border: usize,
+) -> Result<VisiblePoints> {
+    // Per chunk: its visible points' indices and pixels, and whether its coordinates were
+    // finite.
+    type Chunk = (Vec<i64>, Vec<i32>, bool);
+    check_projection(points, camera, depth)?;
+    // A visible pixel lies inside the image, so a side that fits i32 makes every pixel fit.
+    if camera
+        .image_size
+        .iter()
+        .any(|&side| i32::try_from(side).is_err())
+    {
+        return Err(GeomError::value(
+            "image_size",
+            format!(
+                "sides must be at most {} pixels for int32 pixels, got {:?}",
+                i32::MAX,
+                camera.image_size
+            ),
+        ));
+    }
+    let chunks: Vec<Chunk> = parallel::install(|| {
+        points
+            .par_chunks(3 * CHUNK)
+            .enumerate()
+            .map(|(chunk, coords)| {
+                let first = chunk * CHUNK;
+                let (mut indices, mut pixels) = (Vec::new(), Vec::new());
+                let finite =
+                    project_chunk(coords, camera, depth, border, |start, block, visible| {
+                        indices.extend(visible.iter().map(|&j| (first + start + j) as i64));
+                        pixels.extend(
+                            visible
+                                .iter()
+                                .flat_map(|&j| [block.row[j] as i32, block.col[j] as i32]),
+                        );
+                    });
+                (indices, pixels, finite)
+            })
+            .collect()
+    });
+    check_points_finite(chunks.iter().all(|c| c.2), points)?;
+    let total: usize = chunks.iter().map(|c| c.0.len()).sum();
+    let mut out = VisiblePoints {
+        indices: memory::try_with_capacity("points", "the (V,) visible indices", total)?,
+        pixels: memory::try_with_capacity("points", "the (V, 2) visible pixels", 2 * total)?,
+    };
+    for (indices, pixels, _) in chunks {
+        out.indices.extend_from_slice(&indices);
+        out.pixels.extend_from_slice(&pixels);
+    }
+    Ok(out)
+}
+
 /// The visible points of [`project_points`] only, as `(point, [row, col])` in ascending point
 /// order, without the `(N, 2)` pixels and `(N,)` masks (the fusion's fast path).
 pub(crate) fn visible_pixels(

@@ -33,7 +33,9 @@ pub mod camera;
 pub mod fusion;
 pub mod mesh;
 pub mod point_blocks;
-pub use camera::{project_points, Camera, Depth, DepthTest, Projection};
+pub use camera::{
+    project_points, project_visible_points, Camera, Depth, DepthTest, Projection, VisiblePoints,
+};
 pub use fusion::{
     view_weights, FeatureMap, Fused, FusedHalf, FusionAccumulator, Layout, Sampling, ViewWeighting,
 };

@@ -1,8 +1,8 @@
 //! Integration tests of projection, fusion and mesh rendering against brute-force oracles.
 
 use ggsd_geom::{
-    project_points, Camera, Depth, DepthTest, FeatureMap, FusionAccumulator, Layout, MeshRaycaster,
-    PointBlocks, Sampling,
+    project_points, project_visible_points, Camera, Depth, DepthTest, FeatureMap,
+    FusionAccumulator, Layout, MeshRaycaster, PointBlocks, Sampling,
 };
 use proptest::prelude::*;
 
@@ -94,6 +94,16 @@ proptest! {
                 prop_assert_eq!(got.visible[i], expected.is_some());
                 prop_assert_eq!(pixel, expected.unwrap_or((-1, -1)));
             }
+            // The compact form lists exactly the visible points, with the same pixels.
+            let compact =
+                project_visible_points(points, &cam, with_depth.then_some(&test), border).unwrap();
+            let indices: Vec<i64> = (0..n).filter(|&i| got.visible[i]).map(|i| i as i64).collect();
+            let pixels: Vec<i32> = (0..n)
+                .filter(|&i| got.visible[i])
+                .flat_map(|i| [got.pixels[2 * i] as i32, got.pixels[2 * i + 1] as i32])
+                .collect();
+            prop_assert_eq!(compact.indices, indices);
+            prop_assert_eq!(compact.pixels, pixels);
         }
     }
 

@@ -271,6 +271,65 @@ def project_points(
 
 
 @dataclass(frozen=True)
+class VisibleProjection:
+    """The visible points of one view only (:func:`project_visible_points`).
+
+    Attributes:
+        indices: (V,) int64 ascending indices of the visible points into the projected cloud.
+        pixels: (V, 2) int32 ``(row, col)`` of each visible point's pixel.
+        image_size: ``(height, width)`` the pixels index.
+    """
+
+    indices: np.ndarray
+    pixels: np.ndarray
+    image_size: tuple[int, int]
+
+    @property
+    def num_visible(self) -> int:
+        """Number of visible points V."""
+        return int(self.indices.shape[0])
+
+
+def project_visible_points(
+    points: Any,
+    intrinsics: Any,
+    world_to_camera: Any,
+    image_size: Any,
+    *,
+    depth: Optional[Any] = None,
+    depth_scale: float = 1000.0,
+    relative_depth_tolerance: float = 0.25,
+    absolute_depth_tolerance: float = 0.0,
+    border: int = 0,
+) -> VisibleProjection:
+    """:func:`project_points` reduced to the visible points: their indices and int32 pixels.
+
+    The same points and pixels as ``project_points(...)``'s ``visible`` and ``pixels`` (``indices
+    == np.flatnonzero(visible)``, ``pixels == full.pixels[indices]``), without its (N, 2) int64
+    pixels, (N,) mask and depths: for callers that project one cloud into many views, one view
+    at a time, and keep only what each view sees. Arguments, visibility rule and errors are those
+    of :func:`project_points`.
+
+    Returns:
+        The visible points' indices (ascending) and pixels.
+    """
+    # Finiteness is checked in the core's projection pass (its error names the first bad value).
+    array = float_array("points", points, (None, 3), np.float64, finite=False)
+    camera = _projection_arguments(
+        intrinsics,
+        world_to_camera,
+        image_size,
+        depth,
+        depth_scale,
+        relative_depth_tolerance,
+        absolute_depth_tolerance,
+        border,
+    )
+    indices, pixels = _geom.project_visible_points(array, *camera.positional, **camera.options)
+    return VisibleProjection(indices, pixels, camera.image_size)
+
+
+@dataclass(frozen=True)
 class _ProjectionArguments:
     """The checked camera arguments of the native projections.
 

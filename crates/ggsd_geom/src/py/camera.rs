@@ -147,6 +147,35 @@ pub fn project_points<'py>(
     ))
 }
 
+/// `(indices (V,) int64 ascending, pixels (V, 2) int32 (row, col))` of the visible points only.
+#[pyfunction]
+#[pyo3(signature = (
+    points, intrinsics, world_to_camera, image_size, *, depth=None, depth_scale=1000.0,
+    relative_depth_tolerance=0.25, absolute_depth_tolerance=0.0, border=0
+))]
+#[allow(clippy::too_many_arguments)]
+pub fn project_visible_points<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    intrinsics: PyReadonlyArray2<'py, f64>,
+    world_to_camera: PyReadonlyArray2<'py, f64>,
+    image_size: (usize, usize),
+    depth: Option<DepthArg<'py>>,
+    depth_scale: f64,
+    relative_depth_tolerance: f64,
+    absolute_depth_tolerance: f64,
+    border: usize,
+) -> PyResult<(Array1<'py, i64>, Array2<'py, i32>)> {
+    let p = slice("points", &points, Some(3))?;
+    let cam = camera(&intrinsics, &world_to_camera, image_size)?;
+    let tolerances = (relative_depth_tolerance, absolute_depth_tolerance);
+    let test = depth_test(depth.as_ref(), image_size, depth_scale, tolerances)?;
+    let out = detached(py, || {
+        crate::project_visible_points(p, &cam, test.as_ref(), border)
+    })?;
+    Ok((vector(py, out.indices), matrix(py, out.pixels, 2)?))
+}
+
 /// `(N,)` float32 weights of one view (`ggsd.fusion.view_weights`): `weighting` is
 /// `"viewing_angle"`, `"inverse_distance"` or `"viewing_angle_over_distance"`.
 #[pyfunction]

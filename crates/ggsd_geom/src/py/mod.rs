@@ -26,6 +26,7 @@ fn geom_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("COORD_MAX", crate::voxel::COORD_MAX)?;
     m.add("BATCH_MAX", crate::voxel::BATCH_MAX)?;
     m.add_function(wrap_pyfunction!(camera::project_points, m)?)?;
+    m.add_function(wrap_pyfunction!(camera::project_visible_points, m)?)?;
     m.add_function(wrap_pyfunction!(camera::view_weights, m)?)?;
     m.add_class::<camera::FusionAccumulator>()?;
     m.add_class::<camera::MeshRaycaster>()?;
