@@ -163,7 +163,8 @@ def test_the_demo_preset_is_its_own_and_the_benchmark_is_unchanged() -> None:
     # The benchmark (bench_ablation.py) runs the packaged config as measured: no overrides.
     assert demo.SIZES["benchmark"] == demo.DemoSize(16, 32, 10_000, 80, 20)
     assert demo.SIZES["benchmark"].overrides == ()
-    assert any("backbone" in o for o in demo.SIZES["default"].overrides)
+    assert demo.SIZES["default"].overrides == ()
+    assert any("backbone" in o for o in demo.SIZES["small"].overrides)
 
 
 def test_comparison_png_draws_each_panel_in_the_class_colours(tmp_path: Path) -> None:
@@ -216,6 +217,10 @@ def test_comparison_png_refuses_bad_labels(tmp_path: Path) -> None:
         )
     with pytest.raises(ValueError, match="panels"):
         render_comparison_png(tmp_path / "x.png", points, [], *args)
+    with pytest.raises(ValueError, match="share_of must index one of the 1 panels, got 1"):
+        render_comparison_png(
+            tmp_path / "x.png", points, [("p", np.zeros(5, int))], *args, share_of=1
+        )
     assert not (tmp_path / "x.png").exists()
 
 

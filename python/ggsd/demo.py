@@ -69,12 +69,15 @@ DEMO_NETWORK = ('model.backbone="MinkUNet14S"', "data.voxel_size=0.08")
 
 SIZES = {
     "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6, overrides=DEMO_NETWORK),
-    # Under 10 minutes on 2 cores: the benchmark's rooms and teacher, a network small enough to
-    # train stage 1 for 64 epochs (the students need them to learn the small classes, and then
-    # beat their teacher; with MinkUNet14A at 5 cm, 30 + 10 epochs fit and left them 11 mIoU
-    # below it) and a short stage 2. Its table quotes the benchmark for L_sp and L_sd, which
-    # its 8 validation rooms cannot resolve.
-    "default": DemoSize(16, 8, 10_000, 64, 4, overrides=DEMO_NETWORK),
+    # Under 10 minutes on 2 cores (the stage-1 rows side by side, ~10 s per epoch each). Too
+    # short for the students to learn the small classes: they stay below their teacher here
+    # (docs/synthetic_benchmark.md), and the table says so.
+    "default": DemoSize(16, 8, 10_000, 30, 10),
+    # A candidate for a 10-minute demo whose students beat their teacher, NOT yet measured to
+    # completion: the benchmark's rooms and teacher, a network small enough to train stage 1 for
+    # 64 epochs (estimated ~6 minutes on 2 cores), a short stage 2. Check it with
+    # `python benchmarks/bench_ablation.py --size small --seeds 0 1 2` before making it the default.
+    "small": DemoSize(16, 8, 10_000, 64, 4, overrides=DEMO_NETWORK),
     # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's 16 training
     # rooms, with a stage 1 long enough to converge (stage 2's self-training needs it), scored on
     # 32 validation rooms (~22 minutes on 2 cores). On 8 rooms, as the demo, a step between two
@@ -157,8 +160,8 @@ BENCHMARK_STUDENTS = "pixel-point +12.5 ± 2.5 over the teacher, on 5/5 seeds"
 BENCHMARK_LINE = (
     "L_sp and L_sd: the full benchmark (python benchmarks/bench_ablation.py --seeds 0 1 2 3 4, "
     "32 validation rooms) measures L_sp −0.2 ± 0.8 and L_sd +0.1 ± 1.6 mIoU (GGSD − control): "
-    "within noise on this synthetic data (the paper: +0.6 and +3.0); the demo's steps between "
-    "the student rows are noise of its 8 rooms"
+    "within noise on this synthetic data (the paper: +0.6 and +3.0), as are this table's steps "
+    "between the student rows on its few validation rooms"
 )
 
 
@@ -463,6 +466,7 @@ def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:
             ),
             labels.class_names,
             palette(len(labels.class_names)),
+            share_of=1,
         )
     ]
     seg = Segmenter.from_checkpoint(checkpoint, encoder=encoder)

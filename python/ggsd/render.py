@@ -214,6 +214,7 @@ def render_comparison_png(
     *,
     panel_width: int = 640,
     panel_height: int = 480,
+    share_of: int = 0,
 ) -> Path:
     """PNG of one scene labelled several ways, side by side, with one legend.
 
@@ -229,10 +230,11 @@ def render_comparison_png(
         colors: (K, 3) uint8 colour per class (e.g. :func:`palette`).
         panel_width: width of each panel in pixels (>= 64).
         panel_height: height of each panel's picture in pixels (>= 64), under its title.
+        share_of: index of the panel (e.g. the ground truth's) whose share of the points the
+            legend gives for each class.
 
     Returns:
-        ``path``. The legend lists the classes that occur in any panel, with their share of
-        the first panel's points.
+        ``path``. The legend lists the classes that occur in any panel.
     """
     from PIL import Image, ImageDraw
 
@@ -247,6 +249,8 @@ def render_comparison_png(
         raise ValueError("panels must hold at least one (title, labels) pair")
     if panel_width < 64 or panel_height < 64:
         raise ValueError(f"panel size must be >= 64 pixels, got {panel_width}x{panel_height}")
+    if not 0 <= share_of < len(panels):
+        raise ValueError(f"share_of must index one of the {len(panels)} panels, got {share_of}")
     checked = []
     for title, labels in panels:
         lab = np.asarray(labels)
@@ -272,7 +276,7 @@ def render_comparison_png(
         ImageDraw.Draw(tile).text((10, 8), title, fill=(0, 0, 0))
         images.append(np.asarray(tile))
     present = [i for i in range(k) if any((lab == i).any() for _, lab in checked)]
-    first = checked[0][1]
+    first = checked[share_of][1]
     panel = Image.new("RGB", (240, panel_height + header), "white")
     draw = ImageDraw.Draw(panel)
     y = 8
