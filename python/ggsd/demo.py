@@ -442,6 +442,7 @@ def _pictures(config: Config, folder: Path, encoder: Any) -> tuple[Path, ...]:
         raise ValueError(f"validation scene {scene.name} has no labels")
     # The texts the model was trained and is scored with, and the table's prediction rule.
     prompts = class_embeddings(config, label_texts(config), encoder=encoder)
+    prompts = prompts.to(next(model.parameters()).device)
     with torch.no_grad():
         student = predict_scene(model, scene, prompts, labels, config, "distill")
     teacher = predict_scene(None, scene, prompts, labels, config, "fusion")
