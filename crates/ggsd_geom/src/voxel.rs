@@ -182,6 +182,7 @@ fn point_keys<T: Coordinate>(
     batch: Option<&[i64]>,
 ) -> Result<Vec<u64>> {
     let n = points.len() / 3;
+    let inverse_size = 1.0 / voxel_size;
     // Reserved fallibly (the size comes from the caller); filled in place by `par_extend`.
     let mut keys: Vec<u64> = memory::try_with_capacity("points", "the (N,) voxel keys", n)?;
     parallel::install(|| {
@@ -191,15 +192,8 @@ fn point_keys<T: Coordinate>(
                 .enumerate()
                 .with_min_len(CHUNK)
                 .map(|(i, p)| {
-                    // NaN fails both comparisons, so a non-finite value gives `None` too.
-                    let cell = |v: T| {
-                        let c = (v.into() / voxel_size).floor();
-                        if c >= COORD_MIN as f64 && c <= COORD_MAX as f64 {
-                            Some(c as i64)
-                        } else {
-                            None
-                        }
-                    };
+                    // A non-finite value gives `None` too.
+                    let cell = |v: T| voxel_index(v.into(), voxel_size, inverse_size);
                     let b = batch.map_or(0, |b| b[i]);
                     match (cell(p[0]), cell(p[1]), cell(p[2])) {
                         (Some(x), Some(y), Some(z)) => pack(b, x, y, z).unwrap_or(INVALID_KEY),
@@ -221,6 +215,32 @@ fn point_keys<T: Coordinate>(
         ));
     }
     Ok(keys)
+}
+
+/// The voxel index `floor(v / s)` of a coordinate, with the quotient rounded as IEEE division
+/// rounds it (NumPy's `np.floor(v / s)` in float64), or `None` outside `COORD_MIN..=COORD_MAX`
+/// or for a non-finite `v`. `inverse` is `1 / s`.
+///
+/// Fast path: `q = v · inverse` is within 1.5 ulp of the exact `v / s` and the rounded quotient
+/// within 0.5 ulp, so their floors can only differ when an integer lies within 2 ulp of `q`
+/// (at most 2⁻³⁴ inside the packable range); the margin, 2⁻²⁴, is far wider, and within it (a
+/// few points in ten million) the division decides. The floor is a truncating conversion
+/// corrected by one below zero: `f64::floor` is a libm call on baseline x86-64, several times
+/// the cost of the rest. NaN fails the range test and takes the division path, which rejects it.
+#[inline]
+fn voxel_index(v: f64, s: f64, inverse: f64) -> Option<i64> {
+    const MARGIN: f64 = 1.0 / (1_u64 << 24) as f64;
+    let q = v * inverse;
+    if q > (COORD_MIN - 2) as f64 && q < (COORD_MAX + 2) as f64 {
+        let t = q as i64;
+        let c = t - i64::from(t as f64 > q);
+        let fraction = q - c as f64;
+        if fraction > MARGIN && fraction < 1.0 - MARGIN {
+            return (COORD_MIN..=COORD_MAX).contains(&c).then_some(c);
+        }
+    }
+    let c = (v / s).floor();
+    (c >= COORD_MIN as f64 && c <= COORD_MAX as f64).then_some(c as i64)
 }
 
 /// The packed keys of one cloud re-packed into as few bits as its extent needs: each of the
@@ -313,8 +333,10 @@ impl CompactKeys {
     /// The voxelization of the points whose packed keys are `keys` (reused as the sort buffer).
     fn voxelization(&self, mut keys: Vec<u64>) -> Result<Voxelization> {
         let n = keys.len();
-        let mut scratch = memory::try_filled("points", "the (N,) voxel sort buffer", n, 0_u64)?;
-        let mut inverse = memory::try_filled("points", "the (N,) inverse map", n, 0_i64)?;
+        // Both are first written in scattered order (by digit, by point): faulted in in address
+        // order first, which costs less than faulting them in in the order of those writes.
+        let mut scratch = memory::zeroed_resident("points", "the (N,) voxel sort buffer", n)?;
+        let mut inverse: Vec<i64> = memory::zeroed_resident("points", "the (N,) inverse map", n)?;
         parallel::install(|| {
             keys.par_iter_mut()
                 .with_min_len(CHUNK)
@@ -336,8 +358,15 @@ impl CompactKeys {
         drop(scratch);
         // Sorted by (voxel, point index): each run of one voxel is a row, in packed-key order.
         let index_mask = (1_u64 << self.index_bits) - 1;
-        let mut batch_coords = Vec::new();
-        let mut counts: Vec<i64> = Vec::new();
+        let index_bits = self.index_bits;
+        let rows = 1 + parallel::install(|| {
+            keys.par_windows(2)
+                .with_min_len(CHUNK)
+                .filter(|w| w[0] >> index_bits != w[1] >> index_bits)
+                .count()
+        });
+        let mut batch_coords = memory::try_with_capacity("points", "the (M, 4) voxels", 4 * rows)?;
+        let mut counts: Vec<i64> = memory::try_with_capacity("points", "the (M,) counts", rows)?;
         let mut previous = 0; // Read only once `counts` has a row.
         for &c in &keys {
             let key = c >> self.index_bits;
@@ -534,6 +563,40 @@ mod tests {
         assert!(CompactKeys::of(&keys).is_none());
         let keys = point_keys(&corners, s, None).unwrap();
         assert!(CompactKeys::of(&keys).is_some());
+    }
+
+    #[test]
+    fn voxel_index_is_numpy_floor_of_the_division() {
+        // Random values, values a few ulps around multiples of the size (where a product with the
+        // reciprocal and the division can round to different sides), and the range's ends.
+        let mut uniform = crate::test_rng::unit(11);
+        for s in [0.02, 0.05, 0.1, 0.3, 1.0 / 3.0, 7.0] {
+            let inverse = 1.0 / s;
+            let mut values: Vec<f64> = (0..20_000).map(|_| (uniform() - 0.5) * 2e3).collect();
+            for k in (-3000..3000).filter(|&k| k != 0) {
+                let mut v = f64::from(k) * s;
+                for _ in 0..4 {
+                    v = f64::from_bits(v.to_bits() - 1);
+                }
+                for _ in 0..8 {
+                    values.push(v);
+                    v = f64::from_bits(v.to_bits() + 1);
+                }
+            }
+            values.extend([
+                COORD_MIN as f64 * s,
+                (COORD_MAX + 1) as f64 * s,
+                -0.0,
+                1e300,
+            ]);
+            for v in values {
+                let c = (v / s).floor();
+                let expected = (c >= COORD_MIN as f64 && c <= COORD_MAX as f64).then_some(c as i64);
+                assert_eq!(voxel_index(v, s, inverse), expected, "v {v:e}, s {s}");
+            }
+        }
+        assert_eq!(voxel_index(f64::NAN, 0.1, 10.0), None);
+        assert_eq!(voxel_index(f64::NEG_INFINITY, 0.1, 10.0), None);
     }
 
     #[test]
