@@ -164,7 +164,7 @@ def test_the_demo_preset_is_its_own_and_the_benchmark_is_unchanged() -> None:
     assert demo.SIZES["benchmark"] == demo.DemoSize(16, 32, 10_000, 80, 20)
     assert demo.SIZES["benchmark"].overrides == ()
     assert demo.SIZES["default"].overrides == ()
-    assert any("backbone" in o for o in demo.SIZES["small"].overrides)
+    assert any("backbone" in o for o in demo.SIZES["smoke"].overrides)
 
 
 def test_comparison_png_draws_each_panel_in_the_class_colours(tmp_path: Path) -> None:

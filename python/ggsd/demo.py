@@ -64,7 +64,8 @@ class DemoSize:
     overrides: tuple[str, ...] = ()
 
 
-#: The demo's network: MinkUNet14S (a quarter of MinkUNet14A's multiply-adds) at 8 cm voxels.
+#: A smaller network for the smoke run: MinkUNet14S (a quarter of MinkUNet14A's multiply-adds)
+#: at 8 cm voxels.
 DEMO_NETWORK = ('model.backbone="MinkUNet14S"', "data.voxel_size=0.08")
 
 SIZES = {
@@ -73,11 +74,6 @@ SIZES = {
     # short for the students to learn the small classes: they stay below their teacher here
     # (docs/synthetic_benchmark.md), and the table says so.
     "default": DemoSize(16, 8, 10_000, 30, 10),
-    # A candidate for a 10-minute demo whose students beat their teacher, NOT yet measured to
-    # completion: the benchmark's rooms and teacher, a network small enough to train stage 1 for
-    # 64 epochs (estimated ~6 minutes on 2 cores), a short stage 2. Check it with
-    # `python benchmarks/bench_ablation.py --size small --seeds 0 1 2` before making it the default.
-    "small": DemoSize(16, 8, 10_000, 64, 4, overrides=DEMO_NETWORK),
     # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's 16 training
     # rooms, with a stage 1 long enough to converge (stage 2's self-training needs it), scored on
     # 32 validation rooms (~22 minutes on 2 cores). On 8 rooms, as the demo, a step between two
