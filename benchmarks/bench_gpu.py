@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 from ggsd import geom
-from ggsd.builders import build_model, build_source, class_embeddings, label_set
+from ggsd.builders import build_model, build_source, class_embeddings, label_texts
 from ggsd.config import Config, load_config
 from ggsd.data.labels import get_label_set
 from ggsd.data.openscene import (
@@ -382,7 +382,7 @@ def bench_steps(
     if stage == 2:
         state.epoch = config.train.stage1_epochs
         engine._begin_stage2(state, config)
-        text = class_embeddings(config, label_set(config).class_names).to(device)
+        text = class_embeddings(config, label_texts(config)).to(device)
     source = _Repeated(build_source(config, config.data.train_split, superpoints=True), steps + 1)
     dataset = DistillationDataset(
         source, build_transforms(config.data.augment, train=True, max_points=0), seed=0
