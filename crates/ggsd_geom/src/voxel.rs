@@ -226,21 +226,32 @@ fn point_keys<T: Coordinate>(
 /// (at most 2⁻³⁴ inside the packable range); the margin, 2⁻²⁴, is far wider, and within it (a
 /// few points in ten million) the division decides. The floor is a truncating conversion
 /// corrected by one below zero: `f64::floor` is a libm call on baseline x86-64, several times
-/// the cost of the rest. NaN fails the range test and takes the division path, which rejects it.
+/// the cost of the rest. NaN and infinities fail the range tests and give `None`.
 #[inline]
 fn voxel_index(v: f64, s: f64, inverse: f64) -> Option<i64> {
     const MARGIN: f64 = 1.0 / (1_u64 << 24) as f64;
     let q = v * inverse;
-    if q > (COORD_MIN - 2) as f64 && q < (COORD_MAX + 2) as f64 {
-        let t = q as i64;
-        let c = t - i64::from(t as f64 > q);
+    if let Some(c) = floor_near_range(q) {
         let fraction = q - c as f64;
         if fraction > MARGIN && fraction < 1.0 - MARGIN {
             return (COORD_MIN..=COORD_MAX).contains(&c).then_some(c);
         }
     }
-    let c = (v / s).floor();
-    (c >= COORD_MIN as f64 && c <= COORD_MAX as f64).then_some(c as i64)
+    // Points on voxel faces (walls of a room at whole multiples of the size) come here.
+    floor_near_range(v / s).filter(|c| (COORD_MIN..=COORD_MAX).contains(c))
+}
+
+/// `floor(q)` for `q` within a voxel of the packable range, else `None` (its floor is outside
+/// the range then; NaN fails the test).
+#[inline]
+fn floor_near_range(q: f64) -> Option<i64> {
+    if q > (COORD_MIN - 2) as f64 && q < (COORD_MAX + 2) as f64 {
+        // Exact: |q| < 2⁵³, so `t as f64` is exact and `t > q` exactly when q < 0 is fractional.
+        let t = q as i64;
+        Some(t - i64::from(t as f64 > q))
+    } else {
+        None
+    }
 }
 
 /// The packed keys of one cloud re-packed into as few bits as its extent needs: each of the
