@@ -95,12 +95,12 @@ def _feed(hasher: Any, value: Any) -> None:
         hasher.update(f"T{t.dtype}{tuple(t.shape)}".encode())
         if t.numel():
             raw = t.to("cpu").contiguous().reshape(-1).view(torch.uint8)
-            hasher.update(memoryview(raw.numpy()))
+            hasher.update(raw.numpy().data)
     elif isinstance(value, np.ndarray):
         if value.dtype.hasobject:
             raise TypeError("cannot checksum an object array")
         hasher.update(f"A{value.dtype.str}{value.shape}".encode())
-        hasher.update(memoryview(np.ascontiguousarray(value).reshape(-1).view(np.uint8)))
+        hasher.update(np.ascontiguousarray(value).reshape(-1).view(np.uint8).data)
     elif isinstance(value, dict):
         hasher.update(f"D{len(value)}".encode())
         for key, item in value.items():

@@ -40,8 +40,9 @@ def _check_finite(path: Path, key: str, array: np.ndarray) -> None:
         rows = finite.reshape(array.shape[0], -1).all(axis=1) if array.ndim else finite
         row = int(np.flatnonzero(~rows)[0]) if array.ndim else 0
         value = array.reshape(array.shape[0], -1)[row] if array.ndim else array
+        bad = value[~np.isfinite(value)][0]
         raise DataError(
-            f"{path}: {key} must be finite (no NaN/inf); row {row} holds {value[~np.isfinite(value)][0]} "
+            f"{path}: {key} must be finite (no NaN/inf); row {row} holds {bad} "
             f"({int((~rows).sum())} bad row(s) of {array.shape[0]})"
         )
 
