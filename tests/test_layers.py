@@ -64,12 +64,7 @@ KNOWN_EXCEPTIONS: dict[tuple[str, str], str] = {}
 NO_COMPILED = ("ggsd.errors",)
 COMPILED = "ggsd._geom"
 #: (importer, "ggsd._geom") pairs that still exist, with why.
-KNOWN_COMPILED: dict[tuple[str, str], str] = {
-    ("ggsd.errors", COMPILED): (
-        "GeomError/ShapeError are created in Rust (py/errors.rs create_exception!); defining "
-        "them in errors.py needs the extension to import_exception! them (Rust owner, rebuild)"
-    ),
-}
+KNOWN_COMPILED: dict[tuple[str, str], str] = {}
 
 
 def module_name(path: Path) -> str:
@@ -189,6 +184,4 @@ def test_the_checker_finds_lazy_and_from_imports() -> None:
     assert any(f.startswith("ggsd.nn:2 imports ggsd.predict") for f in found)
     assert not any(f.startswith("ggsd.eval.metrics") for f in found)  # down: allowed
     assert "ggsd.losses:1 has a relative import '.nn'" in found
-    # errors → _geom is a known exception today; the checker sees it without the exception.
-    assert ("ggsd.errors", COMPILED) in KNOWN_COMPILED
-    assert (2, COMPILED) in imports_of(modules["ggsd.errors"], {COMPILED})
+    assert any(f.startswith("ggsd.errors:2 imports the compiled ggsd._geom") for f in found), found

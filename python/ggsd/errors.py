@@ -10,7 +10,13 @@
 Wrong dtypes raise the built-in ``TypeError``.
 """
 
-from ggsd._geom import GeomError, ShapeError
+
+class GeomError(ValueError):
+    """Invalid input to a ggsd geometry routine (NaN, out of range, duplicate rows…)."""
+
+
+class ShapeError(GeomError):
+    """An array argument has the wrong shape."""
 
 
 class ConfigError(ValueError):

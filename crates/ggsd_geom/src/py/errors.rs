@@ -1,23 +1,15 @@
 //! Python exception types and the mapping from [`crate::GeomError`].
 
-use pyo3::create_exception;
-use pyo3::exceptions::{PyMemoryError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyMemoryError, PyRuntimeError};
+use pyo3::import_exception;
 use pyo3::PyErr;
 
 use crate::GeomError as CoreError;
 
-create_exception!(
-    ggsd,
-    GeomError,
-    PyValueError,
-    "Invalid input to a ggsd geometry routine."
-);
-create_exception!(
-    ggsd,
-    ShapeError,
-    GeomError,
-    "An array argument has the wrong shape."
-);
+// The exception classes are defined in Python (`ggsd/errors.py`, which imports nothing compiled,
+// so every layer can name them); the extension raises those very classes.
+import_exception!(ggsd.errors, GeomError);
+import_exception!(ggsd.errors, ShapeError);
 
 /// Maps a core error to its Python exception.
 pub fn to_py(err: CoreError) -> PyErr {
