@@ -522,9 +522,9 @@ def train(
     collate_fn = collate_for(config, state.model, info.device)
     text = None
     if t.stage2_epochs > 0 and t.self_distillation:
-        text = class_embeddings(
-            config, label_texts(config), cache_dir=output / "text_cache"
-        ).to(info.device)
+        text = class_embeddings(config, label_texts(config), cache_dir=output / "text_cache").to(
+            info.device
+        )
 
     last = ckpt.last_path(output)
     if resume and last.is_file():
