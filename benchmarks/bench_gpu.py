@@ -51,7 +51,6 @@ import torch
 from ggsd import geom
 from ggsd.builders import build_model, build_source, class_embeddings, label_texts
 from ggsd.config import Config, load_config
-from ggsd.data.labels import get_label_set
 from ggsd.data.openscene import (
     features_path,
     scene_3d_path,
@@ -62,8 +61,8 @@ from ggsd.data.openscene import (
 )
 from ggsd.nn import functional as conv_functional
 from ggsd.nn.functional import count_flops
+from ggsd.synthetic.dataset import write_random_class_embeddings
 from ggsd.synthetic.rooms import generate_indoor_scene
-from ggsd.text import write_embedding_file
 from ggsd.train import distributed, engine
 from ggsd.train.batch import collate
 from ggsd.train.data import DistillationDataset, make_loader
@@ -89,22 +88,17 @@ def _write_room(args: tuple[Path, int, int, int, np.ndarray]) -> int:
     write_fused_features(
         features_path(root, "synthetic", TEACHER, scene.name, 0), features.astype(np.float16), mask
     )
-    ids = geom.vccs(scene.points, scene.colors, scene.normals, voxel_size=VOXEL, seed_spacing=0.5)
+    ids = geom.vccs(scene.points, scene.colors, scene.normals, voxel_size=VOXEL)  # the paper's
     write_superpoints(superpoints_path(root, "synthetic", scene.name), ids, {"voxel_size": VOXEL})
     return int(geom.voxelize(scene.points, VOXEL).num_voxels)
 
 
 def make_data(root: Path, rooms: int, points: int, chunk: int) -> list[int]:
     """Writes the rooms, features, superpoints and ``embeddings.pt``; voxels per room."""
-    labels = get_label_set("scannet20")
-    rng = np.random.default_rng(0)
-    class_embedding = rng.normal(size=(labels.num_classes, DIM)).astype(np.float32)
-    class_embedding /= np.linalg.norm(class_embedding, axis=1, keepdims=True)
-    by_name = {n: class_embedding[labels.class_index(n)] for n in labels.class_names}
-    for prompt, k in zip(labels.prompt_names, labels.prompt_to_class):
-        by_name[prompt] = class_embedding[k]
-    names = sorted(by_name)
-    write_embedding_file(root / "embeddings.pt", names, np.stack([by_name[n] for n in names]))
+    root.mkdir(parents=True, exist_ok=True)
+    class_embedding = write_random_class_embeddings(
+        root / "embeddings.pt", "scannet20", DIM, np.random.default_rng(0)
+    )
     jobs = [(root, i, points, chunk, class_embedding) for i in range(rooms)]
     processes = max(1, min(rooms, (os.cpu_count() or 1)))
     if processes == 1:

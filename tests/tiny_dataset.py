@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 
 from ggsd import geom
-from ggsd.data.labels import get_label_set
 from ggsd.data.openscene import (
     features_path,
     scene_3d_path,
@@ -17,8 +16,8 @@ from ggsd.data.openscene import (
     write_scene_3d,
     write_superpoints,
 )
+from ggsd.synthetic.dataset import write_random_class_embeddings
 from ggsd.synthetic.rooms import generate_indoor_scene
-from ggsd.text import write_embedding_file
 
 DIM = 16
 
@@ -27,15 +26,8 @@ def make_tiny_dataset(
     root: Path, *, train: int = 4, val: int = 2, points: int = 2500, seed: int = 0
 ) -> Path:
     """Writes ``<root>/synthetic_3d/{train,val}``, features, superpoints and ``embeddings.pt``."""
-    labels = get_label_set("scannet20")
     rng = np.random.default_rng(seed)
-    names = sorted(set(labels.class_names) | set(labels.prompt_names))
-    class_emb = rng.normal(size=(labels.num_classes, DIM)).astype(np.float32)
-    class_emb /= np.linalg.norm(class_emb, axis=1, keepdims=True)
-    by_name = {n: class_emb[labels.class_index(n)] for n in labels.class_names}
-    for prompt, k in zip(labels.prompt_names, labels.prompt_to_class):
-        by_name[prompt] = class_emb[k]
-    write_embedding_file(root / "embeddings.pt", names, np.stack([by_name[n] for n in names]))
+    class_emb = write_random_class_embeddings(root / "embeddings.pt", "scannet20", DIM, rng)
     for split, count in (("train", train), ("val", val)):
         for i in range(count):
             scene = generate_indoor_scene(seed * 100 + i + (0 if split == "train" else 50), points)

@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 
 from ggsd import geom
 from ggsd._types import PathLike
+from ggsd.data.labels import get_label_set
 from ggsd.data.openscene import (
     features_path,
     scene_3d_path,
@@ -38,7 +39,7 @@ from ggsd.synthetic.teacher import (
     fuse_synthetic,
     outdoor_teacher,
 )
-from ggsd.text import TextEncoder
+from ggsd.text import TextEncoder, write_embedding_file
 
 #: The dataset prefixes and teacher name of the synthetic benchmarks' OpenScene layouts.
 INDOOR_DATASET = "synthetic"
@@ -54,6 +55,29 @@ class SyntheticDataset:
     train: tuple[str, ...]
     val: tuple[str, ...]
     coverage: float  # mean share of points seen by at least one view
+
+
+def write_random_class_embeddings(
+    path: PathLike, label_set: str, dim: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Writes an embedding file of random unit vectors, one per class of ``label_set``.
+
+    Every class name and every prompt name is a key (a prompt gets its class's vector), so the
+    file serves ``text.encoder = "file"`` for training and evaluation alike; a SYNTHETIC stand-in
+    for a text encoder in tests and benchmarks.
+
+    Returns:
+        (K, dim) float32 class embeddings, in class order.
+    """
+    labels = get_label_set(label_set)
+    embedding = rng.normal(size=(labels.num_classes, dim)).astype(np.float32)
+    embedding /= np.linalg.norm(embedding, axis=1, keepdims=True)
+    by_name = {n: embedding[labels.class_index(n)] for n in labels.class_names}
+    for prompt, k in zip(labels.prompt_names, labels.prompt_to_class):
+        by_name[prompt] = embedding[k]
+    names = sorted(by_name)
+    write_embedding_file(path, names, np.stack([by_name[n] for n in names]))
+    return embedding
 
 
 def write_synthetic_dataset(
