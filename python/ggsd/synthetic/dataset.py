@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 
 from ggsd import geom
 from ggsd._types import PathLike
+from ggsd._validate import positive_int
 from ggsd.data.labels import get_label_set
 from ggsd.data.openscene import (
     features_path,
@@ -70,6 +71,7 @@ def write_random_class_embeddings(
         (K, dim) float32 class embeddings, in class order.
     """
     labels = get_label_set(label_set)
+    dim = positive_int("dim", dim)
     embedding = rng.normal(size=(labels.num_classes, dim)).astype(np.float32)
     embedding /= np.linalg.norm(embedding, axis=1, keepdims=True)
     by_name = {n: embedding[labels.class_index(n)] for n in labels.class_names}
