@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ggsd import geom
 from ggsd.data.scene import Scene, mesh_vertex_normals
 from ggsd.errors import DataError, ShapeError
+from ggsd.synthetic.rooms import generate_indoor_scene
 
 
 def test_coercion_and_fields(rng: np.random.Generator) -> None:
@@ -81,35 +83,11 @@ def test_mesh_vertex_normals() -> None:
         mesh_vertex_normals(v, np.array([[0, 1, 7]]))
 
 
-def test_estimate_normals_plane_and_sphere(rng: np.random.Generator) -> None:
-    from ggsd.data.scene import estimate_normals
-
-    plane = np.c_[rng.uniform(0, 2, (4000, 2)), np.zeros(4000)]
-    n = estimate_normals(plane, 0.1)
-    np.testing.assert_allclose(n, np.tile([0, 0, 1], (4000, 1)), atol=1e-6)  # faces +z (up)
-    # A 1 m sphere seen from its centre: the analytic normal is -p / |p|.
-    d = rng.normal(size=(20000, 3))
-    sphere = d / np.linalg.norm(d, axis=1, keepdims=True)
-    n = estimate_normals(sphere, 0.08, viewpoint=np.zeros(3))
-    cos = (n * -sphere).sum(1)
-    assert np.quantile(cos, 0.01) > 0.99
-    with pytest.raises(ValueError, match="radius"):
-        estimate_normals(plane, 0)
-    assert estimate_normals(np.zeros((0, 3))).shape == (0, 3)
-    s = Scene(plane).with_normals(0.1)
+def test_with_normals_estimates_oriented_normals_once() -> None:
+    room = generate_indoor_scene(5, 5_000)
+    s = Scene(room.points).with_normals(0.1)
     assert s.normals is not None and s.with_normals() is s
-
-
-def test_estimate_normals_agree_with_open3d(o3d) -> None:
-    from ggsd.data.scene import estimate_normals
-    from ggsd.synthetic.rooms import generate_indoor_scene
-
-    s = generate_indoor_scene(5, 30_000)
-    ours = estimate_normals(s.points, 0.1)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(s.points.astype(np.float64)))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=30))
-    theirs = np.asarray(pc.normals)
-    # Unsigned agreement with Open3D and with the mesh's true normals on most points (edges of
-    # objects differ by construction: both methods smooth across them).
-    assert np.mean(np.abs((ours * theirs).sum(1)) > 0.9) > 0.8
-    assert np.mean(np.abs((ours * s.normals).sum(1)) > 0.9) > 0.8
+    # Oriented towards a point above the centroid (walls face inwards), not the canonical sign.
+    oriented = geom.estimate_normals(room.points, radius=0.1, orient_towards=geom.ABOVE_CENTROID)
+    np.testing.assert_array_equal(s.normals, oriented)
+    assert not np.array_equal(s.normals, geom.estimate_normals(room.points, radius=0.1))

@@ -170,13 +170,49 @@ class TestEstimateNormals:
 
     def test_empty_and_isolated(self):
         assert geom.estimate_normals(np.zeros((0, 3)), radius=0.1).shape == (0, 3)
+        empty = geom.estimate_normals(np.zeros((0, 3)), radius=0.1, orient_towards="above_centroid")
+        assert empty.shape == (0, 3)
         # Fewer than 3 neighbours: (0, 0, 1), as Open3D.
         far = np.array([[0, 0, 0], [5, 0, 0]], np.float32)
         np.testing.assert_array_equal(geom.estimate_normals(far, radius=0.1), [[0, 0, 1]] * 2)
 
+    def test_oriented_agree_with_unoriented_up_to_sign(self, small_room):
+        plain = geom.estimate_normals(small_room.points, radius=0.1)
+        for towards in (geom.ABOVE_CENTROID, np.array([0.5, -3.0, 1.0])):
+            oriented = geom.estimate_normals(small_room.points, radius=0.1, orient_towards=towards)
+            same = (oriented == plain).all(1)
+            flipped = (oriented == -plain).all(1)
+            assert (same | flipped).all()
+            assert flipped.any() and same.any()  # the room's walls face both ways unoriented
+
+    def test_orientation_faces_the_point(self, rng):
+        # A 1 m sphere seen from its centre: the analytic oriented normal is -p / |p|.
+        d = rng.normal(size=(20000, 3))
+        sphere = d / np.linalg.norm(d, axis=1, keepdims=True)
+        centre = geom.estimate_normals(sphere, radius=0.08, orient_towards=np.zeros(3))
+        assert np.quantile((centre * -sphere).sum(1), 0.01) > 0.99
+        # From far outside, every normal points out (its dot product with the view ray ≥ 0).
+        eye = np.array([0.0, 0.0, 50.0])
+        outward = geom.estimate_normals(sphere, radius=0.08, orient_towards=eye)
+        assert (((eye - sphere) * outward).sum(1) >= 0).all()
+        # Two walls x = 0 and x = 2 seen from above their centroid face each other (unoriented,
+        # both would be +x).
+        grid = np.stack(np.meshgrid(np.linspace(0, 2, 41), np.linspace(0, 2, 41)), -1)
+        walls = np.c_[np.repeat([0.0, 2.0], 1681), np.tile(grid.reshape(-1, 2), (2, 1))]
+        inward = geom.estimate_normals(walls, radius=0.1, orient_towards=geom.ABOVE_CENTROID)
+        expected = np.repeat([[1.0, 0, 0], [-1.0, 0, 0]], 1681, axis=0)
+        np.testing.assert_allclose(inward, expected, atol=1e-6)
+        far = np.array([[0, 0, 0], [5, 0, 0]], np.float32)
+        below = geom.estimate_normals(far, radius=0.1, orient_towards=np.array([0, 0, -1.0]))
+        np.testing.assert_array_equal(below, [[0, 0, -1]] * 2)
+
     def test_bad_input(self):
         with pytest.raises(GeomError, match="radius"):
             geom.estimate_normals(np.zeros((3, 3)), radius=0)
+        with pytest.raises(ValueError, match="orient_towards"):
+            geom.estimate_normals(np.zeros((3, 3)), radius=1, orient_towards="up")
+        with pytest.raises(ShapeError, match="orient_towards"):
+            geom.estimate_normals(np.eye(3), radius=1, orient_towards=np.zeros(2))
         with pytest.raises(GeomError, match="max_neighbors"):
             geom.estimate_normals(np.zeros((3, 3)), radius=1, max_neighbors=2)
         with pytest.raises(TypeError):

@@ -8,6 +8,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ggsd import geom
 from ggsd._validate import check_shape, float_array, int_array, to_numpy
 from ggsd.errors import DataError, ShapeError
 
@@ -92,10 +93,17 @@ class Scene:
         return None if self.features is None else int(self.features.shape[1])
 
     def with_normals(self, radius: float = 0.05) -> Scene:
-        """This scene if it has normals, else a copy with :func:`estimate_normals` ones."""
+        """This scene if it has normals, else a copy with estimated ones.
+
+        The normals are :func:`ggsd.geom.estimate_normals` within ``radius`` metres, oriented
+        towards a point 10 m above the centroid (walls and floors face inwards, tops face up).
+        """
         if self.normals is not None:
             return self
-        return self.replace(normals=estimate_normals(self.points, radius))
+        normals = geom.estimate_normals(
+            self.points, radius=radius, orient_towards=geom.ABOVE_CENTROID
+        )
+        return self.replace(normals=normals)
 
     def replace(self, **changes: Any) -> Scene:
         """A copy with some fields replaced (validated again)."""
@@ -162,38 +170,4 @@ def mesh_vertex_normals(vertices: Any, faces: Any) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def estimate_normals(
-    points: Any, radius: float = 0.05, *, viewpoint: Optional[Any] = None, max_neighbors: int = 30
-) -> np.ndarray:
-    """Unit normals of a point cloud, oriented towards a viewpoint.
-
-    The normals are :func:`ggsd.geom.estimate_normals` (PCA over the ``max_neighbors`` nearest
-    points within ``radius``, in Rust); this adds the orientation a scene wants.
-
-    Args:
-        points: (N, 3) float coordinates, metres.
-        radius: neighbourhood radius, metres (> 0); ~2–3× the point spacing.
-        viewpoint: (3,) position the normals are flipped to face (e.g. the sensor); default
-            the cloud's centroid + 10 m up (walls and floors face inwards, tops face up).
-        max_neighbors: nearest neighbours used at most.
-
-    Returns:
-        (N, 3) float32 unit normals; points with < 3 neighbours get (0, 0, 1).
-    """
-    from ggsd import geom
-
-    p = float_array("points", points, (None, 3), np.float64)
-    normals = geom.estimate_normals(p, radius=radius, max_neighbors=max_neighbors)
-    if p.shape[0] == 0:
-        return normals
-    target = (
-        p.mean(0) + np.array([0.0, 0.0, 10.0])
-        if viewpoint is None
-        else float_array("viewpoint", viewpoint, (3,), np.float64)
-    )
-    flip = ((target - p) * normals).sum(1) < 0
-    normals[flip] *= -1
-    return normals.astype(np.float32)
-
-
-__all__ = ["Scene", "estimate_normals", "mesh_vertex_normals"]
+__all__ = ["Scene", "mesh_vertex_normals"]

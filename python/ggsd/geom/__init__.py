@@ -30,6 +30,7 @@ from ggsd.geom.camera import (
     view_weights,
 )
 from ggsd.geom.superpoints import (
+    ABOVE_CENTROID,
     PlaneFit,
     Supervoxels,
     estimate_normals,
@@ -52,6 +53,7 @@ from ggsd.geom.voxel import (
 )
 
 __all__ = [
+    "ABOVE_CENTROID",
     "SCANNET_INTRINSICS_SIZE",
     "VIEW_WEIGHTINGS",
     "DepthRender",

@@ -97,27 +97,66 @@ def _unit_normals(value: Any, num_points: int) -> np.ndarray:
     return np.ascontiguousarray(normals / norms[:, None], dtype=np.float32)
 
 
-def estimate_normals(points: Any, *, radius: float, max_neighbors: int = 30) -> np.ndarray:
+#: ``orient_towards`` value that orients normals towards a point 10 m above the cloud's centroid.
+ABOVE_CENTROID = "above_centroid"
+#: How far above the centroid that point lies, metres: far enough that, in a room, walls and
+#: floors face inwards and tops face up.
+_ABOVE_CENTROID_HEIGHT = 10.0
+
+
+def estimate_normals(
+    points: Any,
+    *,
+    radius: float,
+    max_neighbors: int = 30,
+    orient_towards: Optional[Any] = None,
+) -> np.ndarray:
     """Unit normals by PCA over each point's radius-limited nearest neighbours.
 
     Open3D's ``estimate_normals(KDTreeSearchParamHybrid(radius, max_nn))`` computed in Rust: the
     neighbourhood is the (at most ``max_neighbors``) nearest points strictly within ``radius``,
     the point itself included; the normal is the covariance eigenvector of the smallest
-    eigenvalue. The sign is canonical (the largest-magnitude component is positive), not
-    oriented; points with fewer than 3 neighbours get (0, 0, 1), as in Open3D.
+    eigenvalue. Without ``orient_towards`` the sign is canonical (the largest-magnitude
+    component is positive), not oriented; with it, each normal is flipped to face the given
+    point (Open3D's ``orient_normals_towards_camera_location``). Points with fewer than 3
+    neighbours get (0, 0, 1), as in Open3D, and are oriented like the others.
 
     Args:
         points: (N, 3) float point coordinates, metres.
-        radius: neighbourhood radius, metres, > 0.
+        radius: neighbourhood radius, metres, > 0 (~2–3× the point spacing).
         max_neighbors: at most this many nearest neighbours, ≥ 3.
+        orient_towards: None (canonical sign); a (3,) float position, metres, same frame as
+            ``points`` (e.g. the sensor) that every normal is flipped to face; or
+            :data:`ABOVE_CENTROID` (``"above_centroid"``): the cloud's centroid + 10 m along +z.
 
     Returns:
         (N, 3) float32 unit normals (same frame as ``points``).
+
+    Raises:
+        ShapeError: ``points`` is not (N, 3) or ``orient_towards`` is not (3,).
+        GeomError: NaN/inf, ``radius`` ≤ 0 or ``max_neighbors`` < 3.
+        ValueError: an ``orient_towards`` string other than :data:`ABOVE_CENTROID`.
     """
     array = _points(points)
     r = positive("radius", radius)
     k = positive_int("max_neighbors", max_neighbors, minimum=3)
-    return _geom.estimate_normals(array, radius=r, max_neighbors=k)
+    if isinstance(orient_towards, str) and orient_towards != ABOVE_CENTROID:
+        raise ValueError(
+            f"orient_towards must be None, a (3,) point or {ABOVE_CENTROID!r}, "
+            f"got {orient_towards!r}"
+        )
+    normals = _geom.estimate_normals(array, radius=r, max_neighbors=k)
+    if orient_towards is None or array.shape[0] == 0:
+        return normals
+    p = float_array("points", points, (None, 3), np.float64)
+    target = (
+        p.mean(0) + np.array([0.0, 0.0, _ABOVE_CENTROID_HEIGHT])
+        if isinstance(orient_towards, str)
+        else float_array("orient_towards", orient_towards, (3,), np.float64)
+    )
+    flip = ((target - p) * normals).sum(1) < 0
+    normals[flip] *= -1
+    return normals
 
 
 @dataclass(frozen=True)
