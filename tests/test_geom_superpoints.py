@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
 import subprocess
 import sys
@@ -393,13 +395,44 @@ class TestVccs:
             _geom.supervoxels(
                 points,
                 np.full((2, 3), 5.0, np.float32),
-                voxel_size=0.02,
-                seed_spacing=0.5,
-                search_radius=0.5,
-                w_color=0.2,
-                w_spatial=0.4,
-                w_normal=1.0,
+                **dataclasses.asdict(geom.VCCS_DEFAULTS),
             )
+
+
+def test_defaults_are_the_papers_and_written_once():
+    # The paper's VCCS parameters (supplement) and the outdoor ones, pinned here ...
+    assert dataclasses.asdict(geom.VCCS_DEFAULTS) == {
+        "voxel_size": 0.02,
+        "seed_spacing": 0.5,
+        "search_radius": 0.5,
+        "w_color": 0.2,
+        "w_spatial": 0.4,
+        "w_normal": 1.0,
+        "normal_radius": None,
+        "adjacency_radius": None,
+    }
+    outdoor = geom.OUTDOOR_DEFAULTS
+    assert (outdoor.plane_threshold, outdoor.cluster_radius) == (0.2, 0.2)
+    assert (outdoor.iterations, outdoor.seed) == (1000, 0)
+    # ... and every signature takes its defaults from them.
+    for function in (geom.supervoxels, geom.vccs):
+        parameters = inspect.signature(function).parameters
+        for key, value in dataclasses.asdict(geom.VCCS_DEFAULTS).items():
+            assert parameters[key].default == value, (function.__name__, key)
+    expected = {
+        geom.outdoor_superpoints: dataclasses.asdict(outdoor),
+        geom.ransac_plane: {
+            "threshold": outdoor.plane_threshold,
+            "iterations": outdoor.iterations,
+            "probability": outdoor.probability,
+            "seed": outdoor.seed,
+        },
+        geom.euclidean_clusters: {"radius": outdoor.cluster_radius},
+    }
+    for function, defaults in expected.items():
+        parameters = inspect.signature(function).parameters
+        for key, value in defaults.items():
+            assert parameters[key].default == value, (function.__name__, key)
 
 
 class TestOutdoorSuperpoints:

@@ -301,19 +301,20 @@ def test_stale_temporary_of_a_fusion_record_removed(tmp_path):
 
 
 def test_superpoint_defaults_come_from_geom():
-    # One source for the paper's VCCS / outdoor parameters: the geometry layer's signatures.
-    import inspect
-
+    # One source for the paper's VCCS / outdoor parameters: geom.VCCS_DEFAULTS, OUTDOOR_DEFAULTS.
     from ggsd.cli import build_parser
     from ggsd.prepare import SuperpointOptions
 
     options = SuperpointOptions()
-    vccs = inspect.signature(geom.supervoxels).parameters
-    for key in ("voxel_size", "seed_spacing", "search_radius", "w_color", "w_spatial"):
-        assert getattr(options, key) == vccs[key].default
-    outdoor = inspect.signature(geom.outdoor_superpoints).parameters
-    assert options.plane_threshold == outdoor["plane_threshold"].default
-    assert (options.ransac_iterations, options.ransac_seed) == (1000, 0)
+    assert options.vccs() == geom.VCCS_DEFAULTS
+    outdoor = geom.OUTDOOR_DEFAULTS
+    assert (options.plane_threshold, options.cluster_radius) == (
+        outdoor.plane_threshold,
+        outdoor.cluster_radius,
+    )
+    assert (options.ransac_iterations, options.ransac_seed) == (outdoor.iterations, outdoor.seed)
+    changed = SuperpointOptions(seed_spacing=0.3, adjacency_radius=0.06).vccs()
+    assert (changed.seed_spacing, changed.adjacency_radius, changed.w_color) == (0.3, 0.06, 0.2)
     args = build_parser().parse_args(["prepare", "x"])
     for key in ("voxel_size", "seed_spacing", "search_radius", "plane_threshold"):
         assert getattr(args, key) == getattr(options, key)

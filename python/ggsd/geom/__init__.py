@@ -31,8 +31,12 @@ from ggsd.geom.camera import (
 )
 from ggsd.geom.superpoints import (
     ABOVE_CENTROID,
+    OUTDOOR_DEFAULTS,
+    VCCS_DEFAULTS,
+    OutdoorParameters,
     PlaneFit,
     Supervoxels,
+    VccsParameters,
     estimate_normals,
     euclidean_clusters,
     normalize_colors,
@@ -54,16 +58,20 @@ from ggsd.geom.voxel import (
 
 __all__ = [
     "ABOVE_CENTROID",
+    "OUTDOOR_DEFAULTS",
     "SCANNET_INTRINSICS_SIZE",
+    "VCCS_DEFAULTS",
     "VIEW_WEIGHTINGS",
     "DepthRender",
     "KernelMap",
     "MeshRaycaster",
+    "OutdoorParameters",
     "PlaneFit",
     "PointBlocks",
     "Projection",
     "RayHits",
     "Supervoxels",
+    "VccsParameters",
     "VisibleProjection",
     "Voxelization",
     "downsample",

@@ -84,6 +84,67 @@ def normalize_colors(colors: Any, num_points: int, color_range: str = "auto") ->
     return np.ascontiguousarray(np.clip(array, 0.0, 1.0), dtype=np.float32)
 
 
+@dataclass(frozen=True)
+class VccsParameters:
+    """The parameters of :func:`supervoxels` (VCCS); the defaults are the paper's.
+
+    :data:`VCCS_DEFAULTS` is the one place the defaults are written: the signatures of
+    :func:`supervoxels` and :func:`vccs`, ``ggsd prepare``'s options and the synthetic datasets
+    read them from it. ``dataclasses.asdict`` gives the keyword arguments of :func:`supervoxels`.
+
+    Attributes:
+        voxel_size: voxel edge, metres (paper: 0.02).
+        seed_spacing: seed grid spacing, metres (paper: 0.5).
+        search_radius: a supervoxel claims voxels only this close to its centroid, metres
+            (paper: 0.5).
+        w_color: colour weight (paper: 0.2, PCL's default).
+        w_spatial: spatial weight (paper: 0.4).
+        w_normal: normal weight (paper: 1.0).
+        normal_radius: voxel-normal and attachment radius, metres, or None (PCL's 2-ring; see
+            :func:`supervoxels`).
+        adjacency_radius: centroid-link adjacency radius, metres, or None (26-neighbours).
+    """
+
+    voxel_size: float = 0.02
+    seed_spacing: float = 0.5
+    search_radius: float = 0.5
+    w_color: float = 0.2
+    w_spatial: float = 0.4
+    w_normal: float = 1.0
+    normal_radius: Optional[float] = None
+    adjacency_radius: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class OutdoorParameters:
+    """The parameters of :func:`outdoor_superpoints`; the defaults are the supplement's.
+
+    :data:`OUTDOOR_DEFAULTS` is the one place they are written (:func:`ransac_plane`,
+    :func:`euclidean_clusters` and ``ggsd prepare`` read them from it).
+
+    Attributes:
+        plane_threshold: RANSAC inlier distance, metres (supplement: 0.2).
+        cluster_radius: Euclidean linking distance, metres (supplement: 0.2).
+        iterations: most RANSAC hypotheses.
+        probability: RANSAC early-termination confidence (Open3D's default).
+        seed: RANSAC seed.
+    """
+
+    plane_threshold: float = 0.2
+    cluster_radius: float = 0.2
+    iterations: int = 1000
+    probability: float = 0.99999999
+    seed: int = 0
+
+
+#: The paper's VCCS parameters.
+VCCS_DEFAULTS = VccsParameters()
+#: The supplement's outdoor superpoint parameters.
+OUTDOOR_DEFAULTS = OutdoorParameters()
+_VCCS = VCCS_DEFAULTS
+_OUTDOOR = OUTDOOR_DEFAULTS
+
+
 def _points(value: Any) -> np.ndarray:
     return float_array("points", value, (None, 3), np.float32)
 
@@ -189,14 +250,14 @@ def supervoxels(
     colors: Any,
     normals: Optional[Any] = None,
     *,
-    voxel_size: float = 0.02,
-    seed_spacing: float = 0.5,
-    search_radius: float = 0.5,
-    w_color: float = 0.2,
-    w_spatial: float = 0.4,
-    w_normal: float = 1.0,
-    normal_radius: Optional[float] = None,
-    adjacency_radius: Optional[float] = None,
+    voxel_size: float = _VCCS.voxel_size,
+    seed_spacing: float = _VCCS.seed_spacing,
+    search_radius: float = _VCCS.search_radius,
+    w_color: float = _VCCS.w_color,
+    w_spatial: float = _VCCS.w_spatial,
+    w_normal: float = _VCCS.w_normal,
+    normal_radius: Optional[float] = _VCCS.normal_radius,
+    adjacency_radius: Optional[float] = _VCCS.adjacency_radius,
     color_range: str = "auto",
 ) -> Supervoxels:
     """VCCS supervoxels (Papon et al. 2013) as PCL's ``SupervoxelClustering``, every point labelled.
@@ -298,14 +359,14 @@ def vccs(
     colors: Any,
     normals: Optional[Any] = None,
     *,
-    voxel_size: float = 0.02,
-    seed_spacing: float = 0.5,
-    search_radius: float = 0.5,
-    w_color: float = 0.2,
-    w_spatial: float = 0.4,
-    w_normal: float = 1.0,
-    normal_radius: Optional[float] = None,
-    adjacency_radius: Optional[float] = None,
+    voxel_size: float = _VCCS.voxel_size,
+    seed_spacing: float = _VCCS.seed_spacing,
+    search_radius: float = _VCCS.search_radius,
+    w_color: float = _VCCS.w_color,
+    w_spatial: float = _VCCS.w_spatial,
+    w_normal: float = _VCCS.w_normal,
+    normal_radius: Optional[float] = _VCCS.normal_radius,
+    adjacency_radius: Optional[float] = _VCCS.adjacency_radius,
     color_range: str = "auto",
 ) -> np.ndarray:
     """VCCS superpoint id per point: ``supervoxels(...).superpoint_ids``.
@@ -364,10 +425,10 @@ def _probability(value: Any) -> float:
 def ransac_plane(
     points: Any,
     *,
-    threshold: float = 0.2,
-    iterations: int = 1000,
-    probability: float = 0.99999999,
-    seed: int = 0,
+    threshold: float = _OUTDOOR.plane_threshold,
+    iterations: int = _OUTDOOR.iterations,
+    probability: float = _OUTDOOR.probability,
+    seed: int = _OUTDOOR.seed,
 ) -> PlaneFit:
     """The plane with the most points within ``threshold`` of it, by RANSAC + least squares.
 
@@ -400,7 +461,9 @@ def ransac_plane(
     return PlaneFit(plane, inliers)
 
 
-def euclidean_clusters(points: Any, *, radius: float = 0.2, min_size: int = 1) -> np.ndarray:
+def euclidean_clusters(
+    points: Any, *, radius: float = _OUTDOOR.cluster_radius, min_size: int = 1
+) -> np.ndarray:
     """Connected components of the "distance < radius" graph (Euclidean clustering).
 
     Equal, up to label permutation, to Open3D's ``cluster_dbscan(eps=radius, min_points=1)``.
@@ -423,11 +486,11 @@ def euclidean_clusters(points: Any, *, radius: float = 0.2, min_size: int = 1) -
 def outdoor_superpoints(
     points: Any,
     *,
-    plane_threshold: float = 0.2,
-    cluster_radius: float = 0.2,
-    iterations: int = 1000,
-    probability: float = 0.99999999,
-    seed: int = 0,
+    plane_threshold: float = _OUTDOOR.plane_threshold,
+    cluster_radius: float = _OUTDOOR.cluster_radius,
+    iterations: int = _OUTDOOR.iterations,
+    probability: float = _OUTDOOR.probability,
+    seed: int = _OUTDOOR.seed,
 ) -> np.ndarray:
     """The supplement's outdoor superpoints: the largest RANSAC plane + Euclidean clusters.
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import math
 import re
 from dataclasses import dataclass
@@ -31,22 +30,16 @@ from ggsd.errors import ConfigError, DataError
 ExtractorSpec = Union[str, Any]
 
 
-def _vccs_default(name: str) -> Any:
-    """The default of :func:`ggsd.geom.supervoxels`'s ``name`` (the paper's, in one place)."""
-    return inspect.signature(geom.supervoxels).parameters[name].default
-
-
-def _outdoor_default(name: str) -> Any:
-    """The default of :func:`ggsd.geom.outdoor_superpoints`'s ``name`` (the supplement's)."""
-    return inspect.signature(geom.outdoor_superpoints).parameters[name].default
+_VCCS = geom.VCCS_DEFAULTS
+_OUTDOOR = geom.OUTDOOR_DEFAULTS
 
 
 @dataclass(frozen=True)
 class SuperpointOptions:
     """How superpoints are computed (recorded in each superpoint file).
 
-    The defaults are those of :func:`ggsd.geom.supervoxels` and
-    :func:`ggsd.geom.outdoor_superpoints` (read from their signatures, so they cannot drift).
+    The defaults are :data:`ggsd.geom.VCCS_DEFAULTS` and :data:`ggsd.geom.OUTDOOR_DEFAULTS`,
+    the ones :func:`ggsd.geom.supervoxels` and :func:`ggsd.geom.outdoor_superpoints` use.
 
     Attributes:
         method: ``"vccs"`` (indoor scans, paper §3.2), ``"outdoor"`` (RANSAC ground plane +
@@ -67,24 +60,29 @@ class SuperpointOptions:
     """
 
     method: str = "vccs"
-    voxel_size: float = _vccs_default("voxel_size")
-    seed_spacing: float = _vccs_default("seed_spacing")
-    search_radius: float = _vccs_default("search_radius")
-    w_color: float = _vccs_default("w_color")
-    w_spatial: float = _vccs_default("w_spatial")
-    w_normal: float = _vccs_default("w_normal")
-    normal_radius: Optional[float] = _vccs_default("normal_radius")
-    adjacency_radius: Optional[float] = _vccs_default("adjacency_radius")
-    plane_threshold: float = _outdoor_default("plane_threshold")
-    cluster_radius: float = _outdoor_default("cluster_radius")
-    ransac_iterations: int = _outdoor_default("iterations")
-    ransac_seed: int = _outdoor_default("seed")
+    voxel_size: float = _VCCS.voxel_size
+    seed_spacing: float = _VCCS.seed_spacing
+    search_radius: float = _VCCS.search_radius
+    w_color: float = _VCCS.w_color
+    w_spatial: float = _VCCS.w_spatial
+    w_normal: float = _VCCS.w_normal
+    normal_radius: Optional[float] = _VCCS.normal_radius
+    adjacency_radius: Optional[float] = _VCCS.adjacency_radius
+    plane_threshold: float = _OUTDOOR.plane_threshold
+    cluster_radius: float = _OUTDOOR.cluster_radius
+    ransac_iterations: int = _OUTDOOR.iterations
+    ransac_seed: int = _OUTDOOR.seed
 
     def __post_init__(self) -> None:
         if self.method not in ("vccs", "outdoor", "none"):
             raise ConfigError(
                 f"superpoints must be 'vccs', 'outdoor' or 'none', got {self.method!r}"
             )
+
+    def vccs(self) -> geom.VccsParameters:
+        """The VCCS parameters of these options (``dataclasses.asdict``: supervoxels' kwargs)."""
+        names = [f.name for f in dataclasses.fields(geom.VccsParameters)]
+        return geom.VccsParameters(**{name: getattr(self, name) for name in names})
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:

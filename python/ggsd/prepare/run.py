@@ -310,10 +310,11 @@ def prepare_dataset(
         workers: worker processes (default ``min(2, cpu_count)``; 1 runs in this process).
         overwrite: recompute scenes whose outputs exist (also those of other settings).
         progress: show a tqdm bar.
-        **options: :class:`SuperpointOptions` fields (``voxel_size=0.02``,
-            ``seed_spacing=0.5``, …), overrides of the fusion preset (``frame_step``,
-            ``depth_scale``, ``relative_depth_tolerance``, ``border``, ``use_depth``; None
-            keeps the preset's) and the chunking (``chunk_points``, ``chunk_splits``, ``seed``).
+        **options: :class:`SuperpointOptions` fields (``voxel_size``, ``seed_spacing``, …;
+            defaults :data:`ggsd.geom.VCCS_DEFAULTS`), overrides of the fusion preset
+            (``frame_step``, ``depth_scale``, ``relative_depth_tolerance``, ``border``,
+            ``use_depth``; None keeps the preset's) and the chunking (``chunk_points``,
+            ``chunk_splits``, ``seed``).
 
     Returns:
         The summary (per-scene results; failed scenes carry their error, the others go on).

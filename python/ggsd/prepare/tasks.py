@@ -154,14 +154,7 @@ def _superpoints(scene: Scene, options: SuperpointOptions) -> tuple[np.ndarray, 
             scene.points,
             colors,
             scene.normals,
-            voxel_size=options.voxel_size,
-            seed_spacing=options.seed_spacing,
-            search_radius=options.search_radius,
-            w_color=options.w_color,
-            w_spatial=options.w_spatial,
-            w_normal=options.w_normal,
-            normal_radius=options.normal_radius,
-            adjacency_radius=options.adjacency_radius,
+            **dataclasses.asdict(options.vccs()),
             color_range="unit",  # Scene colours are always in [0, 1]
         )
         params = {
@@ -269,9 +262,7 @@ def _differences(recorded: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
 def _superpoint_params(options: SuperpointOptions) -> dict[str, Any]:
     """The keys :func:`_superpoints` records that the options decide (see its ``params``)."""
     if options.method == "vccs":
-        keys = ("voxel_size", "seed_spacing", "search_radius", "w_color", "w_spatial",
-                "w_normal", "normal_radius", "adjacency_radius")  # fmt: skip
-        return {"method": "vccs", **{k: getattr(options, k) for k in keys}}
+        return {"method": "vccs", **dataclasses.asdict(options.vccs())}
     return {
         "method": "outdoor",
         "plane_threshold": options.plane_threshold,

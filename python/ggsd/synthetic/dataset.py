@@ -140,7 +140,7 @@ def write_synthetic_dataset(
         params = {
             "method": "vccs",
             "voxel_size": superpoint_voxel_size,
-            "seed_spacing": 0.5,
+            "seed_spacing": geom.VCCS_DEFAULTS.seed_spacing,
             "w_color": superpoint_color_weight,
         }
         ids = geom.vccs(
