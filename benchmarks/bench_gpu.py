@@ -59,14 +59,15 @@ from ggsd.data.openscene import (
     write_scene_3d,
     write_superpoints,
 )
+from ggsd.loader.batch import collate
+from ggsd.loader.dataloader import make_loader
+from ggsd.loader.dataset import DistillationDataset
+from ggsd.loader.transforms import build_transforms
 from ggsd.nn import functional as conv_functional
 from ggsd.nn.functional import count_flops
 from ggsd.synthetic.dataset import write_random_class_embeddings
 from ggsd.synthetic.rooms import generate_indoor_scene
 from ggsd.train import distributed, engine
-from ggsd.train.batch import collate
-from ggsd.train.data import DistillationDataset, make_loader
-from ggsd.train.transforms import build_transforms
 
 DIM = 512  # LSeg's feature width
 VOXEL = 0.02

@@ -12,11 +12,12 @@ import torch
 
 from ggsd.builders import build_source
 from ggsd.config import load_config
+from ggsd.loader.batch import collate
+from ggsd.loader.dataloader import make_loader
+from ggsd.loader.dataset import DistillationDataset
+from ggsd.loader.transforms import build_transforms
 from ggsd.nn import MapKey, SparseConv3d, SparseConvTranspose3d, SparseTensor, build_backbone
 from ggsd.train import engine
-from ggsd.train.batch import collate
-from ggsd.train.data import DistillationDataset, make_loader
-from ggsd.train.transforms import build_transforms
 from tiny_dataset import make_tiny_dataset, tiny_overrides
 
 pytestmark = [

@@ -5,7 +5,8 @@ imports inside functions included: a cycle hidden by a lazy import is still a cy
 layers follow the pipeline of DESIGN.md, lowest first:
 
 core (geometry, errors, io, config) ← fusion ← data (readers, label sets, text encoders) ←
-datasets (prepare, synthetic) ← nn / losses ← train ← eval / predict ← cli / demo
+datasets (prepare, synthetic) ← nn / losses ← loader (transforms, batches, DataLoader) ← train ←
+eval / predict ← cli / demo
 
 A module may import its own layer and any lower one. ``ggsd.errors`` imports nothing compiled
 (it is what a failed import of the extension would have to report with).
@@ -21,7 +22,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "python" / "ggsd"
 
 #: Layer names, lowest first; a module's layer is the entry of its longest listed prefix.
-LAYERS = ("core", "fusion", "data", "datasets", "model", "train", "eval", "app")
+LAYERS = ("core", "fusion", "data", "datasets", "model", "loader", "train", "eval", "app")
 LAYER_OF = {
     # core: the compiled geometry, its wrappers, and what everything else needs.
     "ggsd": "core",  # the package itself (``from ggsd import __version__``)
@@ -43,7 +44,10 @@ LAYER_OF = {
     # model
     "ggsd.nn": "model",
     "ggsd.losses": "model",
-    # train: batches, transforms, checkpoints, the loop, and the builders that wire a config.
+    # loader: the dataset stage (augmentations, the seeded dataset, collate into the model's
+    # SparseTensor input, the DataLoader and its transports): above nn, below what trains on it.
+    "ggsd.loader": "loader",
+    # train: EMA, checkpoints, DDP, the loop, and the builders that wire a config.
     "ggsd.builders": "train",
     "ggsd.train": "train",
     # eval / predict: metrics, evaluation, inference and its pictures.

@@ -18,6 +18,7 @@ from ggsd.data.labels import LabelSet, get_label_set
 from ggsd.data.openscene import OpenSceneDataset
 from ggsd.data.scene import Scene
 from ggsd.errors import ConfigError
+from ggsd.loader.batch import input_channels
 from ggsd.nn import MinkUNet, build_backbone
 from ggsd.text import (
     ClipTextEncoder,
@@ -27,7 +28,6 @@ from ggsd.text import (
     TextEncoder,
     encode_names,
 )
-from ggsd.train.batch import input_channels
 
 #: CLIP names as the papers write them → open_clip architectures of OpenAI's weights.
 CLIP_ARCHITECTURES = {

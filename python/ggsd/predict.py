@@ -25,10 +25,10 @@ from ggsd.config import Config
 from ggsd.data.scene import Scene
 from ggsd.errors import ConfigError
 from ggsd.eval.evaluate import point_logits_3d
+from ggsd.loader.batch import collate
 from ggsd.losses import text_logits
 from ggsd.render import palette, render_heatmap_png, render_labels_png, write_ply
 from ggsd.text import TextEncoder, encode_names
-from ggsd.train.batch import collate
 from ggsd.train.checkpoint import load_model
 
 

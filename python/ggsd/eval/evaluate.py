@@ -37,10 +37,10 @@ from ggsd.data.labels import LabelSet
 from ggsd.data.scene import Scene
 from ggsd.eval.metrics import ConfusionMatrix, SegmentationScores
 from ggsd.io import atomic_write_text
+from ggsd.loader.batch import collate
+from ggsd.loader.transforms import Compose, RandomRotateZ, RandomScale
 from ggsd.losses import text_logits
 from ggsd.text import TextEncoder
-from ggsd.train.batch import collate
-from ggsd.train.transforms import Compose, RandomRotateZ, RandomScale
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,6 @@
-"""Two-stage GGSD training: datasets and batches, augmentations, EMA, checkpoints, DDP, the loop.
+"""Two-stage GGSD training: EMA, checkpoints, DDP, the step guard, the loop.
+
+The samples and batches it trains on come from :mod:`ggsd.loader`.
 
 Entry point: :func:`ggsd.train.engine.train` (``ggsd train`` on the command line).
 """

@@ -33,14 +33,15 @@ from ggsd.builders import build_model, build_source, class_embeddings, label_tex
 from ggsd.config import Config, save_config, to_toml
 from ggsd.errors import ConfigError
 from ggsd.io import atomic_write_text
+from ggsd.loader.batch import DistillBatch, collate
+from ggsd.loader.dataloader import make_loader
+from ggsd.loader.dataset import DistillationDataset
+from ggsd.loader.transforms import build_transforms
 from ggsd.nn.sync_batchnorm import convert_sync_batchnorm
 from ggsd.train import checkpoint as ckpt
 from ggsd.train import distributed
-from ggsd.train.batch import DistillBatch, collate
-from ggsd.train.data import DistillationDataset, make_loader
 from ggsd.train.ema import ModelEMA
 from ggsd.train.guard import StepGuard
-from ggsd.train.transforms import build_transforms
 
 IGNORE = -100
 

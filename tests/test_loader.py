@@ -15,16 +15,11 @@ import torch
 
 from ggsd.data.scene import Scene
 from ggsd.errors import DataError
+from ggsd.loader.batch import DistillBatch, collate
+from ggsd.loader.dataloader import PipeBatch, PipeDataLoader, make_loader, resolve_transport
+from ggsd.loader.dataset import DistillationDataset
+from ggsd.loader.transforms import Compose
 from ggsd.nn import MapKey, build_backbone
-from ggsd.train.batch import DistillBatch, collate
-from ggsd.train.data import (
-    DistillationDataset,
-    PipeBatch,
-    PipeDataLoader,
-    make_loader,
-    resolve_transport,
-)
-from ggsd.train.transforms import Compose
 
 VOXEL = 0.1
 
@@ -227,10 +222,11 @@ SMALL_SHM_SCRIPT = textwrap.dedent(
     """
     import sys
     sys.path.insert(0, {tests!r})
-    from test_train_batch import Source, VOXEL
-    from ggsd.train.batch import collate
-    from ggsd.train.data import DistillationDataset, make_loader
-    from ggsd.train.transforms import Compose
+    from test_loader import Source, VOXEL
+    from ggsd.loader.batch import collate
+    from ggsd.loader.dataloader import make_loader
+    from ggsd.loader.dataset import DistillationDataset
+    from ggsd.loader.transforms import Compose
     import functools
 
     # Two scenes of 40k points x 512 float16 features: a 2 x 28 MB batch, over a 64 MB /dev/shm

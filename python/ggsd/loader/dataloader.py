@@ -1,4 +1,4 @@
-"""The training dataset: scenes from a source, augmented with per-sample seeds, and its loader.
+"""The loader of a :class:`~ggsd.loader.dataset.DistillationDataset` and its two transports.
 
 :func:`make_loader` moves batches from the workers to the main process by one of two transports:
 
@@ -15,63 +15,12 @@ from __future__ import annotations
 import io
 import pickle
 import shutil
-from typing import Any, Callable, Iterator, Optional, Protocol, Sequence
+from typing import Any, Callable, Iterator, Optional, Sequence
 
-import numpy as np
 import torch
 
 from ggsd.data.scene import Scene
-from ggsd.train.transforms import Compose
-
-
-class SceneSource(Protocol):
-    """What the engine reads scenes from (e.g. :class:`ggsd.data.OpenSceneDataset`)."""
-
-    def __len__(self) -> int: ...
-
-    def load(self, index: int, rng: Optional[np.random.Generator] = None) -> Scene:
-        """Scene ``index``; ``rng`` draws its fused-feature chunk (training)."""
-        ...
-
-
-class DistillationDataset(torch.utils.data.Dataset):
-    """The scenes of a source, augmented reproducibly.
-
-    Sample ``i`` has a fused-feature chunk and augmentations drawn from a generator seeded by
-    ``(seed, epoch, i)``: a sample is the same whatever the worker, process count, or whether the
-    run was resumed. Call :meth:`set_epoch` before each epoch's loader.
-    """
-
-    def __init__(
-        self,
-        source: SceneSource,
-        transforms: Compose,
-        *,
-        seed: int = 0,
-        train: bool = True,
-    ) -> None:
-        self.source = source
-        self.transforms = transforms
-        self.seed = int(seed)
-        self.train = train
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        """Selects the epoch whose seeds the next samples use."""
-        self.epoch = int(epoch)
-
-    def __len__(self) -> int:
-        return len(self.source)
-
-    def rng(self, index: int) -> np.random.Generator:
-        """The generator of sample ``index`` in the current epoch."""
-        return np.random.default_rng([self.seed, self.epoch, int(index)])
-
-    def __getitem__(self, index: int) -> Scene:
-        rng = self.rng(index)
-        scene = self.source.load(index, rng if self.train else None)
-        return self.transforms(scene, rng)
-
+from ggsd.loader.dataset import DistillationDataset
 
 TRANSPORTS = ("auto", "shm", "pipe")
 """Values of :func:`make_loader`'s ``transport``."""
@@ -208,7 +157,7 @@ def make_loader(
     Args:
         dataset: the scenes.
         batch_size: scenes per batch in this process.
-        collate_fn: scenes → batch (e.g. :func:`ggsd.train.batch.collate` with its options).
+        collate_fn: scenes → batch (e.g. :func:`ggsd.loader.batch.collate` with its options).
         shuffle: draw a new permutation per epoch.
         num_workers: worker processes (0: load in the main process).
         rank: this process's rank in a distributed run.
