@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+import typing
+import warnings
+from pathlib import Path
+
 import pytest
 
-from ggsd.config import Config, load_config, parse_override, save_config
+from ggsd.config import Config, load_config, parse_override, save_config, tomllib
 from ggsd.errors import ConfigError
 
 
@@ -68,3 +73,63 @@ def test_file_errors_name_the_file(tmp_path):
         load_config(bad)
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "missing.toml")
+
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Every TOML the project ships (configs/ links the synthetic ones to the package's copies).
+SHIPPED = sorted(
+    {p.resolve() for p in (*ROOT.glob("configs/*.toml"), *ROOT.glob("python/ggsd/configs/*.toml"))}
+)
+#: Shipped configs that still lack keys, each with why. Keep it short: complete the file instead.
+INCOMPLETE = {
+    "synthetic_indoor.toml": "the demo's config, being retuned by its owner: lacks "
+    "train.stage2_lr_scale and eval.unseen",
+}
+
+
+def dotted_fields(cls: type, prefix: str = "") -> set[str]:
+    """``section.key`` of every leaf field of a config dataclass."""
+    out: set[str] = set()
+    for name, kind in typing.get_type_hints(cls).items():
+        path = f"{prefix}{name}"
+        is_table = isinstance(kind, type) and dataclasses.is_dataclass(kind)
+        out |= dotted_fields(kind, f"{path}.") if is_table else {path}
+    return out
+
+
+def dotted_keys(table: dict, prefix: str = "") -> set[str]:
+    """``section.key`` of every leaf value of a TOML table."""
+    out: set[str] = set()
+    for name, value in table.items():
+        path = f"{prefix}{name}"
+        out |= dotted_keys(value, f"{path}.") if isinstance(value, dict) else {path}
+    return out
+
+
+def test_shipped_configs_are_found():
+    names = {p.name for p in SHIPPED}
+    assert {"scannet_lseg.toml", "matterport_lseg.toml", "nuscenes_openseg.toml"} <= names
+    assert set(INCOMPLETE) <= names
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_shipped_config_is_complete_and_loads(path: Path):
+    # STYLE.md: one TOML file per experiment, complete, no inheritance.
+    keys = dotted_keys(tomllib.loads(path.read_text(encoding="utf-8")))
+    fields = dotted_fields(Config)
+    assert not keys - fields, f"{path.name}: unknown keys {sorted(keys - fields)}"
+    missing = sorted(fields - keys)
+    if path.name in INCOMPLETE:
+        assert missing, f"{path.name} is complete now: remove it from INCOMPLETE"
+    else:
+        assert not missing, f"{path.name}: missing keys {missing}"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_config(path)
+
+
+def test_retired_key_is_ignored_with_a_warning():
+    assert "train.log_every" not in dotted_fields(Config)
+    with pytest.warns(UserWarning, match=r"ignored train\.log_every: no longer an option"):
+        c = load_config(None, ["train.log_every=10"])
+    assert c == load_config()

@@ -13,6 +13,7 @@ import dataclasses
 import math
 import sys
 import typing
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence, Union
@@ -114,7 +115,6 @@ class TrainConfig:
     # Autocast dtype on CUDA: "bfloat16" (needs no loss scaling) or "float16" (GradScaler).
     amp_dtype: str = "bfloat16"
     chunk_points: int = 0  # >0: train on a random crop of at most this many points per scene
-    log_every: int = 10
     eval_every: int = 0  # epochs between validations (0 = only at the end)
 
 
@@ -200,8 +200,22 @@ def _coerce(path: str, value: Any, kind: Any) -> Any:
     raise ConfigError(f"{path}: unsupported type {kind}")  # pragma: no cover - schema bug
 
 
+#: Keys that earlier versions accepted and that never did anything, per section: ignored with a
+#: warning, so that the configs stored in older checkpoints and run folders still load.
+_RETIRED: dict[str, tuple[str, ...]] = {"train": ("log_every",)}
+
+
 def _build(cls: type, table: dict[str, Any], prefix: str = "") -> Any:
     types = _field_types(cls)
+    retired = [name for name in _RETIRED.get(prefix, ()) if name in table]
+    if retired:
+        warnings.warn(
+            f"ignored {', '.join(f'{prefix}.{name}' for name in retired)}: no longer an option "
+            "(it was read nowhere); remove it from the config",
+            UserWarning,
+            stacklevel=2,
+        )
+        table = {k: v for k, v in table.items() if k not in retired}
     unknown = sorted(set(table) - set(types))
     if unknown:
         where = f"[{prefix}]" if prefix else "the top level"
@@ -224,7 +238,7 @@ _POSITIVE: dict[str, tuple[str, ...]] = {
     "data": ("voxel_size",),
     "data.augment": ("scale_min", "scale_max"),
     "model": ("out_channels",),
-    "train": ("batch_size", "lr", "temperature", "stage2_lr_scale", "log_every"),
+    "train": ("batch_size", "lr", "temperature", "stage2_lr_scale"),
     "eval": ("tta",),
 }
 _NON_NEGATIVE: dict[str, tuple[str, ...]] = {
