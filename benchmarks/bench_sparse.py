@@ -4,8 +4,9 @@
                                       [--backend auto|grouped|loop]
 
 Each (size, engine) case runs in a fresh subprocess so that its peak RSS is its own. The scene is
-a seeded generated room (floor, four walls, a box) sampled at 1 cm and voxelized at 2 cm; the room
-is scaled to reach about the requested voxel count.
+a seeded box room (``ggsd.synthetic.rooms.box_room_cloud``: floor, four walls, two boxes) sampled
+at one point per cm² and voxelized at 2 cm; the room is scaled to reach about the requested
+voxel count.
 
 ``--backend`` picks the sparse convolution's strategy (``ggsd.nn.functional.use_implementation``:
 ``grouped`` = offsets grouped by pair count, one gather/bmm/scatter per group, the default;
@@ -42,35 +43,21 @@ import torch
 VOXEL = 0.02
 
 
-def generated_room(target_voxels: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded room whose surface holds about ``target_voxels`` 2 cm voxels; points, colours."""
-    rng = np.random.default_rng(seed)
+#: The room's shape, scaled to reach a voxel count: x, y, z proportions.
+ROOM_SHAPE = (1.0, 0.8, 0.45)
+#: Surface sampling density: one point per square centimetre (about 4 points per 2 cm voxel).
+POINTS_PER_M2 = 1e4
+
+
+def room_for_voxels(target_voxels: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded box room whose surface holds about ``target_voxels`` 2 cm voxels; points, colours."""
+    from ggsd.synthetic.rooms import box_room_area, box_room_cloud
+
     area = target_voxels * VOXEL**2 * 1.05  # ~1 voxel per 4 cm² of surface
-    # Room w × 0.8w × 0.45w with a box: area ≈ w²(0.8 + 2·1.8·0.45) + box.
-    w = float(np.sqrt(area / (0.8 + 1.62 + 0.12)))
-    d, h = 0.8 * w, 0.45 * w
-    faces = []
-
-    def plane(origin, u, v):
-        n = int(np.linalg.norm(np.cross(u, v)) / 0.01**2)
-        a, b = rng.uniform(0, 1, (2, n))
-        faces.append(origin + a[:, None] * u + b[:, None] * v)
-
-    z = np.zeros(3)
-    ex, ey, ez = np.array([w, 0, 0]), np.array([0, d, 0]), np.array([0, 0, h])
-    plane(z, ex, ey)
-    plane(z, ex, ez)
-    plane(z, ey, ez)
-    plane(ex, ey, ez)
-    plane(ey, ex, ez)
-    box = np.array([0.3 * w, 0.3 * d, 0.0])
-    s = 0.2 * w
-    plane(box + np.array([0, 0, s]), np.array([s, 0, 0]), np.array([0, s, 0]))
-    plane(box, np.array([s, 0, 0]), np.array([0, 0, s]))
-    plane(box, np.array([0, s, 0]), np.array([0, 0, s]))
-    points = np.concatenate(faces)
-    colors = rng.uniform(0, 1, (len(points), 3)).astype(np.float32)
-    return points, colors
+    scale = float(np.sqrt(area / box_room_area(ROOM_SHAPE)))  # area grows with the scale²
+    size = (ROOM_SHAPE[0] * scale, ROOM_SHAPE[1] * scale, ROOM_SHAPE[2] * scale)
+    room = box_room_cloud(round(area * POINTS_PER_M2), size=size, seed=seed)
+    return room.points, room.colors / np.float32(255)
 
 
 def rss_mb() -> float:
@@ -116,7 +103,7 @@ def _case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
     if threads != torch.get_num_threads():
         torch.set_num_threads(threads)
     torch.manual_seed(0)
-    points, colors = generated_room(voxels)
+    points, colors = room_for_voxels(voxels)
     model = build_backbone("MinkUNet18A", 3, 512)
     start = time.perf_counter()
     st = SparseTensor.from_points(points, colors, voxel_size=VOXEL)
@@ -267,7 +254,7 @@ def case_spconv(voxels: int, repeats: int) -> dict:
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    points, colors = generated_room(voxels)
+    points, colors = room_for_voxels(voxels)
     st = SparseTensor.from_points(points, colors, voxel_size=VOXEL)
     net = spconv_minkunet18a(3, 512).eval()
     coords = st.coords.numpy()

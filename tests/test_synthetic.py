@@ -11,7 +11,13 @@ from ggsd.errors import ConfigError
 from ggsd.synthetic.lidar import LidarSpec
 from ggsd.synthetic.mesh import MeshBuilder, face_normals, sample_surface
 from ggsd.synthetic.rooms import (
+    BOX,
     BOX_ROOM,
+    CEILING,
+    FLOOR,
+    WALL,
+    box_room_area,
+    box_room_cloud,
     box_room_mesh,
     furnished_room_cloud,
     generate_indoor_scene,
@@ -104,6 +110,30 @@ def test_box_room_mesh_and_cameras() -> None:
         assert 1.2 <= pose[2, 3] <= 1.8
     with pytest.raises(ConfigError, match="num_triangles"):
         box_room_mesh(0)
+
+
+def test_box_room_cloud_samples_the_box_room_uniformly() -> None:
+    # 6 × 5 × 3 m: floor 30 + walls 66 + boxes (0.96 + 3.2) + (1.12 + 7.04) m², ceiling 30.
+    assert box_room_area() == pytest.approx(108.32)
+    assert box_room_area(ceiling=True) == pytest.approx(138.32)
+    assert box_room_area((3.0, 2.5, 1.5)) == pytest.approx(108.32 / 4)  # area ∝ scale²
+    room = box_room_cloud(20_000, seed=3)
+    assert room.points.shape == (20_000, 3) and room.colors.dtype == np.uint8
+    assert (room.points >= 0).all() and (room.points <= np.array(BOX_ROOM) + 1e-6).all()
+    np.testing.assert_allclose(np.linalg.norm(room.normals, axis=1), 1.0, rtol=1e-6)
+    shares = {label: np.mean(room.labels == label) for label in (FLOOR, WALL, BOX)}
+    assert shares[FLOOR] == pytest.approx(30 / 108.32, abs=0.01)
+    assert shares[WALL] == pytest.approx(66 / 108.32, abs=0.01)
+    assert shares[BOX] == pytest.approx(12.32 / 108.32, abs=0.01)
+    small = box_room_cloud(5_000, size=(2.0, 1.6, 1.2), seed=3, ceiling=True)
+    assert small.points.max(0) == pytest.approx([2.0, 1.6, 1.2], abs=0.01)
+    assert (small.labels == CEILING).any()
+    assert _digest(room.points) == _digest(box_room_cloud(20_000, seed=3).points)
+    assert _digest(room.points) != _digest(box_room_cloud(20_000, seed=4).points)
+    with pytest.raises(ConfigError, match="num_points"):
+        box_room_cloud(0)
+    with pytest.raises(ConfigError, match="size"):
+        box_room_cloud(10, size=(1.0, 0.0, 1.0))
 
 
 def test_tessellated_box_faces_outwards_and_keeps_its_area() -> None:

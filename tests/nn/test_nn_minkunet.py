@@ -10,34 +10,7 @@ import torch
 
 from ggsd.errors import ConfigError, GeomError, ShapeError
 from ggsd.nn import CONFIGS, MinkUNet, SparseTensor, build_backbone
-
-
-def generated_room(seed, size=(2.0, 1.6, 1.2), spacing=0.03):
-    """A seeded box room (floor + 4 walls) with one box of furniture; points and colours."""
-    rng = np.random.default_rng(seed)
-    w, d, h = size
-    faces = []
-
-    def plane(origin, u, v, color):
-        nu, nv = int(np.linalg.norm(u) / spacing), int(np.linalg.norm(v) / spacing)
-        a, b = rng.uniform(0, 1, (2, nu * nv))
-        pts = origin + a[:, None] * u + b[:, None] * v
-        faces.append((pts, np.broadcast_to(color, pts.shape)))
-
-    o = np.zeros(3)
-    plane(o, np.array([w, 0, 0]), np.array([0, d, 0]), (0.6, 0.5, 0.4))
-    plane(o, np.array([w, 0, 0]), np.array([0, 0, h]), (0.9, 0.9, 0.8))
-    plane(o, np.array([0, d, 0]), np.array([0, 0, h]), (0.8, 0.9, 0.9))
-    plane(np.array([w, 0, 0]), np.array([0, d, 0]), np.array([0, 0, h]), (0.9, 0.8, 0.9))
-    plane(np.array([0, d, 0]), np.array([w, 0, 0]), np.array([0, 0, h]), (0.7, 0.7, 0.9))
-    box = np.array([w * 0.3, d * 0.3, 0.0])
-    plane(
-        box + np.array([0, 0, 0.5]), np.array([0.5, 0, 0]), np.array([0, 0.4, 0]), (0.2, 0.3, 0.8)
-    )
-    plane(box, np.array([0.5, 0, 0]), np.array([0, 0, 0.5]), (0.2, 0.3, 0.7))
-    points = np.concatenate([f[0] for f in faces])
-    colors = np.concatenate([f[1] for f in faces]) + rng.normal(0, 0.02, (len(points), 3))
-    return points, colors.astype(np.float32)
+from ggsd.synthetic.rooms import box_room_cloud
 
 
 def count_parameters(in_channels, out_channels, layers, planes, init=32, head_bias=True):
@@ -100,9 +73,11 @@ def test_unknown_backbone():
 
 def test_forward_two_scenes_and_learning():
     torch.manual_seed(0)
-    scenes = [generated_room(1), generated_room(2, size=(1.4, 1.2, 1.0))]
-    points = [s[0] for s in scenes]
-    colors = [s[1] for s in scenes]
+    # Two box rooms at about one point per 3 × 3 cm of surface.
+    rooms = [box_room_cloud(15_000, size=(2.0, 1.6, 1.2), seed=1)]
+    rooms.append(box_room_cloud(8_500, size=(1.4, 1.2, 1.0), seed=2))
+    points = [room.points for room in rooms]
+    colors = [room.colors / np.float32(255) for room in rooms]
     st = SparseTensor.from_points(points, colors, voxel_size=0.05)
     sizes = [len(p) for p in points]
     assert st.point_offsets == (0, sizes[0], sizes[0] + sizes[1])
@@ -159,7 +134,8 @@ def test_points_and_batch_equal_list():
 
 
 def test_to_device(device):
-    points, colors = generated_room(5, size=(1.0, 1.0, 0.8))
+    room = box_room_cloud(5_000, size=(1.0, 1.0, 0.8), seed=5)
+    points, colors = room.points, room.colors / np.float32(255)
     model = build_backbone("MinkUNet14A", 3, 4).eval()
     st = SparseTensor.from_points([points], [colors], voxel_size=0.05).precompute(model)
     with torch.no_grad():
@@ -240,7 +216,8 @@ class TestBadInputs:
 
 
 def test_autocast_minkunet(device):
-    points, colors = generated_room(6, size=(1.0, 0.8, 0.6))
+    room = box_room_cloud(3_500, size=(1.0, 0.8, 0.6), seed=6)
+    points, colors = room.points, room.colors / np.float32(255)
     model = build_backbone("MinkUNet14A", 3, 8).to(device)
     st = SparseTensor.from_points([points], [colors], voxel_size=0.05).to(device)
     reference = model(st).features.detach().float()

@@ -11,6 +11,8 @@
 * :func:`box_room_mesh`, :func:`room_cameras`: a plain 6 × 5 × 3 m room with two boxes,
   tessellated to a chosen triangle count, and camera poses inside it (geometry and fusion
   benchmarks; sample it with :func:`ggsd.synthetic.mesh.sample_surface`).
+* :func:`box_room_cloud`: that room, scaled to any size, as a point cloud of a chosen point count
+  with one colour per surface (the network tests and the sparse-convolution benchmark).
 
 Difficulty of :func:`generate_indoor_scene`: ``color_noise`` (per-point RGB noise σ), per-object
 colour jitter around each class's base colour (classes share similar palettes: wood
@@ -20,7 +22,7 @@ objects). All randomness comes from ``np.random.default_rng(seed)``.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -354,6 +356,30 @@ def _box_faces(lo, hi, skip_bottom=True):
     return faces
 
 
+def _rectangle_areas(surfaces: Sequence[tuple[Any, ...]]) -> np.ndarray:
+    """Area, m², of each ``(origin, u, v, …)`` rectangle."""
+    return np.array([np.linalg.norm(np.cross(u, v)) for _, u, v, *_ in surfaces])
+
+
+def _sample_rectangles(
+    surfaces: Sequence[tuple[Any, ...]], num_points: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``num_points`` area-uniform points on ``(origin, u, v, normal, label, rgb)`` rectangles.
+
+    Returns:
+        ``(points, normals, labels, rgb)`` rows, rectangle by rectangle.
+    """
+    areas = _rectangle_areas(surfaces)
+    draw = rng.multinomial(num_points, areas / areas.sum())
+    chunks = []
+    for (origin, u, v, normal, label, rgb), k in zip(surfaces, draw):
+        ab = rng.random((k, 2))
+        p = origin + ab[:, :1] * u + ab[:, 1:] * v
+        chunks.append((p, np.repeat(normal[None], k, 0), np.full(k, label), np.tile(rgb, (k, 1))))
+    points, normals, labels, rgb = (np.concatenate([c[i] for c in chunks]) for i in range(4))
+    return points, normals, labels, rgb
+
+
 def furnished_room_cloud(
     num_points: int = 200_000,
     *,
@@ -412,17 +438,8 @@ def furnished_room_cloud(
         for origin, u, v, normal in _box_faces(lo, hi):
             surfaces.append((origin, u, v, normal, label, rgb))
 
-    areas = np.array([np.linalg.norm(np.cross(u, v)) for _, u, v, *_ in surfaces])
-    draw = rng.multinomial(int(num_points * 1.35), areas / areas.sum())
-    chunks = []
-    for (origin, u, v, normal, label, rgb), k in zip(surfaces, draw):
-        ab = rng.random((k, 2))
-        p = origin + ab[:, :1] * u + ab[:, 1:] * v
-        chunks.append((p, np.repeat(normal[None], k, 0), np.full(k, label), np.tile(rgb, (k, 1))))
-    points = np.concatenate([c[0] for c in chunks])
-    normals = np.concatenate([c[1] for c in chunks])
-    labels = np.concatenate([c[2] for c in chunks])
-    rgb = np.concatenate([c[3] for c in chunks]).astype(float)
+    points, normals, labels, rgb = _sample_rectangles(surfaces, int(num_points * 1.35), rng)
+    rgb = rgb.astype(float)
     # Hidden: strictly inside (or on the bottom/contact face of) a box of another object.
     visible = np.ones(len(points), bool)
     for lo, hi, label, _ in boxes:
@@ -472,6 +489,90 @@ def box_room_mesh(num_triangles: int = 100_000) -> tuple[np.ndarray, np.ndarray]
     return vertices.astype(np.float64), faces
 
 
+# uint8 RGB per surface of the box room's cloud: floor, the four walls, ceiling, the two boxes.
+_RGB = tuple[int, int, int]
+_BOX_ROOM_FLOOR: _RGB = (150, 130, 100)
+_BOX_ROOM_WALLS: tuple[_RGB, ...] = (
+    (225, 220, 210),
+    (210, 225, 220),
+    (220, 210, 225),
+    (215, 215, 200),
+)
+_BOX_ROOM_CEILING: _RGB = (240, 240, 235)
+_BOX_ROOM_BOX_COLORS: tuple[_RGB, ...] = ((60, 80, 200), (200, 90, 60))
+
+
+def _box_room_surfaces(
+    size: tuple[float, float, float], ceiling: bool
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, _RGB]]:
+    """(origin, u, v, inward/outward normal, label, rgb) of every sampled rectangle."""
+    w, d, h = (float(v) for v in size)
+    if not min(w, d, h) > 0:
+        raise ConfigError(f"size must be positive, got {size}")
+    x, y, z = np.eye(3)
+    walls = _BOX_ROOM_WALLS
+    surfaces = [
+        (np.zeros(3), w * x, d * y, z, FLOOR, _BOX_ROOM_FLOOR),
+        (np.zeros(3), w * x, h * z, y, WALL, walls[0]),
+        (d * y, w * x, h * z, -y, WALL, walls[1]),
+        (np.zeros(3), d * y, h * z, x, WALL, walls[2]),
+        (w * x, d * y, h * z, -x, WALL, walls[3]),
+    ]
+    if ceiling:
+        surfaces.append((h * z, w * x, d * y, -z, CEILING, _BOX_ROOM_CEILING))
+    scale = np.array([w, d, h]) / np.array(BOX_ROOM)
+    for (lo, hi), rgb in zip(BOX_ROOM_BOXES, _BOX_ROOM_BOX_COLORS):
+        for origin, u, v, normal in _box_faces(np.multiply(lo, scale), np.multiply(hi, scale)):
+            surfaces.append((origin, u, v, normal, BOX, rgb))
+    return surfaces
+
+
+def box_room_area(size: tuple[float, float, float] = BOX_ROOM, *, ceiling: bool = False) -> float:
+    """Surface area, m², that :func:`box_room_cloud` samples for a room of ``size`` metres."""
+    return float(_rectangle_areas(_box_room_surfaces(size, ceiling)).sum())
+
+
+def box_room_cloud(
+    num_points: int,
+    *,
+    size: tuple[float, float, float] = BOX_ROOM,
+    seed: int = 0,
+    ceiling: bool = False,
+    color_noise: float = 5.0,
+) -> LabelledCloud:
+    """The box room as a point cloud: ``num_points`` area-uniform surface points (SYNTHETIC).
+
+    Floor, four walls (and the ceiling with ``ceiling``) of a ``size`` room and the
+    :data:`BOX_ROOM_BOXES` scaled with it (top and sides; the floor under them is sampled too),
+    one colour per surface. The network tests' and benchmark's room: a plain surface cloud of a
+    chosen size and point count (:func:`box_room_area` gives its area, for a chosen density).
+
+    Args:
+        num_points: N, exactly this many points.
+        size: (x, y, z) room size, metres.
+        seed: the generator's seed.
+        ceiling: also sample the ceiling.
+        color_noise: σ of the RGB noise, in uint8 units.
+
+    Returns:
+        Colours uint8, face normals (walls face inwards, boxes outwards), NYU40 ids as labels
+        (floor, wall, ceiling, box).
+    """
+    if num_points < 1:
+        raise ConfigError(f"num_points must be >= 1, got {num_points}")
+    rng = np.random.default_rng(seed)
+    points, normals, labels, rgb = _sample_rectangles(
+        _box_room_surfaces(size, ceiling), num_points, rng
+    )
+    colors = rgb + rng.normal(0.0, color_noise, (num_points, 3))
+    return LabelledCloud(
+        points.astype(np.float32),
+        np.clip(np.rint(colors), 0, 255).astype(np.uint8),
+        normals.astype(np.float32),
+        labels.astype(np.int64),
+    )
+
+
 def room_cameras(n: int, seed: int = 0) -> list[np.ndarray]:
     """``n`` (4, 4) float64 camera-to-world poses in :func:`box_room_mesh`'s room (SYNTHETIC).
 
@@ -505,6 +606,8 @@ def room_cameras(n: int, seed: int = 0) -> list[np.ndarray]:
 __all__ = [
     "BOX_ROOM",
     "BOX_ROOM_BOXES",
+    "box_room_area",
+    "box_room_cloud",
     "box_room_mesh",
     "furnished_room_cloud",
     "generate_indoor_scene",
