@@ -6,8 +6,8 @@ One table, same inputs, same run:
 * VCCS on a 200k-point generated room (paper parameters: 2 cm voxels, 50 cm seeds, w_c 0.2,
   w_s 0.4, w_n 1.0, normals estimated inside): time, superpoint count, semantic purity (share of
   points whose superpoint's majority label equals their own) and unlabelled share. PCL 1.13's
-  ``SupervoxelClustering`` is not installed here: its row repeats figures measured earlier on
-  this machine for a room of this kind, clearly marked.
+  ``SupervoxelClustering`` is not a dependency: its row repeats figures measured on this same
+  room with Debian's PCL 1.13.0 in an earlier run (docs/benchmarks.md says how), clearly marked.
 * Normal estimation on the same 200k points vs Open3D ``estimate_normals`` (same radius, max_nn).
 * The outdoor recipe on a 35k-point LiDAR-like sweep vs Open3D ``segment_plane`` +
   ``cluster_dbscan(min_points=1)``, with the agreement of the partitions.
@@ -27,12 +27,14 @@ from ggsd import geom
 from ggsd.synthetic.rooms import furnished_room_cloud
 from ggsd.synthetic.streets import box_street_sweep
 
-# PCL 1.13 SupervoxelClustering on a 200k-point generated room at the paper's parameters,
-# measured earlier on this machine (quoted from the issue; PCL is not installed here).
-PCL_REFERENCE = {"ms": 839.0, "superpoints": 606, "purity": 0.944, "unlabelled": 0.015}
-# Open3D estimate_normals on 200k points, measured on this machine in the same earlier session:
-# this run's Open3D time over it says how much slower the (shared) machine is now.
-OPEN3D_NORMALS_REFERENCE_MS = 497.0
+# PCL 1.13.0 (Debian) SupervoxelClustering<PointXYZRGBA>(0.02, 0.5), importances 0.2 / 0.4 / 1.0,
+# extract(), on furnished_room_cloud(200_000, seed=0) (this script's room): 550 seeds, 521
+# supervoxels; purity with PCL's unlabelled points (label 0) as one segment. Best of 3 at load 6.
+# (The issue's 606 / 0.944 / 839 ms do not reproduce on this room.)
+PCL_REFERENCE = {"ms": 1410.0, "superpoints": 521, "purity": 0.974, "unlabelled": 0.0135}
+# Open3D estimate_normals on the same 200k points, alternating with those PCL runs: this run's
+# Open3D time over it says how much slower or faster the (shared) machine is now.
+OPEN3D_NORMALS_REFERENCE_MS = 693.0
 
 
 def best_time(function, repeats):
@@ -80,7 +82,7 @@ def main(argv=None) -> int:
     pcl = PCL_REFERENCE
     row(
         "VCCS, 200k room",
-        "PCL 1.13 (quoted, earlier run)",
+        "PCL 1.13 (quoted, earlier run on this room)",
         f"{pcl['ms']:.0f}",
         "1.00",
         str(pcl["superpoints"]),

@@ -128,13 +128,6 @@ impl Grid {
         &self.rows
     }
 
-    /// The rows of every occupied cell, cells in key order.
-    pub(crate) fn occupied(&self) -> impl Iterator<Item = &[u32]> + '_ {
-        self.starts
-            .windows(2)
-            .map(|w| &self.rows[w[0] as usize..w[1] as usize])
-    }
-
     /// Relative cell index of a point (may be outside the grid for foreign query points).
     #[inline]
     pub(crate) fn cell_of(&self, p: &[f32]) -> [i64; 3] {

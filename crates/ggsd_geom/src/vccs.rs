@@ -18,21 +18,29 @@
 //!    voxels whose centroids are closer than that radius (bridges the gaps of sparse scans; the
 //!    normals still use the 26-neighbour 2-ring). PCL deletes voxels without neighbours; ggsd
 //!    keeps them (step 5).
-//! 3. **Seeds.** The voxel centroids are binned on a `seed_spacing` grid; per occupied cell the
-//!    voxel nearest the mean of the cell's centroids is a seed candidate, kept when more than
-//!    `0.05 · π (seed_spacing/2)² / voxel_size²` voxels lie within `seed_spacing / 2` of it (PCL's
-//!    rule: 1/20 of a planar slice through the search sphere). If no candidate passes (a tiny
-//!    cloud), all candidates are kept.
+//! 3. **Seeds.** PCL's `selectInitialSupervoxelSeeds`: the voxel centroids are binned on a
+//!    `seed_spacing` lattice that has a corner at the centroid of the first voxel in Morton
+//!    order (PCL's seed octree is built around the first centroid it receives, the first leaf
+//!    of its voxel octree, and only grows by whole cells; ggsd orders the voxel coordinates
+//!    relative to their minimum); per occupied cell the voxel nearest the cell's centre (it may
+//!    lie in a neighbouring cell; a voxel picked twice seeds once) is a candidate, kept when
+//!    more than `0.05 · π (seed_spacing/2)² / voxel_size²` voxels lie within `seed_spacing / 2`
+//!    of it (1/20 of a planar slice through the search sphere). If no candidate passes (a tiny
+//!    cloud), all candidates are kept. The lattice's placement matters: a wall through the
+//!    first voxel lies on a lattice plane and seeds on both sides of it, as in PCL.
 //! 4. **Flow-constrained expansion.** `⌊1.8 · seed_spacing / voxel_size⌋ − 1` iterations at most
 //!    (PCL's depth; 17 at 5 cm voxels, 44 at 2 cm), stopping early when nothing changes. In each,
 //!    every voxel adjacent to a voxel that changed label in the previous iteration may join the
 //!    supervoxel of an adjacent voxel whose centroid is closer than its own, by
 //!    `D = w_n·(1 − |n·n_c|) + w_c·‖rgb − rgb_c‖ + w_s·‖xyz − xyz_c‖ / seed_spacing`
 //!    (PCL's distance; colours in `[0, 1]`, so `‖Δrgb‖` is PCL's `‖Δrgb‖/255`), and only within
-//!    `search_radius` of that centroid (the supplement's search sphere). Unlike PCL, which lets
-//!    supervoxels claim voxels one after another, all voxels decide at once from the previous
-//!    labels (a Jacobi step), so the result is deterministic and the decisions run in parallel.
-//!    Centroids are recomputed after every iteration.
+//!    `search_radius` of that centroid (the supplement's search sphere; PCL 1.13's `expand`
+//!    has none). Unlike PCL, which lets supervoxels claim voxels one after another (and lets
+//!    any neighbour take a seed voxel, whose claim distance it never sets), all voxels decide
+//!    at once from the previous labels (a Jacobi step), so the result is deterministic and the
+//!    decisions run in parallel. Centroids are recomputed after every iteration. Seeds are not
+//!    moved between iterations: PCL's `extract` does not reseed either (`reseedSupervoxels`
+//!    belongs to the optional `refineSupervoxels`).
 //! 5. **Every voxel labelled.** At the paper's 2 cm most voxels of a real scan have no occupied
 //!    26-neighbour, so the expansion cannot reach them. Voxels left unlabelled are attached in
 //!    rings over the radius graph of the voxel centroids (`normal_radius`, default 3 voxels,
@@ -591,26 +599,73 @@ impl Adjacency {
     }
 }
 
-/// Seed voxels (step 3), in seed-cell order.
+/// Whether voxel coordinates `a` precede `b` in Morton (Z-) order with `x` the most
+/// significant axis of each level, PCL's octree child index `x << 2 | y << 1 | z` (coordinates
+/// relative to the grid's minimum, so non-negative).
+fn morton_less(a: [u32; 3], b: [u32; 3]) -> bool {
+    // The axis whose coordinates differ in the highest bit decides (ties: the earlier axis).
+    let mut axis = 0;
+    let mut top = 0u32;
+    for k in 0..3 {
+        let diff = a[k] ^ b[k];
+        if top < diff && top < (top ^ diff) {
+            axis = k;
+            top = diff;
+        }
+    }
+    a[axis] < b[axis]
+}
+
+/// The voxel PCL's seed octree is built around: the first one in the order PCL's voxel octree
+/// lists its leaves (depth first, i.e. Morton order of the voxel coordinates).
+fn first_voxel(coords: &[[i32; 3]]) -> usize {
+    let mut lowest = [i32::MAX; 3];
+    for c in coords {
+        for a in 0..3 {
+            lowest[a] = lowest[a].min(c[a]);
+        }
+    }
+    let relative = |c: &[i32; 3]| [0, 1, 2].map(|a| c[a].abs_diff(lowest[a]));
+    let mut first = 0;
+    for (v, c) in coords.iter().enumerate().skip(1) {
+        if morton_less(relative(c), relative(&coords[first])) {
+            first = v;
+        }
+    }
+    first
+}
+
+/// Seed voxels (step 3), sorted by voxel row.
 fn select_seeds(voxels: &VoxelData, params: &VccsParams) -> Result<Vec<u32>> {
     let spacing = f64::from(params.seed_spacing);
     let grid = Grid::new("points", &voxels.centroids, spacing)?;
     let at = |row: u32| &voxels.centroids[3 * row as usize..3 * row as usize + 3];
-    let candidates: Vec<u32> = grid
-        .occupied()
-        .filter_map(|rows| {
-            let mut mean = [0f64; 3];
-            for &r in rows {
-                for (a, m) in mean.iter_mut().enumerate() {
-                    *m += f64::from(at(r)[a]);
-                }
-            }
-            let mean = mean.map(|m| (m / rows.len() as f64) as f32);
-            rows.iter()
-                .copied()
-                .min_by(|&a, &b| dist2(at(a), &mean).total_cmp(&dist2(at(b), &mean)))
-        })
-        .collect();
+    if voxels.coords.is_empty() {
+        return Ok(Vec::new());
+    }
+    // PCL's seed octree puts its first point (the first voxel centroid) on a cell corner: its
+    // bounding box starts one cell below it and only ever grows by whole cells.
+    let first = at(first_voxel(&voxels.coords) as u32);
+    let anchor = [0, 1, 2].map(|a| f64::from(first[a]));
+    let cell_of =
+        |p: &[f32]| [0, 1, 2].map(|a| ((f64::from(p[a]) - anchor[a]) / spacing).floor() as i64);
+    let mut cells: Vec<[i64; 3]> = voxels.centroids.chunks_exact(3).map(cell_of).collect();
+    cells.sort_unstable();
+    cells.dedup();
+    // Per occupied seed cell, the voxel nearest the cell's centre (PCL's nearest-neighbour
+    // snap; it may lie in a neighbouring cell, and two cells may pick the same voxel, which
+    // seeds once).
+    let mut candidates: Vec<u32> = parallel::install(|| {
+        cells
+            .par_iter()
+            .filter_map(|c| {
+                let centre = [0, 1, 2].map(|a| (anchor[a] + (c[a] as f64 + 0.5) * spacing) as f32);
+                grid.nearest(&centre)
+            })
+            .collect()
+    });
+    candidates.sort_unstable();
+    candidates.dedup();
     // PCL: keep a seed when more than 1/20 of a planar slice through the search sphere is occupied.
     let radius = 0.5 * spacing;
     let voxel = f64::from(params.voxel_size);
@@ -1034,5 +1089,152 @@ mod tests {
             let dot: f64 = (0..3).map(|a| f64::from(n[a]) * normal[a]).sum();
             assert!(dot > 0.9999, "{n:?}");
         }
+    }
+
+    /// Morton code with `x` the most significant axis of each level (PCL's child index).
+    fn interleave(c: [u32; 3]) -> u128 {
+        let mut code = 0u128;
+        for bit in 0..32 {
+            for (a, shift) in [(0, 2), (1, 1), (2, 0)] {
+                code |= u128::from((c[a] >> bit) & 1) << (3 * bit + shift);
+            }
+        }
+        code
+    }
+
+    #[test]
+    fn morton_order_matches_interleaved_codes() {
+        let mut rng = Rng(5);
+        for _ in 0..20_000 {
+            let scale = [4, 64, 1 << 20][rng.below(3) as usize];
+            let a = [0, 1, 2].map(|_| rng.below(scale) as u32);
+            let b = [0, 1, 2].map(|_| rng.below(scale) as u32);
+            assert_eq!(
+                morton_less(a, b),
+                interleave(a) < interleave(b),
+                "{a:?} {b:?}"
+            );
+        }
+    }
+
+    /// PCL's `selectInitialSupervoxelSeeds` by brute force: the seed lattice has a corner at
+    /// the centroid of the first voxel in Morton order; per occupied cell the centroid nearest
+    /// the cell's centre (ties: the lower row); kept with more than `0.05 π r² / voxel²`
+    /// centroids within `r = seed_spacing / 2`.
+    fn brute_seeds(voxels: &VoxelData, params: &VccsParams) -> Vec<u32> {
+        let m = voxels.coords.len();
+        let lowest = [0, 1, 2].map(|a| voxels.coords.iter().map(|c| c[a]).min().unwrap());
+        let code =
+            |v: usize| interleave([0, 1, 2].map(|a| (voxels.coords[v][a] - lowest[a]) as u32));
+        let first = (0..m).min_by_key(|&v| code(v)).unwrap();
+        let at = |v: usize| {
+            let c = &voxels.centroids[3 * v..3 * v + 3];
+            [c[0], c[1], c[2]]
+        };
+        let anchor = at(first).map(f64::from);
+        let spacing = f64::from(params.seed_spacing);
+        let mut cells: Vec<[i64; 3]> = (0..m)
+            .map(|v| {
+                [0, 1, 2].map(|a| ((f64::from(at(v)[a]) - anchor[a]) / spacing).floor() as i64)
+            })
+            .collect();
+        cells.sort_unstable();
+        cells.dedup();
+        let mut seeds: Vec<u32> = cells
+            .iter()
+            .map(|c| {
+                let centre = [0, 1, 2].map(|a| (anchor[a] + (c[a] as f64 + 0.5) * spacing) as f32);
+                (0..m)
+                    .min_by(|&a, &b| {
+                        dist2(&at(a), &centre)
+                            .total_cmp(&dist2(&at(b), &centre))
+                            .then(a.cmp(&b))
+                    })
+                    .unwrap() as u32
+            })
+            .collect();
+        seeds.sort_unstable();
+        seeds.dedup();
+        let radius = 0.5 * spacing;
+        let voxel = f64::from(params.voxel_size);
+        let min_voxels = 0.05 * std::f64::consts::PI * radius * radius / (voxel * voxel);
+        let kept: Vec<u32> = seeds
+            .iter()
+            .copied()
+            .filter(|&s| {
+                let near = (0..m)
+                    .filter(|&v| dist2(&at(v), &at(s as usize)) < radius * radius)
+                    .count();
+                near as f64 > min_voxels
+            })
+            .collect();
+        if kept.is_empty() {
+            seeds
+        } else {
+            kept
+        }
+    }
+
+    /// A small scanned-room-like cloud: floor, two walls, a box, and sparse clutter, shifted
+    /// off the origin so that neither the origin nor the minimum corner is a lattice corner.
+    fn room_points(seed: u64, n: usize) -> Vec<f32> {
+        let mut rng = Rng(seed);
+        let mut u = |scale: f32| rng.below(1 << 20) as f32 / (1 << 20) as f32 * scale;
+        let mut points = Vec::with_capacity(3 * n);
+        for i in 0..n {
+            let p = match i % 6 {
+                0 | 1 => [u(3.1), u(2.3), u(0.01)],
+                2 => [u(0.01), u(2.3), u(1.7)],
+                3 => [u(3.1), u(0.01) + 2.3, u(1.7)],
+                4 => [1.0 + u(0.6), 0.7 + u(0.5), 0.45 + u(0.01)],
+                _ => [u(3.1), u(2.3), u(1.7)],
+            };
+            points.extend([p[0] - 7.3, p[1] + 12.1, p[2] + 0.37]);
+        }
+        points
+    }
+
+    #[test]
+    fn seeds_follow_pcl() {
+        for (seed, voxel_size, seed_spacing) in [(1, 0.05, 0.3), (2, 0.04, 0.5), (3, 0.1, 0.35)] {
+            let points = room_points(seed, 30_000);
+            let colors = vec![0.5; points.len()];
+            let params = VccsParams {
+                voxel_size,
+                seed_spacing,
+                ..VccsParams::default()
+            };
+            let voxels = VoxelData::new(&points, &colors, None, &params).unwrap();
+            let seeds = select_seeds(&voxels, &params).unwrap();
+            assert_eq!(seeds, brute_seeds(&voxels, &params), "seed {seed}");
+            assert!(seeds.len() > 10, "{}", seeds.len());
+        }
+    }
+
+    #[test]
+    fn seed_lattice_has_a_corner_at_the_first_voxel() {
+        // A 2 × 2 m floor, one point per 2 cm voxel at 1 mm from the voxel's low corner, except
+        // in the first voxel (the corner one), whose point sits 1 mm from its high corner. The
+        // 0.5 m lattice through that centroid (19 mm in) leaves the first row and column of
+        // voxels in cells of their own: 4 × 4 interior cells plus 4 + 4 strip cells, the
+        // strip cells dense enough to seed (half the search disc), so 24 seeds where a lattice
+        // at the cloud's minimum would give 16 (a wall on a lattice plane seeds on both sides,
+        // as in PCL).
+        let mut points = Vec::new();
+        for i in 0..100 {
+            for j in 0..100 {
+                points.extend([0.001 + 0.02 * i as f32, 0.001 + 0.02 * j as f32, 0.01]);
+            }
+        }
+        points[0] = 0.019;
+        points[1] = 0.019;
+        let colors = vec![0.5; points.len()];
+        let params = VccsParams::default();
+        let voxels = VoxelData::new(&points, &colors, None, &params).unwrap();
+        assert_eq!(voxels.coords[0], [0, 0, 0]);
+        assert_eq!(first_voxel(&voxels.coords), 0);
+        let seeds = select_seeds(&voxels, &params).unwrap();
+        assert_eq!(seeds.len(), 24);
+        assert_eq!(seeds, brute_seeds(&voxels, &params));
     }
 }
