@@ -81,10 +81,7 @@ SHIPPED = sorted(
     {p.resolve() for p in (*ROOT.glob("configs/*.toml"), *ROOT.glob("python/ggsd/configs/*.toml"))}
 )
 #: Shipped configs that still lack keys, each with why. Keep it short: complete the file instead.
-INCOMPLETE = {
-    "synthetic_indoor.toml": "the demo's config, being retuned by its owner: lacks "
-    "train.stage2_lr_scale and eval.unseen",
-}
+INCOMPLETE: dict[str, str] = {}
 
 
 def dotted_fields(cls: type, prefix: str = "") -> set[str]:
