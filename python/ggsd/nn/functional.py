@@ -307,6 +307,42 @@ def _identity_start(
     return out
 
 
+class _Scratch:
+    """Buffers for one call's per-offset gathers and products, reused from offset to offset.
+
+    Each numbered slot is allocated once, for the largest offset, instead of once per offset: a
+    fresh CPU allocation of that size comes back as untouched pages, whose first writes cost
+    more than the copy itself. A slot's contents are valid until the slot's next use. On other
+    devices (CUDA's caching allocator already reuses memory) every use allocates.
+    """
+
+    def __init__(self, plan: _Plan, like: torch.Tensor) -> None:
+        self.device = like.device
+        self.enabled = like.device.type == "cpu"
+        self.rows = max((p[1].shape[0] for p in plan.pairs), default=0)
+        self.buffers: dict[int, torch.Tensor] = {}
+
+    def _take(self, slot: int, rows: int, cols: int, dtype: torch.dtype) -> torch.Tensor:
+        buf = self.buffers.get(slot)
+        if buf is None or buf.dtype != dtype or buf.numel() < self.rows * cols:
+            buf = torch.empty(self.rows * cols, dtype=dtype, device=self.device)
+            self.buffers[slot] = buf
+        return buf[: rows * cols].view(rows, cols)
+
+    def gather(self, slot: int, source: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """``source.index_select(0, rows)``, into slot ``slot``."""
+        if not self.enabled:
+            return source.index_select(0, rows)
+        out = self._take(slot, rows.shape[0], source.shape[1], source.dtype)
+        return torch.index_select(source, 0, rows, out=out)
+
+    def matmul(self, slot: int, a: torch.Tensor, b: torch.Tensor, acc: torch.dtype) -> torch.Tensor:
+        """``_matmul(a, b, acc)``, into slot ``slot`` when no cast is needed."""
+        if not self.enabled or acc != a.dtype:
+            return _matmul(a, b, acc)
+        return torch.mm(a, b, out=self._take(slot, a.shape[0], b.shape[1], acc))
+
+
 def _sum_loop(
     source: torch.Tensor,
     weight: torch.Tensor,
@@ -321,10 +357,12 @@ def _sum_loop(
     """
     out = _identity_start(source, weight, kmap, rows, transpose, dump_row=False)
     acc = out.dtype
+    scratch = _Scratch(plan, source)
     for k, in_rows, out_rows in plan.pairs:
         src_rows, dst_rows = (out_rows, in_rows) if transpose else (in_rows, out_rows)
         w = weight[k].t() if transpose else weight[k]
-        out.index_add_(0, dst_rows, _matmul(source.index_select(0, src_rows), w, acc))
+        gathered = scratch.gather(0, source, src_rows)
+        out.index_add_(0, dst_rows, scratch.matmul(1, gathered, w, acc))
     return out
 
 
@@ -375,17 +413,11 @@ def _weight_grad(
     weight: torch.Tensor,
     kmap: TorchKernelMap,
     plan: _Plan,
-    strategy: str,
 ) -> torch.Tensor:
-    """(K, C_in, C_out) ``grad_W[k] = features[in_rows_k]ᵀ @ grad_out[out_rows_k]``."""
+    """(K, C_in, C_out) ``grad_W[k] = features[in_rows_k]ᵀ @ grad_out[out_rows_k]``, grouped."""
     grad = torch.zeros_like(weight)
     if kmap.identity_offset >= 0:
         torch.mm(features.t(), grad_out, out=grad[kmap.identity_offset])
-    if strategy == "loop":
-        for k, in_rows, out_rows in plan.pairs:
-            gathered = features.index_select(0, in_rows)
-            torch.mm(gathered.t(), grad_out.index_select(0, out_rows), out=grad[k])
-        return grad
     groups = _groups(plan, kmap)
     if not groups:
         return grad
@@ -398,6 +430,42 @@ def _weight_grad(
         # index_put_ without accumulation: deterministic on every device (the offsets are distinct).
         grad.index_put_((group.offset_index,), torch.bmm(a.transpose(1, 2), b))
     return grad
+
+
+def _backward_loop(
+    features: torch.Tensor,
+    grad_out: torch.Tensor,
+    weight: torch.Tensor,
+    kmap: TorchKernelMap,
+    plan: _Plan,
+    need_input: bool,
+    need_weight: bool,
+) -> tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """Both gradients of the loop strategy, offset by offset, from one gather of ``grad_out``.
+
+    ``grad_out[out_rows_k]`` is the left operand of the input gradient's product and the right
+    one of the weight gradient's, so each offset gathers it once for both. The input gradient is
+    :func:`_sum_loop` with ``transpose=True`` (same products, same order of additions); the
+    weight gradient is one ``features[in_rows_k]ᵀ @ grad_out[out_rows_k]`` per offset.
+    """
+    grad_in = grad_w = None
+    if need_input:
+        grad_in = _identity_start(grad_out, weight, kmap, kmap.num_in, True, dump_row=False)
+    if need_weight:
+        grad_w = torch.zeros_like(weight)
+        if kmap.identity_offset >= 0:
+            torch.mm(features.t(), grad_out, out=grad_w[kmap.identity_offset])
+    scratch = _Scratch(plan, grad_out)
+    for k, in_rows, out_rows in plan.pairs:
+        gathered = scratch.gather(0, grad_out, out_rows)
+        if grad_in is not None:
+            product = scratch.matmul(1, gathered, weight[k].t(), grad_in.dtype)
+            grad_in.index_add_(0, in_rows, product)
+        if grad_w is not None:
+            torch.mm(scratch.gather(2, features, in_rows).t(), gathered, out=grad_w[k])
+    if grad_in is not None:
+        grad_in = grad_in.to(features.dtype)
+    return grad_in, grad_w
 
 
 def _apply(
@@ -454,6 +522,11 @@ class _SparseConv(torch.autograd.Function):
         kmap: TorchKernelMap = ctx.kmap
         grad_out = grad_out.contiguous().to(features.dtype)
         grad_in = grad_w = None
+        if ctx.strategy == "loop":
+            grad_in, grad_w = _backward_loop(
+                features, grad_out, weight, kmap, ctx.plan, *ctx.needs_input_grad[:2]
+            )
+            return grad_in, grad_w, None, None, None
         if ctx.needs_input_grad[0]:
             grad_in = _apply(
                 grad_out,
@@ -466,7 +539,7 @@ class _SparseConv(torch.autograd.Function):
                 deterministic=ctx.deterministic,
             )
         if ctx.needs_input_grad[1]:
-            grad_w = _weight_grad(features, grad_out, weight, kmap, ctx.plan, ctx.strategy)
+            grad_w = _weight_grad(features, grad_out, weight, kmap, ctx.plan)
         return grad_in, grad_w, None, None, None
 
 
