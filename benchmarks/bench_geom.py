@@ -36,6 +36,15 @@ def best_of(fn, repeats: int) -> float:
     return min(times)
 
 
+def load_average() -> str:
+    """The 1-minute load average (Linux), to print beside timings."""
+    try:
+        with open("/proc/loadavg") as f:
+            return f.read().split()[0]
+    except OSError:
+        return "n/a"
+
+
 def numpy_voxelize(points: np.ndarray, voxel_size: float):
     """The slow NumPy path: floor to integer cells, then np.unique over rows (axis=0)."""
     cells = np.floor(points / voxel_size).astype(np.int32)
@@ -193,7 +202,10 @@ def main() -> None:
 
     voxel = 0.02
     rng = np.random.default_rng(0)
-    print(f"threads: ggsd core {geom.num_threads()}, torch {torch.get_num_threads()}")
+    print(
+        f"threads: ggsd core {geom.num_threads()}, torch {torch.get_num_threads()}; "
+        f"load average {load_average()}"
+    )
     run_voxelize = args.only in (None, "voxelize")
     if run_voxelize:
         print(
@@ -233,6 +245,8 @@ def main() -> None:
                 f"{t_ggsd:>7.1f} {t_packed:>7.1f} {t_np:>7.1f} {t_o3d:>7.1f} "
                 f"{t_packed / t_ggsd:>11.1f}x {t_np / t_ggsd:>10.1f}x {t_o3d / t_ggsd:>8.1f}x"
             )
+    if run_voxelize:
+        print(f"(load average {load_average()} after the voxelize table)")
 
     if args.only in (None, "projection"):
         bench_projection(rng, args.repeats, args.views, 200_000)

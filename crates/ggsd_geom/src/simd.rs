@@ -5,7 +5,9 @@
 //! compiled again for it and chosen at run time (`is_x86_feature_detected!`, cached by std):
 //! * [`project_block`]: the projection's per-block arithmetic, AVX2 (four `f64` lanes);
 //! * [`divide_row`], [`divide_row_f16`]: one row of the fused means, `sums / total`, as `f32`
-//!   (AVX2) or as halves (F16C's `vcvtps2ph`, else the software [`f32_to_f16_bits`], AVX2).
+//!   (AVX2) or as halves (F16C's `vcvtps2ph`, else the software [`f32_to_f16_bits`], AVX2);
+//! * [`floor_div_block`]: voxel indices `floor(v / s)` of a block of coordinates (AVX2);
+//! * [`prefetch`]: a cache hint for scattered writes (SSE's `prefetcht0`).
 //!
 //! Each accelerated version performs the same operations in the same order as the portable one
 //! (no fused multiply-adds: Rust never contracts `a * b + c`), so results are bitwise the same on
@@ -42,6 +44,58 @@ pub(crate) fn project_block(
 #[target_feature(enable = "avx2")]
 fn project_block_avx2(coords: &[f64], camera: &Camera, border: usize, out: &mut Projected) -> bool {
     camera::project_block_portable(coords, camera, border, out)
+}
+
+/// `out[i] = floor(values[i] / s)` ([`crate::voxel::floor_div`]: the quotient rounded as IEEE
+/// division rounds it, for quotients below 2⁵¹ in magnitude).
+///
+/// With AVX2 detected at run time the same loop is compiled for it (four `f64` divisions per
+/// instruction instead of two); the operations are the same, so the indices are bitwise the same.
+pub(crate) fn floor_div_block<T: Copy + Into<f64>>(out: &mut [i64], values: &[T], s: f64) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: calling a `#[target_feature(enable = "avx2")]` function is sound exactly when
+        // the CPU supports AVX2, which was checked just above; the function has no other
+        // requirement (it is the safe loop below, compiled with AVX2 enabled).
+        #[allow(unsafe_code)]
+        unsafe {
+            floor_div_block_avx2(out, values, s);
+        }
+        return;
+    }
+    floor_div_block_portable(out, values, s);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn floor_div_block_avx2<T: Copy + Into<f64>>(out: &mut [i64], values: &[T], s: f64) {
+    floor_div_block_portable(out, values, s);
+}
+
+// Always inlined, so that in `floor_div_block_avx2` the loop is compiled with AVX2.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn floor_div_block_portable<T: Copy + Into<f64>>(out: &mut [i64], values: &[T], s: f64) {
+    for (o, &v) in out.iter_mut().zip(values) {
+        *o = crate::voxel::floor_div(v.into(), s);
+    }
+}
+
+/// Asks the CPU to bring the cache line at `address` into all cache levels ahead of a write:
+/// scattered writes (one point's inverse-map slot after another) otherwise wait for their lines
+/// one at a time. Only a hint: no effect on any value, whatever the address.
+#[inline]
+pub(crate) fn prefetch<T>(address: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `prefetcht0` is a hint; it makes no architectural memory access and cannot fault,
+    // whatever the address (valid, dangling or unmapped), so no Rust invariant is involved. The
+    // intrinsic needs SSE, which every x86-64 CPU has (it is in the baseline target).
+    #[allow(unsafe_code)]
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(address.cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = address;
 }
 
 /// `out[i] = sums[i] / total`: one row of the `f32` means.

@@ -11,7 +11,11 @@ use crate::error::{check_finite, check_positive, rows_of, GeomError, Result};
 use crate::hash::KeyMap;
 use crate::memory;
 use crate::parallel::{self, CHUNK};
+use crate::sort::{RadixPlan, Slots, RADIX_CHUNK};
 
+/// How many positions ahead [`CompactKeys::walk`] prefetches inverse-map slots (16–64 all
+/// gave the same on a 2-core VM; 8 less).
+const PREFETCH_DISTANCE: usize = 16;
 /// Bits per spatial coordinate in a packed key.
 const COORD_BITS: u32 = 18;
 /// Bits for the batch index in a packed key.
@@ -158,10 +162,12 @@ pub fn voxelize<T: Coordinate>(
             ));
         }
     }
-    let keys = point_keys(points, voxel_size, batch)?;
-    if let Some(compact) = CompactKeys::of(&keys) {
-        return compact.voxelization(keys);
+    if let Some(compact) = CompactKeys::of(points, voxel_size, batch) {
+        return compact.voxelization(points, voxel_size, batch);
     }
+    // Huge extents with many points (or invalid input, which `point_keys` reports): the packed
+    // keys, sorted by comparison.
+    let keys = point_keys(points, voxel_size, batch)?;
     let (unique, inverse) = unique_with_inverse(&keys);
     let mut counts = vec![0i64; unique.len()];
     for &row in &inverse {
@@ -241,6 +247,20 @@ fn voxel_index(v: f64, s: f64, inverse: f64) -> Option<i64> {
     floor_near_range(v / s).filter(|c| (COORD_MIN..=COORD_MAX).contains(c))
 }
 
+/// `floor(v / s)` with the quotient rounded as IEEE division rounds it (NumPy's
+/// `np.floor(v / s)` in float64), for quotients of magnitude below 2⁵¹ (callers bound them to
+/// the packable range). Branch-free, so that a loop of them vectorises (divisions too): the
+/// quotient is rounded to an integer by adding and subtracting `1.5 · 2⁵²`, whose low bits are
+/// then the integer, and stepped down by one where rounding went up.
+#[inline]
+pub(crate) fn floor_div(v: f64, s: f64) -> i64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 · 2⁵²
+    let q = v / s;
+    let shifted = q + MAGIC;
+    let rounded = shifted - MAGIC;
+    (shifted.to_bits() as i64 - MAGIC.to_bits() as i64) - i64::from(rounded > q)
+}
+
 /// `floor(q)` for `q` within a voxel of the packable range, else `None` (its floor is outside
 /// the range then; NaN fails the test).
 #[inline]
@@ -254,15 +274,15 @@ fn floor_near_range(q: f64) -> Option<i64> {
     }
 }
 
-/// The packed keys of one cloud re-packed into as few bits as its extent needs: each of the
-/// fields batch, x, y, z (in that order, most significant first) minus its minimum over the
-/// cloud, in just enough bits for its range. Subtracting a per-field constant and narrowing the
-/// fields keeps the lexicographic order, so the compact keys sort as the packed ones; a room at
-/// 2 cm needs ~26 bits, which leave the low bits free for the point's index.
+/// The voxel keys of one cloud packed into as few bits as its extent needs: each of the fields
+/// batch, x, y, z (in that order, most significant first) minus its minimum over the cloud, in
+/// just enough bits for its range, above the point's index. Subtracting a per-field constant and
+/// narrowing the fields keeps the lexicographic order of `[batch, x, y, z]`, so sorting these
+/// values sorts the voxels as the packed keys do; a room at 2 cm needs ~26 key bits.
 struct CompactKeys {
-    /// Per field (batch, x, y, z): minimum of the packed field, bit width of its range and
-    /// position of its lowest bit in the compact value.
-    min: [u64; 4],
+    /// Per field (batch, x, y, z): its minimum over the cloud (voxel units), the bit width of
+    /// its range and the position of its lowest bit in the compact value.
+    min: [i64; 4],
     width: [u32; 4],
     shift: [u32; 4],
     /// Bits of the point index in the low end of a compact value.
@@ -271,17 +291,108 @@ struct CompactKeys {
     key_bits: u32,
 }
 
-/// Position of the lowest bit and width of the packed fields batch, x, y, z.
-const FIELDS: [(u32, u32); 4] = [
-    (3 * COORD_BITS, BATCH_BITS),
-    (2 * COORD_BITS, COORD_BITS),
-    (COORD_BITS, COORD_BITS),
-    (0, COORD_BITS),
-];
+/// Faults in every page of a calloc'd buffer (one write of zero per 4 KiB page, in address
+/// order), as [`memory::zeroed_resident`] does, inside the caller's own parallel tasks.
+fn fault_in(values: &mut [i64]) {
+    const PAGE_VALUES: usize = 4096 / std::mem::size_of::<i64>();
+    // Opaque to the optimiser, which could otherwise drop stores of zeros into memory it knows
+    // came zeroed from the allocator.
+    let values = std::hint::black_box(values);
+    for value in values.iter_mut().step_by(PAGE_VALUES) {
+        *value = 0;
+    }
+}
 
-fn field(key: u64, f: usize) -> u64 {
-    let (low, width) = FIELDS[f];
-    (key >> low) & ((1_u64 << width) - 1)
+/// Per-axis extremes of the coordinates, whether they are all finite, and the batch extremes.
+#[derive(Clone, Copy)]
+struct Bounds {
+    lo: [f64; 3],
+    hi: [f64; 3],
+    finite: bool,
+    batch: [i64; 2],
+}
+
+impl Bounds {
+    const EMPTY: Self = Self {
+        lo: [f64::INFINITY; 3],
+        hi: [f64::NEG_INFINITY; 3],
+        finite: true,
+        batch: [i64::MAX, i64::MIN],
+    };
+
+    fn merge(self, other: Self) -> Self {
+        Self {
+            lo: std::array::from_fn(|a| self.lo[a].min(other.lo[a])),
+            hi: std::array::from_fn(|a| self.hi[a].max(other.hi[a])),
+            finite: self.finite && other.finite,
+            batch: [
+                self.batch[0].min(other.batch[0]),
+                self.batch[1].max(other.batch[1]),
+            ],
+        }
+    }
+
+    /// The bounds of `points` (and of `batch`), in parallel over fixed chunks.
+    fn of<T: Coordinate>(points: &[T], batch: Option<&[i64]>) -> Self {
+        let chunk = crate::sort::RADIX_CHUNK;
+        parallel::install(|| {
+            points
+                .par_chunks(3 * chunk)
+                .enumerate()
+                .map(|(c, rows)| {
+                    let mut b = Self::of_rows(rows);
+                    if let Some(batch) = batch {
+                        for &v in &batch[c * chunk..(c * chunk + rows.len() / 3)] {
+                            b.batch = [b.batch[0].min(v), b.batch[1].max(v)];
+                        }
+                    } else {
+                        b.batch = [0, 0];
+                    }
+                    b
+                })
+                .reduce(|| Self::EMPTY, Self::merge)
+        })
+    }
+
+    /// The coordinate bounds of `(N, 3)` rows, four rows (12 values) at a time in independent
+    /// lanes that the compiler vectorises (branch-free minimum, maximum and `v · 0`, which is NaN
+    /// exactly for a non-finite `v`).
+    #[inline]
+    fn of_rows<T: Coordinate>(rows: &[T]) -> Self {
+        const LANES: usize = 12;
+        let mut lo = [f64::INFINITY; LANES];
+        let mut hi = [f64::NEG_INFINITY; LANES];
+        let mut nan = [0.0_f64; LANES];
+        let blocks = rows.chunks_exact(LANES);
+        let rest = blocks.remainder();
+        let mut lane = |k: usize, v: f64| {
+            lo[k] = if v < lo[k] { v } else { lo[k] };
+            hi[k] = if v > hi[k] { v } else { hi[k] };
+            nan[k] += v * 0.0;
+        };
+        for block in blocks {
+            for (k, &v) in block.iter().enumerate() {
+                lane(k, v.into());
+            }
+        }
+        for (k, &v) in rest.iter().enumerate() {
+            lane(k, v.into());
+        }
+        let mut b = Self::EMPTY;
+        for k in 0..LANES {
+            b.lo[k % 3] = b.lo[k % 3].min(lo[k]);
+            b.hi[k % 3] = b.hi[k % 3].max(hi[k]);
+            b.finite &= nan[k] == 0.0;
+        }
+        b
+    }
+}
+
+/// `v << shift` for a field value `v`: a field of width 0 (an empty range) is 0, so its shift
+/// of 64 at the top of the layout, which wraps, still gives 0. Branch-free.
+#[inline]
+fn shifted(v: u64, shift: u32) -> u64 {
+    v.wrapping_shl(shift)
 }
 
 fn bit_width(v: u64) -> u32 {
@@ -289,38 +400,29 @@ fn bit_width(v: u64) -> u32 {
 }
 
 impl CompactKeys {
-    /// The compact layout of `keys`, or `None` when key and index do not fit in 64 bits
-    /// (clouds of huge extent and many points: [`voxelize`] then sorts the packed keys).
-    fn of(keys: &[u64]) -> Option<Self> {
-        let n = keys.len();
+    /// The compact layout of the cloud, or `None` when key and index do not fit in 64 bits
+    /// (clouds of huge extent and many points), or when a coordinate is not finite or a voxel
+    /// not packable ([`voxelize`] then takes the packed keys, and reports those errors).
+    ///
+    /// `floor(v / s)` is monotonic in `v`, so the voxel index range of every axis is that of its
+    /// extreme coordinates: one pass over the points, no key buffer.
+    fn of<T: Coordinate>(points: &[T], voxel_size: f64, batch: Option<&[i64]>) -> Option<Self> {
+        let n = points.len() / 3;
         if n == 0 || n > u32::MAX as usize {
             return None;
         }
-        let full = ([u64::MAX; 4], [0; 4]);
-        let (min, max) = parallel::install(|| {
-            keys.par_chunks(CHUNK)
-                .map(|chunk| {
-                    let mut acc = full;
-                    for &k in chunk {
-                        for f in 0..4 {
-                            let v = field(k, f);
-                            acc.0[f] = acc.0[f].min(v);
-                            acc.1[f] = acc.1[f].max(v);
-                        }
-                    }
-                    acc
-                })
-                .reduce(
-                    || full,
-                    |a, b| {
-                        (
-                            std::array::from_fn(|f| a.0[f].min(b.0[f])),
-                            std::array::from_fn(|f| a.1[f].max(b.1[f])),
-                        )
-                    },
-                )
-        });
-        let width: [u32; 4] = std::array::from_fn(|f| bit_width(max[f] - min[f]));
+        let bounds = Bounds::of(points, batch);
+        if !bounds.finite {
+            return None;
+        }
+        let inverse = 1.0 / voxel_size;
+        let mut min = [bounds.batch[0], 0, 0, 0];
+        let mut max = [bounds.batch[1], 0, 0, 0];
+        for a in 0..3 {
+            min[a + 1] = voxel_index(bounds.lo[a], voxel_size, inverse)?;
+            max[a + 1] = voxel_index(bounds.hi[a], voxel_size, inverse)?;
+        }
+        let width: [u32; 4] = std::array::from_fn(|f| bit_width((max[f] - min[f]) as u64));
         let index_bits = bit_width(n as u64 - 1);
         let key_bits: u32 = width.iter().sum();
         if key_bits + index_bits > 64 {
@@ -341,55 +443,59 @@ impl CompactKeys {
         })
     }
 
-    /// The voxelization of the points whose packed keys are `keys` (reused as the sort buffer).
-    fn voxelization(&self, mut keys: Vec<u64>) -> Result<Voxelization> {
-        let n = keys.len();
-        // Both are first written in scattered order (by digit, by point): faulted in in address
-        // order first, which costs less than faulting them in in the order of those writes.
-        let mut scratch = memory::zeroed_resident("points", "the (N,) voxel sort buffer", n)?;
-        let mut inverse: Vec<i64> = memory::zeroed_resident("points", "the (N,) inverse map", n)?;
+    /// The voxelization of `points`: compact keys (with the first radix pass's histograms
+    /// counted as they are written), a parallel radix sort, and one parallel walk over the
+    /// sorted keys that writes every output once.
+    ///
+    /// Two `(N,)` buffers of `u64`: the keys, and the sort's scratch, which ends as the inverse
+    /// map (the sort leaves the sorted keys in either; the other is free). Fresh memory is first
+    /// touched at a few GB/s on some machines, so no other `(N,)` buffer is made.
+    fn voxelization<T: Coordinate>(
+        &self,
+        points: &[T],
+        voxel_size: f64,
+        batch: Option<&[i64]>,
+    ) -> Result<Voxelization> {
+        let n = points.len() / 3;
+        let plan = RadixPlan::new(self.index_bits, self.key_bits);
+        let buckets = plan.first_buckets();
+        let mut keys: Vec<i64> = memory::zeroed("points", "the (N,) voxel keys", n)?;
+        // The sort's scratch, which may end as the inverse map. Its first writes (the scatter)
+        // are scattered: its pages are faulted in here, in address order, alongside the keys,
+        // which costs less than faulting them in in the order of those writes.
+        let mut scratch: Vec<i64> = memory::zeroed("points", "the (N,) inverse map", n)?;
+        let mut first_counts: Vec<u32> = memory::try_filled(
+            "points",
+            "the radix counts",
+            n.div_ceil(RADIX_CHUNK) * buckets,
+            0,
+        )?;
         parallel::install(|| {
-            keys.par_iter_mut()
-                .with_min_len(CHUNK)
+            bytemuck::cast_slice_mut::<i64, u64>(&mut keys)
+                .par_chunks_mut(RADIX_CHUNK)
+                .zip(points.par_chunks(3 * RADIX_CHUNK))
+                .zip(first_counts.par_chunks_mut(buckets))
+                .zip(scratch.par_chunks_mut(RADIX_CHUNK))
                 .enumerate()
-                .for_each(|(i, k)| {
-                    let mut c = i as u64;
-                    for f in 0..4 {
-                        c |= (field(*k, f) - self.min[f]) << self.shift[f];
-                    }
-                    *k = c;
+                .for_each(|(c, (((out, rows), counts), pages))| {
+                    fault_in(pages);
+                    let first = c * RADIX_CHUNK;
+                    self.keys_of_chunk(first, rows, batch, voxel_size, (&plan, counts), out);
                 });
-            crate::sort::par_radix_sort_bits(
-                &mut keys,
-                &mut scratch,
-                self.index_bits,
-                self.key_bits,
-            );
         });
-        drop(scratch);
-        // Sorted by (voxel, point index): each run of one voxel is a row, in packed-key order.
-        let index_mask = (1_u64 << self.index_bits) - 1;
-        let index_bits = self.index_bits;
-        let rows = 1 + parallel::install(|| {
-            keys.par_windows(2)
-                .with_min_len(CHUNK)
-                .filter(|w| w[0] >> index_bits != w[1] >> index_bits)
-                .count()
+        let in_scratch = parallel::install(|| {
+            plan.sort(
+                bytemuck::cast_slice_mut(&mut keys),
+                bytemuck::cast_slice_mut(&mut scratch),
+                Some(first_counts),
+            )
         });
-        let mut batch_coords = memory::try_with_capacity("points", "the (M, 4) voxels", 4 * rows)?;
-        let mut counts: Vec<i64> = memory::try_with_capacity("points", "the (M,) counts", rows)?;
-        let mut previous = 0; // Read only once `counts` has a row.
-        for &c in &keys {
-            let key = c >> self.index_bits;
-            if counts.is_empty() || key != previous {
-                batch_coords.extend_from_slice(&unpack(self.unpack(key)));
-                counts.push(0);
-                previous = key;
-            }
-            let row = counts.len() - 1;
-            counts[row] += 1;
-            inverse[(c & index_mask) as usize] = row as i64;
-        }
+        let (sorted, mut inverse) = if in_scratch {
+            (scratch, keys)
+        } else {
+            (keys, scratch)
+        };
+        let (batch_coords, counts) = self.walk(bytemuck::cast_slice(&sorted), &mut inverse)?;
         Ok(Voxelization {
             batch_coords,
             inverse,
@@ -397,15 +503,156 @@ impl CompactKeys {
         })
     }
 
-    /// The packed key of a compact key (without its index bits).
-    fn unpack(&self, compact: u64) -> u64 {
-        let mut key = 0;
-        for (f, &(low, _)) in FIELDS.iter().enumerate() {
-            let v =
-                ((compact << self.index_bits) >> self.shift[f]) & ((1_u64 << self.width[f]) - 1);
-            key |= (v + self.min[f]) << low;
+    /// The compact values of the points `first..` (`rows`, `(len, 3)`) into `out`, and the
+    /// first radix digit's histogram into `counts`.
+    ///
+    /// Blocks of points: first the voxel index of every coordinate of the block ([`floor_div`],
+    /// one flat loop the compiler vectorises, divisions included), then the keys.
+    fn keys_of_chunk<T: Coordinate>(
+        &self,
+        first: usize,
+        rows: &[T],
+        batch: Option<&[i64]>,
+        voxel_size: f64,
+        (plan, counts): (&RadixPlan, &mut [u32]),
+        out: &mut [u64],
+    ) {
+        const BLOCK: usize = 512;
+        let mut cells = [0_i64; 3 * BLOCK];
+        for (block, (out, rows)) in out
+            .chunks_mut(BLOCK)
+            .zip(rows.chunks(3 * BLOCK))
+            .enumerate()
+        {
+            let cells = &mut cells[..rows.len()];
+            crate::simd::floor_div_block(cells, rows, voxel_size);
+            let first = first + block * BLOCK;
+            for (j, (k, c)) in out.iter_mut().zip(cells.chunks_exact(3)).enumerate() {
+                let i = first + j;
+                let b = batch.map_or(0, |b| b[i]);
+                let mut key = i as u64 | shifted((b - self.min[0]) as u64, self.shift[0]);
+                for (a, &cell) in c.iter().enumerate() {
+                    key |= shifted((cell - self.min[a + 1]) as u64, self.shift[a + 1]);
+                }
+                *k = key;
+                counts[plan.first_digit(key)] += 1;
+            }
         }
-        key
+    }
+
+    /// Walks the sorted compact keys: one row per run of equal keys (in key order, so packed-key
+    /// order), its coordinates and count, and every point's row into `inverse`. Two parallel
+    /// passes over fixed chunks: the rows that start in each chunk, then the writes (a row may
+    /// span chunks: the chunks after its first add their share to its count afterwards).
+    fn walk(&self, sorted: &[u64], inverse: &mut [i64]) -> Result<(Vec<i32>, Vec<i64>)> {
+        let index_bits = self.index_bits;
+        let index_mask = (1_u64 << index_bits) - 1;
+        // A row starts at position p when p's key differs from the one before.
+        let starts_row =
+            |p: usize| p == 0 || sorted[p] >> index_bits != sorted[p - 1] >> index_bits;
+        let chunks = sorted.len().div_ceil(RADIX_CHUNK);
+        let rows_per_chunk: Vec<usize> = parallel::install(|| {
+            (0..chunks)
+                .into_par_iter()
+                .map(|c| {
+                    // The chunk's values and the one before: each differing pair starts a row.
+                    let end = ((c + 1) * RADIX_CHUNK).min(sorted.len());
+                    let pairs = &sorted[(c * RADIX_CHUNK).saturating_sub(1)..end];
+                    usize::from(c == 0)
+                        + pairs
+                            .windows(2)
+                            .filter(|w| w[0] >> index_bits != w[1] >> index_bits)
+                            .count()
+                })
+                .collect()
+        });
+        let rows: usize = rows_per_chunk.iter().sum();
+        // Calloc'd: the pages are first touched by the writes below, once.
+        let mut batch_coords: Vec<i32> = memory::zeroed("points", "the (M, 4) voxels", 4 * rows)?;
+        let mut counts: Vec<i64> = memory::zeroed("points", "the (M,) counts", rows)?;
+        // Each chunk's rows, in order.
+        let mut parts = Vec::with_capacity(chunks);
+        let (mut coords_left, mut counts_left) = (&mut batch_coords[..], &mut counts[..]);
+        let mut first_row = 0;
+        for &r in &rows_per_chunk {
+            let (coords_part, coords_rest) = coords_left.split_at_mut(4 * r);
+            let (counts_part, counts_rest) = counts_left.split_at_mut(r);
+            parts.push((first_row, coords_part, counts_part));
+            (coords_left, counts_left) = (coords_rest, counts_rest);
+            first_row += r;
+        }
+        let out = Slots::of(bytemuck::cast_slice_mut(inverse));
+        // Per chunk: how many of its first positions continue the row of the chunk before.
+        let heads: Vec<i64> = parallel::install(|| {
+            parts
+                .into_par_iter()
+                .enumerate()
+                .map(|(c, (first_row, coords, counts))| {
+                    let start = c * RADIX_CHUNK;
+                    let end = (start + RADIX_CHUNK).min(sorted.len());
+                    let write = |v: u64, row: usize| {
+                        // SAFETY: `inverse` has `sorted.len()` slots and stays borrowed mutably
+                        // (unused otherwise) until every thread returns. The index bits of the
+                        // sorted values are a permutation of `0..n` (each point's index, once),
+                        // so every slot is written once, by one thread, and read by none.
+                        #[allow(unsafe_code)]
+                        unsafe {
+                            out.write((v & index_mask) as usize, row as u64);
+                        }
+                    };
+                    // The head: positions that continue the row of the chunk before.
+                    let mut p = start;
+                    while p < end && !starts_row(p) {
+                        write(sorted[p], first_row - 1);
+                        p += 1;
+                    }
+                    let head = (p - start) as i64;
+                    if p == end {
+                        return head;
+                    }
+                    // Without branches (on room scans a row has one to a few points, so whether
+                    // a position starts a row is a coin flip): every position (re)writes its
+                    // row's coordinates and its count so far.
+                    let mut r = 0;
+                    let mut row_start = p;
+                    let mut previous = sorted[p] >> index_bits;
+                    for (p, &v) in sorted.iter().enumerate().take(end).skip(p) {
+                        // The inverse map's writes are scattered: their lines are asked for
+                        // ahead (20-25 % less time for this loop on 1M points).
+                        if let Some(&ahead) = sorted.get(p + PREFETCH_DISTANCE) {
+                            out.prefetch((ahead & index_mask) as usize);
+                        }
+                        let key = v >> index_bits;
+                        let new = key != previous;
+                        previous = key;
+                        r += usize::from(new);
+                        row_start = if new { p } else { row_start };
+                        coords[4 * r..4 * r + 4].copy_from_slice(&self.coords_of(v));
+                        counts[r] = (p + 1 - row_start) as i64;
+                        write(v, first_row + r);
+                    }
+                    head
+                })
+                .collect()
+        });
+        let mut first_row = 0;
+        for (&head, &r) in heads.iter().zip(&rows_per_chunk) {
+            if head > 0 {
+                counts[first_row - 1] += head;
+            }
+            first_row += r;
+        }
+        Ok((batch_coords, counts))
+    }
+
+    /// `[batch, x, y, z]` of a compact value.
+    #[inline]
+    fn coords_of(&self, compact: u64) -> [i32; 4] {
+        std::array::from_fn(|f| {
+            // A field of width 0 is 0 (its mask is), whatever a shift of 64 wraps to.
+            let v = compact.wrapping_shr(self.shift[f]) & ((1_u64 << self.width[f]) - 1);
+            (v as i64 + self.min[f]) as i32
+        })
     }
 }
 
@@ -551,6 +798,23 @@ mod tests {
         check_against_oracle(&[-0.3, 0.1, 7.0], 0.02, None);
         let same: Vec<f64> = (0..3 * 5000).map(|i| 0.001 * f64::from(i % 7)).collect();
         check_against_oracle(&same, 0.1, None);
+        // Voxels of more points than a walk chunk (rows that span chunks), and a room's faces:
+        // coordinates on whole multiples of the size, in random order.
+        let big: Vec<f64> = (0..3 * 150_000)
+            .map(|i: usize| [0.01, 0.23, 0.51][(i / 3) % 3] + 0.001 * (i % 3) as f64)
+            .collect();
+        check_against_oracle(&big, 0.1, None);
+        let faces: Vec<f64> = (0..3 * 60_000)
+            .map(|_| {
+                let v = uniform() * 4.0 - 1.0;
+                if uniform() < 0.5 {
+                    (v / 0.02).round() * 0.02
+                } else {
+                    v
+                }
+            })
+            .collect();
+        check_against_oracle(&faces, 0.02, None);
         // Extents at the packing limit: 18 bits per axis and 10 batch bits leave no index
         // bits, so the comparison sort runs; with one batch (54 key bits) the radix sort does.
         let s = 0.01;
@@ -570,10 +834,8 @@ mod tests {
             .collect();
         check_against_oracle(&corners, s, None);
         check_against_oracle(&corners, s, Some(&batch));
-        let keys = point_keys(&corners, s, Some(&batch)).unwrap();
-        assert!(CompactKeys::of(&keys).is_none());
-        let keys = point_keys(&corners, s, None).unwrap();
-        assert!(CompactKeys::of(&keys).is_some());
+        assert!(CompactKeys::of(&corners, s, Some(&batch)).is_none());
+        assert!(CompactKeys::of(&corners, s, None).is_some());
     }
 
     #[test]
@@ -604,6 +866,13 @@ mod tests {
                 let c = (v / s).floor();
                 let expected = (c >= COORD_MIN as f64 && c <= COORD_MAX as f64).then_some(c as i64);
                 assert_eq!(voxel_index(v, s, inverse), expected, "v {v:e}, s {s}");
+                // The branch-free floor of the radix path, and its AVX2 block form.
+                if let Some(c) = expected {
+                    assert_eq!(floor_div(v, s), c, "v {v:e}, s {s}");
+                    let mut block = [0];
+                    crate::simd::floor_div_block(&mut block, &[v], s);
+                    assert_eq!(block[0], c, "v {v:e}, s {s}");
+                }
             }
         }
         assert_eq!(voxel_index(f64::NAN, 0.1, 10.0), None);
