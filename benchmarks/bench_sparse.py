@@ -1,7 +1,7 @@
 """MinkUNet18A on CPU: kernel maps vs network time, GFLOP/s vs torch.mm, peak memory, spconv peer.
 
     python benchmarks/bench_sparse.py [--sizes 30000,100000] [--repeats 3] [--no-spconv]
-                                      [--backend auto|grouped|loop]
+                                      [--backend auto|grouped|loop|stacked]
 
 Each (size, engine) case runs in a fresh subprocess so that its peak RSS is its own. The scene is
 a seeded box room (``ggsd.synthetic.rooms.box_room_cloud``: floor, four walls, two boxes) sampled
@@ -9,8 +9,9 @@ at one point per cm² and voxelized at 2 cm; the room is scaled to reach about t
 voxel count.
 
 ``--backend`` picks the sparse convolution's strategy (``ggsd.nn.functional.use_implementation``:
-``grouped`` = offsets grouped by pair count, one gather/bmm/scatter per group, the default;
-``loop`` = one of each per kernel offset).
+``auto`` = the device's default, on a CPU ``stacked`` = output rows grouped by their set of
+offsets, one gather and one deep matmul per chunk of rows; ``grouped`` = offsets grouped by pair
+count, one gather/bmm/scatter per group; ``loop`` = one of each per kernel offset).
 
 Columns: ``maps`` = building every kernel map of the network (Rust, ``SparseTensor.precompute``);
 ``fwd`` / ``fwd+bwd`` = best wall time of the network over the repeats (the machine may be
@@ -18,7 +19,9 @@ shared: the best run is the least disturbed one, and the same rule times the tor
 reference); GFLOP/s counts the convolution matmuls (2·rows·C_in·C_out per kernel offset;
 backward = 2× forward); ``mm GF/s`` = the same machine's
 ``torch.mm`` GFLOP/s on exactly the network's matmul shapes (contiguous operands, no gather or
-scatter), measured in the same run; ``fwd MB`` / ``f+b MB`` = peak RSS growth of the case's
+scatter), measured in the same run; ``mm2048`` = ``torch.mm`` of two 2048 × 2048 float32
+matrices in the same process (same threads, best of the repeats), the machine's dense matmul
+rate, and ``fwd/2048`` / ``f+b/2048`` the network's share of it; ``fwd MB`` / ``f+b MB`` = peak RSS growth of the case's
 process over its state before the model first ran, after the forward runs / after the training
 steps (``sp MB``: spconv's forward). The spconv peer (2.3.8, CPU) runs the same architecture
 forward-only, single-threaded, with ggsd also at one thread for that comparison; its CPU
@@ -86,6 +89,13 @@ def mm_reference(matmuls: list[tuple[int, int, int]], repeats: int) -> float:
     return best_time(run, repeats)
 
 
+def mm2048_gflops(repeats: int) -> float:
+    """GFLOP/s of torch.mm on two 2048 × 2048 float32 matrices (best of the repeats)."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    out = torch.empty(2048, 2048)
+    return 2 * 2048**3 / 1e9 / best_time(lambda: torch.mm(a, b, out=out), repeats)
+
+
 def case_ggsd(voxels: int, repeats: int, threads: int, backward: bool, backend: str) -> dict:
     from ggsd.nn import functional
 
@@ -133,6 +143,7 @@ def _case_ggsd(voxels: int, repeats: int, threads: int, backward: bool) -> dict:
         result["fwdbwd_s"] = best_time(step, repeats)
         result["fwdbwd_peak_mb"] = rss_mb() - before
     result["mm_s"] = mm_reference(counter.matmuls, repeats)
+    result["mm2048_gfs"] = mm2048_gflops(repeats)
     return result
 
 
@@ -286,7 +297,7 @@ def main() -> int:
     parser.add_argument("--sizes", default="30000,100000")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-spconv", action="store_true")
-    parser.add_argument("--backend", default="auto", choices=("auto", "grouped", "loop"))
+    parser.add_argument("--backend", default="auto", choices=("auto", "grouped", "loop", "stacked"))
     parser.add_argument("--child", nargs="*")
     args = parser.parse_args()
     if args.child:
@@ -313,6 +324,7 @@ def main() -> int:
     header = (
         f"{'voxels':>7} {'thr':>3} {'maps s':>7} {'fwd s':>7} {'fwd GF/s':>8} "
         f"{'fwd+bwd s':>9} {'f+b GF/s':>8} {'mm GF/s':>8} {'fwd/mm':>6} {'f+b/mm':>6} "
+        f"{'mm2048':>6} {'fwd/2048':>8} {'f+b/2048':>8} "
         f"{'fwd MB':>6} {'f+b MB':>6} {'spconv fwd s':>12} {'sp MB':>5} {'ggsd/spconv':>11}"
     )
     print(header)
@@ -326,6 +338,9 @@ def main() -> int:
             fb = r.get("fwdbwd_s")
             fb_cols = f"{fb:9.3f} {3 * gf / fb:8.1f}" if fb else f"{'-':>9} {'-':>8}"
             fb_ratio = f"{3 * gf / fb / mm_gfs:6.0%}" if fb else f"{'-':>6}"
+            dense = r["mm2048_gfs"]
+            fb_dense = f"{3 * gf / fb / dense:8.0%}" if fb else f"{'-':>8}"
+            dense_cols = f"{dense:6.0f} {fwd_gfs / dense:8.0%} {fb_dense}"
             sp = ""
             if t == 1 and have_spconv:
                 s = run_child(["spconv", str(size), "1"], args.repeats, args.backend)
@@ -337,15 +352,16 @@ def main() -> int:
                 )
             print(
                 f"{r['voxels']:7d} {t:3d} {r['maps_s']:7.3f} {r['fwd_s']:7.3f} {fwd_gfs:8.1f} "
-                f"{fb_cols} {mm_gfs:8.1f} {fwd_gfs / mm_gfs:6.0%} {fb_ratio} "
+                f"{fb_cols} {mm_gfs:8.1f} {fwd_gfs / mm_gfs:6.0%} {fb_ratio} {dense_cols} "
                 f"{r['fwd_peak_mb']:6.0f} {r['fwdbwd_peak_mb']:6.0f} {sp}"
             )
             if sp:
                 print(f"    {notes}")
     print(
         "GFLOP/s count the convolution matmuls (from the kernel maps); 'mm GF/s' times torch.mm "
-        "on the same shapes; fwd+bwd does 3x the forward FLOPs; spconv = same architecture, "
-        "forward only, 1 thread (ggsd/spconv < 1: ggsd faster)."
+        "on the same shapes, 'mm2048' on 2048 x 2048 float32 (same process and threads); "
+        "fwd+bwd does 3x the forward FLOPs; spconv = same architecture, forward only, 1 thread "
+        "(ggsd/spconv < 1: ggsd faster)."
     )
     return 0
 

@@ -23,9 +23,10 @@ from ggsd.nn import (
     functional,
     sparse_conv,
 )
+from ggsd.synthetic.rooms import box_room_cloud
 
 
-@pytest.fixture(params=["grouped", "loop"])
+@pytest.fixture(params=["grouped", "loop", "stacked"])
 def strategy(request):
     """Runs the test with each torch strategy as what ``backend="auto"`` (the modules') means."""
     with functional.use_implementation(request.param):
@@ -267,13 +268,26 @@ def conv_maps(rng):
 
 @pytest.fixture
 def small_groups(monkeypatch):
-    """Groups of at most 64 padded rows and no padding allowed: many groups per map."""
+    """Groups of at most 64 padded rows and no padding allowed: many groups per map; stacks
+    of patterns shared by 2 rows and chunks of one row: stacks and rest in every small map."""
     monkeypatch.setattr(functional, "_MAX_GROUP_ROWS", 64)
     monkeypatch.setattr(functional, "_MAX_PADDING", 0.0)
+    monkeypatch.setattr(functional, "_MIN_STACK_ROWS", 2)
+    monkeypatch.setattr(functional, "_STACK_CHUNK", 1)
+
+
+@pytest.fixture(params=[(2, 1), (2, 64), (3, 1 << 18)])
+def small_stacks(request, monkeypatch):
+    """Stacks of patterns shared by 2 or 3 rows, in chunks of 1 row, a few, or whole stacks;
+    the 5³ kernel stacked too (two key words per pattern)."""
+    rows, chunk = request.param
+    monkeypatch.setattr(functional, "_MIN_STACK_ROWS", rows)
+    monkeypatch.setattr(functional, "_STACK_CHUNK", chunk)
+    monkeypatch.setattr(functional, "_MAX_STACK_VOLUME", 125)
 
 
 @pytest.mark.parametrize("deterministic", [False, True])
-@pytest.mark.parametrize("backend", ["grouped", "loop"])
+@pytest.mark.parametrize("backend", ["grouped", "loop", "stacked"])
 def test_backends_equal_reference(rng, backend, deterministic):
     torch.manual_seed(2)
     for name, kmap in conv_maps(rng).items():
@@ -308,6 +322,127 @@ def test_grouped_with_many_small_groups(rng, small_groups):
             torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
 
 
+def stacked_pairs(stacking):
+    """The (k, source, destination) triples a stacking sums, each once (stacks, then the rest)."""
+    triples = []
+    for stack in stacking.stacks:
+        rows = stacking.order[stack.start : stack.start + stack.sources.shape[0]]
+        for j, k in enumerate(stack.offsets.tolist()):
+            triples += [(k, s, d) for s, d in zip(stack.sources[:, j].tolist(), rows.tolist())]
+    for k, src, dst in stacking.pairs:
+        triples += [(k, s, d) for s, d in zip(src.tolist(), dst.tolist())]
+    return triples
+
+
+def test_stacking_covers_every_pair_once(rng, small_stacks):
+    for name, kmap in conv_maps(rng).items():
+        plan = functional._plan(kmap)
+        for transpose in (False, True):
+            stacking = functional._stacking(plan, kmap, transpose)
+            assert functional._stacking(plan, kmap, transpose) is stacking  # built once
+            num_dst = kmap.num_in if transpose else kmap.num_out
+            assert sorted(stacking.order.tolist()) == list(range(num_dst)), name
+            assert torch.equal(stacking.order[stacking.position], torch.arange(num_dst))
+            expected = []
+            for k in range(kmap.volume):
+                in_rows, out_rows = kmap.pairs(k)
+                src, dst = (out_rows, in_rows) if transpose else (in_rows, out_rows)
+                expected += [(k, s, d) for s, d in zip(src.tolist(), dst.tolist())]
+            got = stacked_pairs(stacking)
+            assert len(got) == len(expected) and sorted(got) == sorted(expected), name
+            # Stacks of distinct offsets, at least _MIN_STACK_ROWS rows each, before the rest.
+            end = 0
+            for stack in stacking.stacks:
+                assert stack.start == end
+                assert stack.sources.shape[0] >= functional._MIN_STACK_ROWS
+                assert len(set(stack.offsets.tolist())) == stack.offsets.numel()
+                end += stack.sources.shape[0]
+            assert stacking.rest == end
+            if name == "submanifold k3" and functional._MIN_STACK_ROWS == 2:
+                assert stacking.stacks and stacking.pairs  # both paths run below
+
+
+@pytest.mark.parametrize("transposed_map", [False, True])
+def test_stacked_equals_reference(rng, small_stacks, transposed_map):
+    torch.manual_seed(7)
+    for name, kmap in conv_maps(rng).items():
+        if transposed_map:  # the adjoint: a non-symmetric map of another shape
+            kmap = kmap.transposed() if not kmap.symmetric else kmap
+        features = torch.randn(kmap.num_in, 3, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(kmap.volume, 3, 4, dtype=torch.float64, requires_grad=True)
+        out = sparse_conv(features, weight, kmap, backend="stacked")
+        expected = reference_conv(features, weight, kmap)
+        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=name)
+        got = torch.autograd.grad(out.square().sum(), (features, weight))
+        want = torch.autograd.grad(expected.square().sum(), (features, weight))
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
+        # Only one of the gradients asked for (the first layer's input needs none).
+        (grad_w,) = torch.autograd.grad(
+            sparse_conv(features.detach(), weight, kmap, backend="stacked").square().sum(),
+            (weight,),
+        )
+        torch.testing.assert_close(grad_w, want[1], rtol=1e-12, atol=1e-12, msg=name)
+
+
+def test_stacked_on_a_surface_with_the_default_constants():
+    # A room's surfaces at 2 cm: most sites see a plane's 9 neighbours, so the default
+    # thresholds stack the k3 map's rows, and the strided maps' too.
+    room = box_room_cloud(40_000, size=(1.2, 1.0, 0.6), seed=4)
+    x = SparseTensor.from_points(room.points, voxel_size=0.02)
+    torch.manual_seed(10)
+    for key in (MapKey(1, 3), MapKey(1, 2, 2), MapKey(2, 2, 2, 1, True)):
+        kmap = x.context.kernel_map(key)
+        plan = functional._plan(kmap)
+        for transpose in (False, True):
+            stacking = functional._stacked(plan, kmap, transpose)
+            assert stacking is not None and stacking.stacks, (key, transpose)
+        features = torch.randn(kmap.num_in, 5, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(kmap.volume, 5, 3, dtype=torch.float64, requires_grad=True)
+        out = sparse_conv(features, weight, kmap, backend="stacked")
+        expected = reference_conv(features, weight, kmap)
+        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12)
+        got = torch.autograd.grad(out.square().sum(), (features, weight))
+        want = torch.autograd.grad(expected.square().sum(), (features, weight))
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+    k5 = x.context.kernel_map(MapKey(1, 5))
+    assert functional._stacked(functional._plan(k5), k5, False) is None  # above 3³: the loop
+
+
+def test_stacked_under_autocast_bfloat16(rng, small_stacks):
+    kmap = conv_maps(rng)["submanifold k3"]
+    torch.manual_seed(9)
+    features = torch.randn(kmap.num_in, 8, requires_grad=True)
+    weight = torch.randn(kmap.volume, 8, 4, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = sparse_conv(features, weight, kmap, backend="stacked")
+    assert out.dtype == torch.bfloat16
+    expected = reference_conv(features.double(), weight.double(), kmap)
+    scale = float(expected.detach().abs().max())
+    torch.testing.assert_close(out.double(), expected, rtol=0.02, atol=0.02 * scale)
+    grads = torch.autograd.grad(out.float().square().sum(), (features, weight))
+    assert [g.dtype for g in grads] == [torch.float32, torch.float32]
+    want = torch.autograd.grad(expected.square().sum(), (features, weight))
+    for g, w in zip(grads, want):
+        w = w.float()
+        torch.testing.assert_close(g, w, rtol=0.05, atol=0.05 * float(w.abs().max()))
+
+
+def test_stacked_float32_is_deterministic_and_close_to_the_loop(rng, small_stacks):
+    kmap = conv_maps(rng)["submanifold k3"]
+    torch.manual_seed(8)
+    features = torch.randn(kmap.num_in, 16, requires_grad=True)
+    weight = torch.randn(kmap.volume, 16, 8, requires_grad=True)
+    runs = []
+    for backend in ("stacked", "stacked", "loop"):
+        out = sparse_conv(features, weight, kmap, backend=backend)
+        runs.append((out.detach(), *torch.autograd.grad(out.square().sum(), (features, weight))))
+    for a, b, c in zip(*runs):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-4)
+
+
 def test_grouping_bounds_the_padding(rng):
     kmap = conv_maps(rng)["submanifold k5"]
     plan = functional._plan(kmap)
@@ -326,7 +461,7 @@ def test_grouping_bounds_the_padding(rng):
     assert functional._plan(kmap) is plan
 
 
-@pytest.mark.parametrize("backend", ["grouped", "loop"])
+@pytest.mark.parametrize("backend", ["grouped", "loop", "stacked"])
 @pytest.mark.parametrize("kernel_size", [3, 5])
 def test_gradcheck_submanifold_backends(rng, backend, kernel_size, small_groups):
     coords = random_sites(rng, 30, 4, 1)
@@ -339,7 +474,7 @@ def test_gradcheck_submanifold_backends(rng, backend, kernel_size, small_groups)
     )
 
 
-@pytest.mark.parametrize("backend", ["grouped", "loop"])
+@pytest.mark.parametrize("backend", ["grouped", "loop", "stacked"])
 def test_int32_and_int64_maps_agree(rng, backend):
     torch.manual_seed(4)
     for name, kmap in conv_maps(rng).items():
@@ -372,7 +507,7 @@ def hand_map(pairs_per_offset, num_in, num_out):
     )
 
 
-@pytest.mark.parametrize("backend", ["grouped", "loop"])
+@pytest.mark.parametrize("backend", ["grouped", "loop", "stacked"])
 def test_empty_offsets_and_empty_maps(backend):
     torch.manual_seed(5)
     # Offsets 0, 2, 3, 7 have no pairs; offset 5 has one.
@@ -396,7 +531,7 @@ def test_empty_offsets_and_empty_maps(backend):
         assert flops.flops == 2 * logical * 3 * 2
 
 
-@pytest.mark.parametrize("backend", ["grouped", "loop"])
+@pytest.mark.parametrize("backend", ["grouped", "loop", "stacked"])
 def test_autocast_bfloat16_accumulates_in_float32(backend, small_groups):
     # A dense 5³ block: its centre row sums 125 products (k5 submanifold). The identity's product
     # is 1; each of the 124 others is 2⁻⁹, below half a bfloat16 ulp of 1 (2⁻⁸): a bfloat16
@@ -493,8 +628,9 @@ def test_sparse_conv_rejects_bad_arguments(rng):
 def test_use_implementation_selects_what_auto_runs(rng, monkeypatch):
     kmap = conv_maps(rng)["submanifold k3"]
     features, weight = torch.randn(kmap.num_in, 2), torch.randn(27, 2, 2)
+    monkeypatch.setattr(functional, "_MIN_STACK_ROWS", 1)  # every row stacked
     used = []
-    for name in ("_sum_loop", "_sum_grouped"):
+    for name in ("_sum_loop", "_sum_grouped", "_sum_stacked"):
         original = getattr(functional, name)
 
         def spy(*args, _name=name, _original=original):
@@ -509,9 +645,9 @@ def test_use_implementation_selects_what_auto_runs(rng, monkeypatch):
         with functional.use_implementation("auto"):  # keeps the enclosing choice
             sparse_conv(features, weight, kmap)
     sparse_conv(features, weight, kmap)
-    assert used == ["_sum_loop", "_sum_grouped", "_sum_loop", "_sum_grouped", "_sum_loop"]
+    assert used == ["_sum_stacked", "_sum_grouped", "_sum_loop", "_sum_grouped", "_sum_stacked"]
     assert functional._strategy("auto", "cuda") == "grouped"
-    assert functional._strategy("auto", "cpu") == "loop"
+    assert functional._strategy("auto", "cpu") == "stacked"
     with pytest.raises(ValueError, match="implementation"):
         with functional.use_implementation("fast"):
             pass

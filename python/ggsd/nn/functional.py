@@ -18,18 +18,32 @@ swapped):
     the group's ``(G, C_in, C_out)`` weights and one scatter-add of all its rows, so a layer costs
     a few launches per group instead of three per offset. Padding rows gather an appended zero
     row and scatter into an appended dump row, so they add exactly nothing.
-``"loop"`` (the default elsewhere)
-    One ``index_select`` → ``mm`` → ``index_add_`` per offset, no padding. On a CPU launches
-    cost nothing and each offset's gathered rows and products stay in cache, while a group's
-    padded buffers do not and carry the padding's extra work: there the loop is the faster
-    (``benchmarks/bench_sparse.py --backend`` compares them).
+``"stacked"`` (the default elsewhere)
+    Output-stationary: the output rows whose offsets form the same set (a *pattern*: on a
+    surface most sites see the same 9 neighbours of a plane) make a stack (:class:`_Stacking`,
+    built once per map and cached beside it). A stack gathers its rows' p source rows side by
+    side into an ``(n, p·C_in)`` matrix, chunk by chunk, and one ``mm`` with the pattern's
+    ``(p·C_in, C_out)`` stacked weights sums all p offsets of every row, with no scatter-add;
+    the stacked rows are put in place by one gather at the end. The backward pass does the same
+    over the input side's patterns, where one gathered chunk of ``grad_out`` serves both the
+    input gradient and the weight gradient of its p offsets. Rows of rare patterns go through
+    the loop's per-offset sums; a map with fewer than half its rows stacked, or a kernel above
+    3³, takes the loop.
+    On a CPU this moves far less memory than the loop (no per-offset scatter-add, a deep
+    reduction per matmul) and is the faster (``benchmarks/bench_sparse.py --backend``).
+``"loop"``
+    One ``index_select`` → ``mm`` → ``index_add_`` per offset, no padding; the backward
+    gathers ``grad_out[out_rows_k]`` once for both gradients. On a CPU each offset's gathered
+    rows and products stay in cache, while a group's padded buffers do not and carry the
+    padding's extra work: there the loop is faster than the grouped strategy.
 ``"triton"`` (opt-in)
     The grouped plan, each group's gather, GEMM and scatter fused into one Triton kernel for the
     forward and the input gradient (:mod:`ggsd.nn.triton_conv`; CUDA, float16/bfloat16/float32);
     the weight gradient and the deterministic mode use the grouped torch code.
 
-In every strategy the offset whose pairs are the identity (the centre of an odd submanifold
-kernel) is one plain matmul over all rows, without gather or scatter.
+In the grouped and loop strategies the offset whose pairs are the identity (the centre of an
+odd submanifold kernel) is one plain matmul over all rows, without gather or scatter; the
+stacked strategy gathers it with the other offsets of each pattern.
 
 Precision: with float16/bfloat16 operands (``torch.autocast``) the matmuls run in that dtype and
 the scatter-add accumulates in a float32 buffer, cast to the operands' dtype once at the end;
@@ -40,14 +54,17 @@ offsets in one launch sums in a run-dependent order. With ``deterministic`` the 
 scatters each offset of a group separately (the bmm is still grouped): within one offset every
 destination row occurs at most once (a kernel map pairs an output site with at most one input
 site per offset, and vice versa), so every launch is collision-free and the offsets add in a
-fixed order — bitwise reproducible. The loop strategy is deterministic by the same argument.
+fixed order — bitwise reproducible. The loop strategy is deterministic by the same argument,
+and so is the stacked one (its matmuls sum inside one call; its remaining scatters are the
+loop's and one collision-free ``index_add_`` per stack into the weight gradient). The stacked
+strategy adds in another order than the loop: their results agree to rounding, not bitwise.
 """
 
 from __future__ import annotations
 
 import contextlib
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Iterator, Optional
 
 import torch
@@ -64,9 +81,21 @@ _MAX_PADDING = 0.25
 # for a bfloat16 product and its float32 copy, whatever the kernel volume.
 _MAX_GROUP_ROWS = 1 << 22
 
-_BACKENDS = ("auto", "grouped", "loop", "triton")
+# A set of offsets (a "pattern") is stacked when at least this many destination rows sum over
+# exactly it: a stack's fixed cost (a weight gather and two calls per chunk) then stays below what
+# it saves on its rows (one scatter-add per pair); rarer patterns are summed offset by offset.
+_MIN_STACK_ROWS = 64
+# Kernels above 3³ are summed offset by offset: a map's stacking table has num_dst × volume
+# entries, and for the 5³ stem's map (one layer, three input channels) building it costs more
+# than stacking saves in the training step that uses it.
+_MAX_STACK_VOLUME = 27
+# Elements of one gathered chunk of a stack (rows × p·C): 1 MiB of float32, so that the chunk
+# is still in the core's cache when the matmul (and, in the backward, the second one) reads it.
+_STACK_CHUNK = 1 << 18
+
+_BACKENDS = ("auto", "grouped", "loop", "stacked", "triton")
 # What backend="auto" runs (set by use_implementation, for benchmarks comparing strategies);
-# None: the device's default (grouped on CUDA, the loop elsewhere).
+# None: the device's default (grouped on CUDA, stacked elsewhere).
 _AUTO: Optional[str] = None
 
 
@@ -158,12 +187,15 @@ class _Plan:
             CPU).
         params: the grouping constants the groups were built with.
         groups: the grouped strategy's padded index tensors, built on first use.
+        stackings: the stacked strategy's plans, by ``transpose`` (False: the sums into the
+            outputs; True: into the inputs, for the input gradient), built on first use.
     """
 
     counts: tuple[int, ...]
     pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
     params: tuple[float, int] = (0.0, 0)
     groups: Optional[list[_Group]] = field(default=None)
+    stackings: dict[bool, _Stacking] = field(default_factory=dict)
 
 
 # id(kmap) → plan; an entry is dropped when its map is garbage-collected (weakref.finalize), so a
@@ -251,6 +283,146 @@ def _make_group(
     )
 
 
+@dataclass(frozen=True)
+class _Stack:
+    """Destination rows that sum over the same offsets, their source rows side by side.
+
+    Attributes:
+        offsets: (p,) int64 kernel offsets of the columns of ``sources``.
+        start: position of the stack's first row in :attr:`_Stacking.order`.
+        sources: (n, p) int64; ``sources[r, j]`` is the source row that offset ``offsets[j]``
+            pairs with the destination row ``order[start + r]``.
+    """
+
+    offsets: torch.Tensor
+    start: int
+    sources: torch.Tensor
+
+
+@dataclass(frozen=True)
+class _Stacking:
+    """The stacked strategy's plan of the sums into one side of a kernel map.
+
+    A destination row ``d`` sums ``source[s] @ W[k]`` over its pairs ``(s, k)``. The rows whose
+    offsets form the same set (a pattern shared by at least ``_MIN_STACK_ROWS`` rows) make a
+    :class:`_Stack`: gathering their sources side by side gives an ``(n, p·C_in)`` matrix, and
+    one matmul with the ``(p·C_in, C_out)`` stack of the pattern's weights sums all p offsets of
+    every row, with no scatter. The other rows ("the rest") are summed offset by offset.
+
+    Attributes:
+        stacks: the stacks, at consecutive positions of ``order`` from 0.
+        order: (num_dst,) int64 destination rows, the stacks' rows first, then the rest.
+        position: (num_dst,) int64 inverse of ``order``: ``order[position[d]] == d``.
+        rest: position of the first row of the rest (``num_dst`` if none).
+        pairs: ``(k, source_rows, destination_rows)`` (int64) of the rest's pairs, per offset,
+            ``k`` ascending.
+    """
+
+    stacks: list[_Stack]
+    order: torch.Tensor
+    position: torch.Tensor
+    rest: int
+    pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
+
+    @property
+    def mostly_stacked(self) -> bool:
+        """Whether at least half the destination rows are in stacks (else the loop is faster)."""
+        return 2 * self.rest >= self.order.shape[0]
+
+    def mirrored(self, volume: int) -> _Stacking:
+        """The same rows with offset ``k`` read as ``volume - 1 - k`` (a symmetric map's twin)."""
+        stacks = [replace(s, offsets=volume - 1 - s.offsets) for s in self.stacks]
+        pairs = [(volume - 1 - k, src, dst) for k, src, dst in reversed(self.pairs)]
+        return _Stacking(stacks, self.order, self.position, self.rest, pairs)
+
+
+def _stacking(plan: _Plan, kmap: TorchKernelMap, transpose: bool) -> _Stacking:
+    """The plan's stacking of the sums into the outputs (``transpose``: into the inputs)."""
+    found = plan.stackings.get(transpose)
+    if found is not None:
+        return found
+    if transpose and getattr(kmap, "symmetric", False):
+        # Offset k pairs (i, o) exactly when its twin pairs (o, i): the input side's table is
+        # the output side's with the offsets mirrored.
+        stacking = _stacking(plan, kmap, False).mirrored(kmap.volume)
+    else:
+        pairs = [(k, o, i) if transpose else (k, i, o) for k, i, o in plan.pairs]
+        if kmap.identity_offset >= 0:
+            rows = torch.arange(kmap.num_in, device=kmap.in_rows.device)
+            pairs.append((kmap.identity_offset, rows, rows))
+        num_dst = kmap.num_in if transpose else kmap.num_out
+        stacking = _build_stacking(pairs, num_dst, kmap.volume, kmap.in_rows.device)
+    plan.stackings[transpose] = stacking
+    return stacking
+
+
+def _stacked(plan: _Plan, kmap: TorchKernelMap, transpose: bool) -> Optional[_Stacking]:
+    """The stacking the stacked strategy sums over, or None where it takes the loop."""
+    if kmap.volume > _MAX_STACK_VOLUME:
+        return None
+    stacking = _stacking(plan, kmap, transpose)
+    return stacking if stacking.mostly_stacked else None
+
+
+def _build_stacking(
+    pairs: list[tuple[int, torch.Tensor, torch.Tensor]],
+    num_dst: int,
+    volume: int,
+    device: torch.device,
+) -> _Stacking:
+    """A :class:`_Stacking` from every offset's ``(k, source_rows, destination_rows)``."""
+    # by_offset[k, d]: the source row that offset k pairs with destination d, or -1 (int32 as
+    # the maps' rows). The pattern of d is the set bits of its words (62 offsets per int64); a
+    # destination occurs at most once per offset, so the additions set distinct bits.
+    by_offset = torch.full((volume, num_dst), -1, dtype=torch.int32, device=device)
+    words = [
+        torch.zeros(num_dst, dtype=torch.int64, device=device) for _ in range(-(-volume // 62))
+    ]
+    for k, src, dst in pairs:
+        dst = dst.long()
+        by_offset[k, dst] = src.int()
+        words[k // 62].index_add_(0, dst, torch.ones_like(dst) << (k % 62))
+    table = by_offset.t().contiguous()  # [d, k]: one destination's sources are one row
+    inverse, counts = _unique_rows(words)
+    stacked = (counts[inverse] >= _MIN_STACK_ROWS) & (torch.stack(words) != 0).any(0)
+    rest_id = counts.shape[0]
+    group = torch.where(stacked, inverse, rest_id)
+    order = torch.argsort(group, stable=True)
+    sizes = torch.bincount(group, minlength=rest_id + 1).tolist()
+    stacks, start = [], 0
+    for size in sizes[:-1]:
+        if size:
+            rows = table.index_select(0, order[start : start + size])
+            offsets = (rows[0] >= 0).nonzero().squeeze(1)
+            sources = rows.index_select(1, offsets).long()
+            stacks.append(_Stack(offsets, start, sources))
+            start += size
+    rest_rows = order[start:]
+    rest = table.index_select(0, rest_rows).t()
+    # The rest's pairs, offset-major (nonzero's row-major order), destinations ascending.
+    k_index, r_index = (rest >= 0).nonzero(as_tuple=True)
+    per_offset = torch.bincount(k_index, minlength=volume).tolist()
+    rest_pairs = []
+    for k, rs in enumerate(r_index.split(per_offset)):
+        if rs.shape[0]:
+            rest_pairs.append((k, rest[k, rs].long(), rest_rows[rs]))
+    position = torch.empty_like(order)
+    position[order] = torch.arange(num_dst, device=device)
+    return _Stacking(stacks, order, position, start, rest_pairs)
+
+
+def _unique_rows(words: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``inverse`` and ``counts`` of the distinct rows of the columns ``words`` (int64)."""
+    _, inverse, counts = torch.unique(words[0], return_inverse=True, return_counts=True)
+    for word in words[1:]:
+        # Renumber (row id, next word) pairs: ids stay below the row count, no overflow.
+        _, next_id = torch.unique(word, return_inverse=True)
+        _, inverse, counts = torch.unique(
+            inverse * (int(next_id.max()) + 1) + next_id, return_inverse=True, return_counts=True
+        )
+    return inverse, counts
+
+
 # -- the sums -----------------------------------------------------------------------------------
 
 
@@ -308,26 +480,33 @@ def _identity_start(
 
 
 class _Scratch:
-    """Buffers for one call's per-offset gathers and products, reused from offset to offset.
+    """Buffers for one call's per-offset (or per-chunk) gathers and products, reused.
 
-    Each numbered slot is allocated once, for the largest offset, instead of once per offset: a
+    Each numbered slot is allocated once, for the largest use, instead of once per offset: a
     fresh CPU allocation of that size comes back as untouched pages, whose first writes cost
     more than the copy itself. A slot's contents are valid until the slot's next use. On other
     devices (CUDA's caching allocator already reuses memory) every use allocates.
+
+    Args:
+        device: where the buffers live.
+        rows: rows every slot is allocated for at least (the largest offset's pair count).
+        elements: elements every slot is allocated for at least.
     """
 
-    def __init__(self, plan: _Plan, like: torch.Tensor) -> None:
-        self.device = like.device
-        self.enabled = like.device.type == "cpu"
-        self.rows = max((p[1].shape[0] for p in plan.pairs), default=0)
+    def __init__(self, device: torch.device, rows: int = 0, elements: int = 0) -> None:
+        self.device = device
+        self.enabled = device.type == "cpu"
+        self.rows, self.elements = rows, elements
         self.buffers: dict[int, torch.Tensor] = {}
 
     def _take(self, slot: int, rows: int, cols: int, dtype: torch.dtype) -> torch.Tensor:
+        size = rows * cols
         buf = self.buffers.get(slot)
-        if buf is None or buf.dtype != dtype or buf.numel() < self.rows * cols:
-            buf = torch.empty(self.rows * cols, dtype=dtype, device=self.device)
+        if buf is None or buf.dtype != dtype or buf.numel() < size:
+            size_for = max(size, self.rows * cols, self.elements)
+            buf = torch.empty(size_for, dtype=dtype, device=self.device)
             self.buffers[slot] = buf
-        return buf[: rows * cols].view(rows, cols)
+        return buf[:size].view(rows, cols)
 
     def gather(self, slot: int, source: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """``source.index_select(0, rows)``, into slot ``slot``."""
@@ -341,6 +520,10 @@ class _Scratch:
         if not self.enabled or acc != a.dtype:
             return _matmul(a, b, acc)
         return torch.mm(a, b, out=self._take(slot, a.shape[0], b.shape[1], acc))
+
+
+def _max_rows(pairs: list[tuple[int, torch.Tensor, torch.Tensor]]) -> int:
+    return max((p[1].shape[0] for p in pairs), default=0)
 
 
 def _sum_loop(
@@ -357,7 +540,7 @@ def _sum_loop(
     """
     out = _identity_start(source, weight, kmap, rows, transpose, dump_row=False)
     acc = out.dtype
-    scratch = _Scratch(plan, source)
+    scratch = _Scratch(source.device, _max_rows(plan.pairs))
     for k, in_rows, out_rows in plan.pairs:
         src_rows, dst_rows = (out_rows, in_rows) if transpose else (in_rows, out_rows)
         w = weight[k].t() if transpose else weight[k]
@@ -405,6 +588,108 @@ def _sum_grouped(
         else:
             out.index_add_(0, dst.reshape(-1), products.view(g * p, -1))
     return out
+
+
+def _mm_into(out: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """``out = a @ b`` in ``out``'s dtype (the accumulator's; a cast when the operands differ)."""
+    if out.dtype == a.dtype:
+        torch.mm(a, b, out=out)
+    else:
+        out.copy_(_matmul(a, b, out.dtype))
+
+
+def _add_mm(out: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """``out += a @ b`` in ``out``'s dtype (the accumulator's)."""
+    if out.dtype == a.dtype:
+        out.addmm_(a, b)
+    else:
+        out.add_(_matmul(a, b, out.dtype))
+
+
+def _sum_stacked(
+    source: torch.Tensor, weight: torch.Tensor, stacking: _Stacking, transpose: bool
+) -> torch.Tensor:
+    """``out[d] = Σ source[s] @ W[k]`` over the pairs ``(s, k)`` of every destination ``d``.
+
+    ``transpose``: ``W[k]ᵀ`` (the input gradient, over the input side's stacking). Returns the
+    (num_dst, C_out) accumulator.
+    """
+    oriented = weight.transpose(1, 2) if transpose else weight
+    c_in, c_out = oriented.shape[1], oriented.shape[2]
+    acc = _accumulator_dtype(source.dtype)
+    num_dst = stacking.order.shape[0]
+    stacked = source.new_empty((num_dst, c_out), dtype=acc)
+    scratch = _Scratch(source.device, _max_rows(stacking.pairs), _STACK_CHUNK)
+    for stack in stacking.stacks:
+        n, p = stack.sources.shape
+        w = oriented.index_select(0, stack.offsets).reshape(p * c_in, c_out)
+        step = max(1, _STACK_CHUNK // (p * c_in))
+        for a in range(0, n, step):
+            b = min(n, a + step)
+            gathered = scratch.gather(0, source, stack.sources[a:b].view(-1))
+            _mm_into(stacked[stack.start + a : stack.start + b], gathered.view(b - a, -1), w)
+    stacked[stacking.rest :].zero_()
+    out = stacked.index_select(0, stacking.position)
+    for k, src, dst in stacking.pairs:
+        out.index_add_(0, dst, scratch.matmul(1, scratch.gather(0, source, src), oriented[k], acc))
+    return out
+
+
+def _backward_stacked(
+    features: torch.Tensor,
+    grad_out: torch.Tensor,
+    weight: torch.Tensor,
+    stacking: _Stacking,
+    need_input: bool,
+    need_weight: bool,
+) -> tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """Both gradients over the input side's stacking, from one gather of ``grad_out`` per chunk.
+
+    A stack's chunk of gathered ``grad_out`` rows, ``(r, p·C_out)``, times the stacked
+    ``W[k]ᵀ`` is the input gradient of its r input rows; ``features[rows]ᵀ`` times it is the
+    ``(C_in, p·C_out)`` weight gradient of its p offsets over those rows.
+    """
+    c_in, c_out = weight.shape[1], weight.shape[2]
+    acc = _accumulator_dtype(grad_out.dtype)
+    transposed = weight.transpose(1, 2)
+    num_in = stacking.order.shape[0]
+    stacked = grad_out.new_empty((num_in, c_in), dtype=acc) if need_input else None
+    grad_w = weight.new_zeros(weight.shape, dtype=acc) if need_weight else None
+    scratch = _Scratch(grad_out.device, _max_rows(stacking.pairs), _STACK_CHUNK)
+    for stack in stacking.stacks:
+        n, p = stack.sources.shape
+        rows = stacking.order[stack.start : stack.start + n]
+        w = transposed.index_select(0, stack.offsets).reshape(p * c_out, c_in)
+        block: Optional[torch.Tensor] = None
+        step = max(1, _STACK_CHUNK // (p * c_out))
+        for a in range(0, n, step):
+            b = min(n, a + step)
+            gathered = scratch.gather(0, grad_out, stack.sources[a:b].view(-1)).view(b - a, -1)
+            if stacked is not None:
+                _mm_into(stacked[stack.start + a : stack.start + b], gathered, w)
+            if grad_w is not None:
+                x = scratch.gather(1, features, rows[a:b]).t()
+                if block is None:
+                    block = _matmul(x, gathered, acc)
+                else:
+                    _add_mm(block, x, gathered)
+        if grad_w is not None and block is not None:
+            # The offsets of one stack are distinct: a collision-free index_add_ on any device.
+            grad_w.index_add_(0, stack.offsets, block.view(c_in, p, c_out).transpose(0, 1))
+    grad_in = None
+    if stacked is not None:
+        stacked[stacking.rest :].zero_()
+        grad_in = stacked.index_select(0, stacking.position)
+    for k, src, dst in stacking.pairs:
+        gathered = scratch.gather(0, grad_out, src)
+        if grad_in is not None:
+            grad_in.index_add_(0, dst, scratch.matmul(2, gathered, transposed[k], acc))
+        if grad_w is not None:
+            _add_mm(grad_w[k], scratch.gather(1, features, dst).t(), gathered)
+    return (
+        None if grad_in is None else grad_in.to(grad_out.dtype),
+        None if grad_w is None else grad_w.to(weight.dtype),
+    )
 
 
 def _weight_grad(
@@ -455,7 +740,7 @@ def _backward_loop(
         grad_w = torch.zeros_like(weight)
         if kmap.identity_offset >= 0:
             torch.mm(features.t(), grad_out, out=grad_w[kmap.identity_offset])
-    scratch = _Scratch(plan, grad_out)
+    scratch = _Scratch(grad_out.device, _max_rows(plan.pairs))
     for k, in_rows, out_rows in plan.pairs:
         gathered = scratch.gather(0, grad_out, out_rows)
         if grad_in is not None:
@@ -481,6 +766,12 @@ def _apply(
 ) -> torch.Tensor:
     if strategy == "loop":
         out = _sum_loop(source, weight, kmap, plan, rows, transpose)
+    elif strategy == "stacked":
+        stacking = _stacked(plan, kmap, transpose)
+        if stacking is not None:
+            out = _sum_stacked(source, weight, stacking, transpose)
+        else:
+            out = _sum_loop(source, weight, kmap, plan, rows, transpose)
     else:
         # The Triton kernel's atomics add in any order: the deterministic mode stays with torch.
         fused = strategy == "triton" and not deterministic
@@ -522,7 +813,13 @@ class _SparseConv(torch.autograd.Function):
         kmap: TorchKernelMap = ctx.kmap
         grad_out = grad_out.contiguous().to(features.dtype)
         grad_in = grad_w = None
-        if ctx.strategy == "loop":
+        stacking = _stacked(ctx.plan, kmap, True) if ctx.strategy == "stacked" else None
+        if stacking is not None:
+            grad_in, grad_w = _backward_stacked(
+                features, grad_out, weight, stacking, *ctx.needs_input_grad[:2]
+            )
+            return grad_in, grad_w, None, None, None
+        if ctx.strategy in ("loop", "stacked"):
             grad_in, grad_w = _backward_loop(
                 features, grad_out, weight, kmap, ctx.plan, *ctx.needs_input_grad[:2]
             )
@@ -593,7 +890,7 @@ def _strategy(backend: str, device_type: str) -> str:
         return backend
     if _AUTO is not None:
         return _AUTO
-    return "grouped" if device_type == "cuda" else "loop"
+    return "grouped" if device_type == "cuda" else "stacked"
 
 
 def _describe(value: Any) -> str:
@@ -619,10 +916,12 @@ def sparse_conv(
         kmap: the kernel map, on the features' device (int32 or int64 indices).
         bias: optional (C_out,) bias.
         backend: ``"grouped"`` (offsets grouped by pair count: one gather, bmm and scatter per
-            group), ``"loop"`` (one of each per offset), ``"triton"`` (the grouped plan with a
-            fused Triton kernel per group; CUDA, 16/32-bit floats), or ``"auto"``: what
-            :func:`use_implementation` set, else grouped on CUDA and the loop elsewhere (the
-            faster on each; see the module docstring).
+            group), ``"loop"`` (one of each per offset), ``"stacked"`` (output rows grouped by
+            their set of offsets: one gather and one deep matmul per chunk of rows, no
+            scatter), ``"triton"`` (the grouped plan with a fused Triton kernel per group;
+            CUDA, 16/32-bit floats), or ``"auto"``: what :func:`use_implementation` set, else
+            grouped on CUDA and stacked elsewhere (the faster on each; see the module
+            docstring).
         deterministic: bitwise reproducible sums (see the module docstring); None follows
             ``torch.are_deterministic_algorithms_enabled()``.
 
