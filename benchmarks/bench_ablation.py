@@ -6,11 +6,12 @@ distillation < geometry guided distillation < GGSD, with each step's gain, measu
     python benchmarks/bench_ablation.py --seeds 0 1 2 3 4 --resume   # reuses the finished seeds
 
 Same code path as `ggsd demo` (the real data writer, fusion, superpoints and training engine). The
-default size is the benchmark's (`ggsd demo --benchmark`): the demo's 16 training rooms of 10k
-points, 80 stage-1 epochs per distillation row and 20 stage-2 epochs for GGSD, scored on 32
-validation rooms; `--size default` is the 10-minute demo (8 validation rooms). A seed draws other
-rooms and another initialisation; one run's steps move by a few mIoU between seeds, so `--seeds`
-reports their mean and each step's paired gain with its standard error.
+default size is the benchmark's (`ggsd demo --benchmark`): 16 training rooms of 10k points, the
+packaged config's schedule, 80 stage-1 epochs per distillation row and 20 stage-2 epochs for GGSD,
+scored on 32 validation rooms; `--size default` is the 10-minute demo (32 training rooms, 15 + 5
+epochs, its own schedule, 8 validation rooms). A seed draws other rooms and another
+initialisation; one run's steps move by a few mIoU between seeds, so `--seeds` reports their mean
+and each step's paired gain with its standard error.
 """
 
 from __future__ import annotations

@@ -163,7 +163,9 @@ def test_the_demo_preset_is_its_own_and_the_benchmark_is_unchanged() -> None:
     # The benchmark (bench_ablation.py) runs the packaged config as measured: no overrides.
     assert demo.SIZES["benchmark"] == demo.DemoSize(16, 32, 10_000, 80, 20)
     assert demo.SIZES["benchmark"].overrides == ()
-    assert demo.SIZES["default"].overrides == ()
+    # The demo's own schedule (no augmentation, twice the lr) is an override, never the config's.
+    assert set(demo.DEMO_SCHEDULE) <= set(demo.SIZES["default"].overrides)
+    assert "train.lr=6e-3" in demo.DEMO_SCHEDULE
     assert any("backbone" in o for o in demo.SIZES["smoke"].overrides)
 
 

@@ -37,8 +37,8 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
     group.add_argument(
         "--benchmark",
         action="store_true",
-        help="the synthetic indoor benchmark: the default training rooms, 80 + 20 epochs, "
-        "32 validation rooms (~22 minutes)",
+        help="the synthetic indoor benchmark: 16 training rooms, 80 + 20 epochs, 32 "
+        "validation rooms, the packaged config's schedule (~22 minutes)",
     )
     group.add_argument("--large", action="store_true", help="a bigger run (tens of minutes)")
     p.add_argument("--output", default="outputs/demo", help="folder for data, runs and pictures")

@@ -68,17 +68,28 @@ class DemoSize:
 #: at 8 cm voxels.
 DEMO_NETWORK = ('model.backbone="MinkUNet14S"', "data.voxel_size=0.08")
 
+#: The demo's schedule: Adam at twice the benchmark's lr, and no augmentation. The generated
+#: rooms are axis-aligned, z up, like ScanNet's; learning invariance to rotations, flips and
+#: scales costs more epochs than ten minutes hold (docs/synthetic_benchmark.md has the learning
+#: curves). The benchmark keeps the packaged config's schedule and augmentation.
+DEMO_SCHEDULE = (
+    "train.lr=6e-3",
+    "data.augment.rotate_z=false",
+    "data.augment.flip=false",
+    "data.augment.scale_min=1.0",
+    "data.augment.scale_max=1.0",
+)
+
 SIZES = {
-    "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6, overrides=DEMO_NETWORK),
-    # Under 10 minutes on 2 cores (the stage-1 rows side by side, ~10 s per epoch each). Too
-    # short for the students to learn the small classes: they stay below their teacher here
-    # (docs/synthetic_benchmark.md), and the table says so.
-    "default": DemoSize(16, 8, 10_000, 30, 10),
-    # The synthetic indoor benchmark (benchmarks/bench_ablation.py): the demo's 16 training
-    # rooms, with a stage 1 long enough to converge (stage 2's self-training needs it), scored on
-    # 32 validation rooms (~22 minutes on 2 cores). On 8 rooms, as the demo, a step between two
-    # rows moved by up to 2.4 mIoU against the same models on 32 rooms: whole classes of a
-    # room flip between confusable names (floor / picture).
+    "smoke": DemoSize(4, 2, 4000, 2, 1, num_frames=6, overrides=(*DEMO_NETWORK, *DEMO_SCHEDULE)),
+    # Under 10 minutes on 2 cores (the stage-1 rows side by side): more rooms and fewer epochs
+    # (the same optimiser steps) generalise better than more epochs on fewer rooms.
+    "default": DemoSize(32, 8, 10_000, 15, 5, overrides=DEMO_SCHEDULE),
+    # The synthetic indoor benchmark (benchmarks/bench_ablation.py): 16 training rooms and the
+    # packaged config's schedule and augmentation, with a stage 1 long enough to converge (stage
+    # 2's self-training needs it), scored on 32 validation rooms (~22 minutes on 2 cores). On 8
+    # rooms, as the demo, a step between two rows moved by up to 2.4 mIoU against the same
+    # models on 32 rooms: whole classes of a room flip between confusable names (floor / picture).
     "benchmark": DemoSize(16, 32, 10_000, 80, 20),
     "large": DemoSize(48, 12, 20_000, 40, 20),
 }
