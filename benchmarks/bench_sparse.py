@@ -2,6 +2,7 @@
 
     python benchmarks/bench_sparse.py [--sizes 30000,100000] [--repeats 3] [--no-spconv]
                                       [--backend auto|grouped|loop|stacked]
+                                      [--allocator ggsd|system]
 
 Each (size, engine) case runs in a fresh subprocess so that its peak RSS is its own. The scene is
 a seeded box room (``ggsd.synthetic.rooms.box_room_cloud``: floor, four walls, two boxes) sampled
@@ -12,6 +13,11 @@ voxel count.
 ``auto`` = the device's default, on a CPU ``stacked`` = output rows grouped by their set of
 offsets, one gather and one deep matmul per chunk of rows; ``grouped`` = offsets grouped by pair
 count, one gather/bmm/scatter per group; ``loop`` = one of each per kernel offset).
+
+``--allocator``: ``ggsd`` (default) runs each case as ggsd's own processes run
+(``ggsd.allocator.retain_freed_memory``: large blocks from the heap, freed memory reused by the
+next step instead of being returned and faulted in again); ``system`` keeps the C library's
+defaults, as a user's own script that does not call it.
 
 Columns: ``maps`` = building every kernel map of the network (Rust, ``SparseTensor.precompute``);
 ``fwd`` / ``fwd+bwd`` = best wall time of the network over the repeats (the machine may be
@@ -284,8 +290,9 @@ def case_spconv(voxels: int, repeats: int) -> dict:
     return result
 
 
-def run_child(args: list[str], repeats: int, backend: str) -> dict:
+def run_child(args: list[str], repeats: int, backend: str, allocator: str) -> dict:
     command = [sys.executable, __file__, "--repeats", str(repeats), "--backend", backend]
+    command += ["--allocator", allocator]
     out = subprocess.run([*command, "--child", *args], capture_output=True, text=True, check=False)
     if out.returncode:
         raise RuntimeError(f"case {args} failed:\n{out.stderr[-2000:]}")
@@ -298,9 +305,15 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-spconv", action="store_true")
     parser.add_argument("--backend", default="auto", choices=("auto", "grouped", "loop", "stacked"))
+    parser.add_argument("--allocator", default="ggsd", choices=("ggsd", "system"))
     parser.add_argument("--child", nargs="*")
     args = parser.parse_args()
     if args.child:
+        if args.allocator == "ggsd":
+            from ggsd.allocator import retain_freed_memory
+
+            if not retain_freed_memory():
+                raise RuntimeError("--allocator ggsd: not in effect here (GGSD_MALLOC, no glibc)")
         kind, voxels, threads = args.child[0], int(args.child[1]), int(args.child[2])
         if kind == "ggsd":
             result = case_ggsd(voxels, args.repeats, threads, True, args.backend)
@@ -319,7 +332,7 @@ def main() -> int:
         f"MinkUNet18A (3 → 512), 2 cm voxels, CPU, torch {torch.__version__}, "
         f"{threads} threads (GGSD_NUM_THREADS={os.environ.get('GGSD_NUM_THREADS', 'all')}), "
         f"best of {args.repeats}, load average {os.getloadavg()[0]:.1f}, "
-        f"sparse conv backend {args.backend}"
+        f"sparse conv backend {args.backend}, allocator {args.allocator}"
     )
     header = (
         f"{'voxels':>7} {'thr':>3} {'maps s':>7} {'fwd s':>7} {'fwd GF/s':>8} "
@@ -331,7 +344,7 @@ def main() -> int:
     print("-" * len(header))
     for size in (int(s) for s in args.sizes.split(",")):
         for t in sorted({threads, 1}, reverse=True):
-            r = run_child(["ggsd", str(size), str(t)], args.repeats, args.backend)
+            r = run_child(["ggsd", str(size), str(t)], args.repeats, args.backend, args.allocator)
             gf = r["flops"] / 1e9
             fwd_gfs = gf / r["fwd_s"]
             mm_gfs = gf / r["mm_s"]
@@ -343,7 +356,7 @@ def main() -> int:
             dense_cols = f"{dense:6.0f} {fwd_gfs / dense:8.0%} {fb_dense}"
             sp = ""
             if t == 1 and have_spconv:
-                s = run_child(["spconv", str(size), "1"], args.repeats, args.backend)
+                s = run_child(["spconv", str(size), "1"], args.repeats, args.backend, args.allocator)
                 sp = f"{s['fwd_s']:12.3f} {s['fwd_peak_mb']:5.0f} {r['fwd_s'] / s['fwd_s']:11.2f}"
                 notes = (
                     f"spconv @ {s['voxels']} voxels: backward on CPU -> {s['backward']}; "

@@ -30,6 +30,7 @@ LAYER_OF = {
     "ggsd._types": "core",
     "ggsd._validate": "core",
     "ggsd.errors": "core",
+    "ggsd.allocator": "core",
     "ggsd.io": "core",
     "ggsd.config": "core",
     "ggsd.geom": "core",

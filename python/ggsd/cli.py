@@ -11,6 +11,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 import ggsd
+from ggsd.allocator import retain_freed_memory
 
 
 def _positive_int(text: str) -> int:
@@ -488,6 +489,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not hasattr(args, "run"):
         parser.print_help()
         return 2
+    # This process is ggsd's own: keep freed tensor memory for the next step (GGSD_MALLOC=system
+    # opts out; see ggsd.allocator).
+    retain_freed_memory()
     try:
         return int(args.run(args))
     except (ValueError, RuntimeError, OSError) as err:

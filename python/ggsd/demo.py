@@ -409,6 +409,9 @@ def end_with_parent(parent_pid: int, *, use_prctl: bool = True) -> None:
 def _train_worker(config: Config, threads: int, resume: bool) -> None:
     import torch
 
+    from ggsd.allocator import retain_freed_memory
+
+    retain_freed_memory()  # a spawned process: the CLI's setting is not inherited
     torch.set_num_threads(threads)
     train(config, resume=resume, progress=False)
 
