@@ -356,7 +356,9 @@ def main() -> int:
             dense_cols = f"{dense:6.0f} {fwd_gfs / dense:8.0%} {fb_dense}"
             sp = ""
             if t == 1 and have_spconv:
-                s = run_child(["spconv", str(size), "1"], args.repeats, args.backend, args.allocator)
+                s = run_child(
+                    ["spconv", str(size), "1"], args.repeats, args.backend, args.allocator
+                )
                 sp = f"{s['fwd_s']:12.3f} {s['fwd_peak_mb']:5.0f} {r['fwd_s'] / s['fwd_s']:11.2f}"
                 notes = (
                     f"spconv @ {s['voxels']} voxels: backward on CPU -> {s['backward']}; "
