@@ -410,6 +410,57 @@ def test_stacked_on_a_surface_with_the_default_constants():
     assert functional._stacked(functional._plan(k5), k5, False) is None  # above 3³: the loop
 
 
+@pytest.mark.parametrize("chunk", [1, 5000, 1 << 18])
+def test_stacked_sums_a_stem_kernel_densely(monkeypatch, chunk):
+    # The stem: 5³ offsets over 3 colour channels, whose input needs no gradient.
+    monkeypatch.setattr(functional, "_STACK_CHUNK", chunk)
+    room = box_room_cloud(20_000, size=(1.0, 0.8, 0.5), seed=5)
+    x = SparseTensor.from_points(room.points, voxel_size=0.02)
+    kmap = x.context.kernel_map(MapKey(1, 5))
+    plan = functional._plan(kmap)
+    table = functional._dense_table(plan, kmap, 3)
+    assert table is not None and table.shape == (kmap.num_out, 125)
+    assert functional._dense_table(plan, kmap, 3) is table  # built once per map
+    assert functional._dense_table(plan, kmap, 9) is None  # 125 · 9 > _MAX_DENSE_ROW: the loop
+    for k in (0, kmap.identity_offset, 77):
+        in_rows, out_rows = kmap.pairs(k)
+        want = torch.full((kmap.num_out,), kmap.num_in, dtype=torch.int64)
+        want[out_rows.long()] = in_rows.long()
+        assert torch.equal(table[:, k], want), k
+    used = []
+    for name in ("_sum_dense", "_weight_grad_dense", "_sum_loop", "_backward_loop"):
+        original = getattr(functional, name)
+        monkeypatch.setattr(
+            functional, name, lambda *a, _f=original, _n=name, **kw: used.append(_n) or _f(*a, **kw)
+        )
+    torch.manual_seed(11)
+    colors = torch.rand(kmap.num_in, 3, dtype=torch.float64)
+    weight = torch.randn(125, 3, 6, dtype=torch.float64, requires_grad=True)
+    out = sparse_conv(colors, weight, kmap, backend="stacked")
+    expected = reference_conv(colors, weight, kmap)
+    torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12)
+    grad = torch.randn_like(expected)
+    (got,) = torch.autograd.grad(out, (weight,), grad)
+    (want,) = torch.autograd.grad(expected, (weight,), grad)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert used == ["_sum_dense", "_weight_grad_dense"]
+    # An input that needs a gradient: the loop's backward, both gradients right.
+    used.clear()
+    features = colors.clone().requires_grad_(True)
+    out = sparse_conv(features, weight, kmap, backend="stacked")
+    got = torch.autograd.grad(out, (features, weight), grad)
+    want = torch.autograd.grad(reference_conv(features, weight, kmap), (features, weight), grad)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+    assert used == ["_sum_dense", "_backward_loop"]
+    # Under bfloat16 autocast: float32 accumulation, the operands' dtype out.
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = sparse_conv(colors.float(), weight.detach().float(), kmap, backend="stacked")
+    assert low.dtype == torch.bfloat16
+    scale = float(expected.detach().abs().max())
+    torch.testing.assert_close(low.double(), expected.detach(), rtol=0.02, atol=0.02 * scale)
+
+
 def test_stacked_under_autocast_bfloat16(rng, small_stacks):
     kmap = conv_maps(rng)["submanifold k3"]
     torch.manual_seed(9)

@@ -27,8 +27,11 @@ swapped):
     the stacked rows are put in place by one gather at the end. The backward pass does the same
     over the input side's patterns, where one gathered chunk of ``grad_out`` serves both the
     input gradient and the weight gradient of its p offsets. Rows of rare patterns go through
-    the loop's per-offset sums; a map with fewer than half its rows stacked, or a kernel above
-    3³, takes the loop.
+    the loop's per-offset sums; a map with fewer than half its rows stacked takes the loop. A
+    kernel above 3³ is not stacked: where its whole neighbourhood row is short (the stem's
+    5³ offsets × 3 colours) it is summed densely, every output row gathering all its offsets'
+    sources (an absent one reads an appended zero row) for one ``mm`` per chunk, and its weight
+    gradient likewise; other such kernels take the loop.
     On a CPU this moves far less memory than the loop (no per-offset scatter-add, a deep
     reduction per matmul) and is the faster (``benchmarks/bench_sparse.py --backend``).
 ``"loop"``
@@ -85,13 +88,19 @@ _MAX_GROUP_ROWS = 1 << 22
 # exactly it: a stack's fixed cost (a weight gather and two calls per chunk) then stays below what
 # it saves on its rows (one scatter-add per pair); rarer patterns are summed offset by offset.
 _MIN_STACK_ROWS = 64
-# Kernels above 3³ are summed offset by offset: a map's stacking table has num_dst × volume
-# entries, and for the 5³ stem's map (one layer, three input channels) building it costs more
-# than stacking saves in the training step that uses it.
+# Kernels above 3³ are not stacked: a map's stacking table has num_dst × volume entries, and for
+# the 5³ stem's map (one layer, three input channels) building the patterns costs more than
+# stacking saves in the training step that uses it (the dense sums below serve it instead).
 _MAX_STACK_VOLUME = 27
 # Elements of one gathered chunk of a stack (rows × p·C): 1 MiB of float32, so that the chunk
 # is still in the core's cache when the matmul (and, in the backward, the second one) reads it.
 _STACK_CHUNK = 1 << 18
+# A kernel above _MAX_STACK_VOLUME whose whole neighbourhood row (volume · C_in elements) is at
+# most this long is summed densely: every output row gathers all its offsets' sources (an
+# absent neighbour reads an appended zero row) and one matmul per chunk takes them all. For
+# the stem (5³ offsets, 3 colour channels: 375 elements) this is ~5× the pairs' work but one
+# gather and one mm per chunk instead of 124 small products scatter-added row by row.
+_MAX_DENSE_ROW = 1024
 
 _BACKENDS = ("auto", "grouped", "loop", "stacked", "triton")
 # What backend="auto" runs (set by use_implementation, for benchmarks comparing strategies);
@@ -189,6 +198,8 @@ class _Plan:
         groups: the grouped strategy's padded index tensors, built on first use.
         stackings: the stacked strategy's plans, by ``transpose`` (False: the sums into the
             outputs; True: into the inputs, for the input gradient), built on first use.
+        table: the dense sums' ``(num_out, volume)`` int64 source rows (``num_in``: none),
+            built on first use.
     """
 
     counts: tuple[int, ...]
@@ -196,6 +207,7 @@ class _Plan:
     params: tuple[float, int] = (0.0, 0)
     groups: Optional[list[_Group]] = field(default=None)
     stackings: dict[bool, _Stacking] = field(default_factory=dict)
+    table: Optional[torch.Tensor] = None
 
 
 # id(kmap) → plan; an entry is dropped when its map is garbage-collected (weakref.finalize), so a
@@ -362,6 +374,25 @@ def _stacked(plan: _Plan, kmap: TorchKernelMap, transpose: bool) -> Optional[_St
         return None
     stacking = _stacking(plan, kmap, transpose)
     return stacking if stacking.mostly_stacked else None
+
+
+def _dense_table(plan: _Plan, kmap: TorchKernelMap, c_in: int) -> Optional[torch.Tensor]:
+    """The source-row table the stacked strategy sums densely over, or None (not such a kernel).
+
+    ``table[o, k]`` is the input row that offset ``k`` pairs with output ``o``, ``num_in`` where
+    none does (the zero row appended to the source).
+    """
+    if kmap.volume <= _MAX_STACK_VOLUME or kmap.volume * c_in > _MAX_DENSE_ROW:
+        return None
+    if plan.table is None:
+        device = kmap.in_rows.device
+        by_offset = torch.full((kmap.volume, kmap.num_out), kmap.num_in, device=device)
+        for k, in_rows, out_rows in plan.pairs:
+            by_offset[k, out_rows.long()] = in_rows.long()
+        if kmap.identity_offset >= 0:
+            by_offset[kmap.identity_offset] = torch.arange(kmap.num_in, device=device)
+        plan.table = by_offset.t().contiguous()
+    return plan.table
 
 
 def _build_stacking(
@@ -635,6 +666,47 @@ def _sum_stacked(
     return out
 
 
+def _sum_dense(source: torch.Tensor, weight: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """``out[o] = Σ_k padded[table[o, k]] @ W[k]``: chunks of whole neighbourhoods, one mm each.
+
+    Returns the (num_out, C_out) accumulator.
+    """
+    volume, c_in, c_out = weight.shape
+    acc = _accumulator_dtype(source.dtype)
+    padded = _with_zero_row(source)
+    w = weight.reshape(volume * c_in, c_out)
+    out = source.new_empty((table.shape[0], c_out), dtype=acc)
+    scratch = _Scratch(source.device, 0, _STACK_CHUNK)
+    step = max(1, _STACK_CHUNK // (volume * c_in))
+    for a in range(0, table.shape[0], step):
+        b = min(table.shape[0], a + step)
+        gathered = scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1)
+        _mm_into(out[a:b], gathered, w)
+    return out
+
+
+def _weight_grad_dense(
+    features: torch.Tensor, grad_out: torch.Tensor, weight: torch.Tensor, table: torch.Tensor
+) -> torch.Tensor:
+    """``grad_W[k] = Σ_o padded[table[o, k]]ᵀ grad_out[o]`` (absent pairs add the zero row's 0)."""
+    volume, c_in, c_out = weight.shape
+    acc = _accumulator_dtype(grad_out.dtype)
+    padded = _with_zero_row(features)
+    scratch = _Scratch(features.device, 0, _STACK_CHUNK)
+    block: Optional[torch.Tensor] = None
+    step = max(1, _STACK_CHUNK // (volume * c_in))
+    for a in range(0, table.shape[0], step):
+        b = min(table.shape[0], a + step)
+        gathered = scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1).t()
+        if block is None:
+            block = _matmul(gathered, grad_out[a:b], acc)
+        else:
+            _add_mm(block, gathered, grad_out[a:b])
+    if block is None:
+        return weight.new_zeros(weight.shape)
+    return block.view(volume, c_in, c_out).to(weight.dtype)
+
+
 def _backward_stacked(
     features: torch.Tensor,
     grad_out: torch.Tensor,
@@ -768,8 +840,11 @@ def _apply(
         out = _sum_loop(source, weight, kmap, plan, rows, transpose)
     elif strategy == "stacked":
         stacking = _stacked(plan, kmap, transpose)
+        table = None if transpose else _dense_table(plan, kmap, source.shape[1])
         if stacking is not None:
             out = _sum_stacked(source, weight, stacking, transpose)
+        elif table is not None:
+            out = _sum_dense(source, weight, table)
         else:
             out = _sum_loop(source, weight, kmap, plan, rows, transpose)
     else:
@@ -819,6 +894,12 @@ class _SparseConv(torch.autograd.Function):
                 features, grad_out, weight, stacking, *ctx.needs_input_grad[:2]
             )
             return grad_in, grad_w, None, None, None
+        table = _dense_table(ctx.plan, kmap, features.shape[1]) if stacking is None else None
+        if ctx.strategy == "stacked" and table is not None and not ctx.needs_input_grad[0]:
+            # The stem's case: its input (colours) needs no gradient; an input gradient through
+            # a dense kernel takes the loop below (a scatter of every padded pair).
+            grad_w = _weight_grad_dense(features, grad_out, weight, table)
+            return None, grad_w, None, None, None
         if ctx.strategy in ("loop", "stacked"):
             grad_in, grad_w = _backward_loop(
                 features, grad_out, weight, kmap, ctx.plan, *ctx.needs_input_grad[:2]
