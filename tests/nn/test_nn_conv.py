@@ -801,3 +801,21 @@ def test_cuda_backends_match_the_loop(rng, backend):
                 for _ in range(2)
             ]
             assert torch.equal(runs[0], runs[1]), name
+
+
+@pytest.mark.parametrize("backend", ["grouped", "loop", "stacked"])
+def test_backward_of_a_row_strided_gradient(rng, backend):
+    # The gradient of one part of a concatenation arrives as a view with a row stride of the
+    # whole: every strategy must read it as the values it holds.
+    kmap = conv_maps(rng)["submanifold k3"]
+    torch.manual_seed(12)
+    features = torch.randn(kmap.num_in, 4, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(kmap.volume, 4, 3, dtype=torch.float64, requires_grad=True)
+    other = torch.randn(kmap.num_out, 5, dtype=torch.float64)
+    out = torch.cat([sparse_conv(features, weight, kmap, backend=backend), other], dim=1)
+    expected = torch.cat([reference_conv(features, weight, kmap), other], dim=1)
+    grad = torch.randn_like(expected)
+    got = torch.autograd.grad(out, (features, weight), grad)
+    want = torch.autograd.grad(expected, (features, weight), grad)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)

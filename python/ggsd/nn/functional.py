@@ -309,6 +309,28 @@ class _Stack:
     offsets: torch.Tensor
     start: int
     sources: torch.Tensor
+    _chunks: dict[int, list[tuple[int, int, torch.Tensor, torch.Tensor]]] = field(
+        default_factory=dict, compare=False, repr=False
+    )
+
+    def chunks(
+        self, step: int, order: torch.Tensor
+    ) -> list[tuple[int, int, torch.Tensor, torch.Tensor]]:
+        """``(a, b, sources[a:b].view(-1), order[start + a : start + b])`` per ``step`` rows.
+
+        ``order`` is its stacking's. Cached per step (a map serves several layers of the same
+        widths, every training step), so the sums' loops slice nothing; a mirrored stack shares
+        its twin's (the same sources and rows).
+        """
+        found = self._chunks.get(step)
+        if found is None:
+            n, start = self.sources.shape[0], self.start
+            bounds = [(a, min(n, a + step)) for a in range(0, n, step)]
+            found = [
+                (a, b, self.sources[a:b].view(-1), order[start + a : start + b]) for a, b in bounds
+            ]
+            self._chunks[step] = found
+        return found
 
 
 @dataclass(frozen=True)
@@ -652,13 +674,11 @@ def _sum_stacked(
     stacked = source.new_empty((num_dst, c_out), dtype=acc)
     scratch = _Scratch(source.device, _max_rows(stacking.pairs), _STACK_CHUNK)
     for stack in stacking.stacks:
-        n, p = stack.sources.shape
+        p, start = stack.sources.shape[1], stack.start
         w = oriented.index_select(0, stack.offsets).reshape(p * c_in, c_out)
-        step = max(1, _STACK_CHUNK // (p * c_in))
-        for a in range(0, n, step):
-            b = min(n, a + step)
-            gathered = scratch.gather(0, source, stack.sources[a:b].view(-1))
-            _mm_into(stacked[stack.start + a : stack.start + b], gathered.view(b - a, -1), w)
+        for a, b, sources, _ in stack.chunks(max(1, _STACK_CHUNK // (p * c_in)), stacking.order):
+            gathered = scratch.gather(0, source, sources)
+            _mm_into(stacked[start + a : start + b], gathered.view(b - a, -1), w)
     stacked[stacking.rest :].zero_()
     out = stacked.index_select(0, stacking.position)
     for k, src, dst in stacking.pairs:
@@ -729,18 +749,16 @@ def _backward_stacked(
     grad_w = weight.new_zeros(weight.shape, dtype=acc) if need_weight else None
     scratch = _Scratch(grad_out.device, _max_rows(stacking.pairs), _STACK_CHUNK)
     for stack in stacking.stacks:
-        n, p = stack.sources.shape
-        rows = stacking.order[stack.start : stack.start + n]
+        p, start = stack.sources.shape[1], stack.start
         w = transposed.index_select(0, stack.offsets).reshape(p * c_out, c_in)
         block: Optional[torch.Tensor] = None
         step = max(1, _STACK_CHUNK // (p * c_out))
-        for a in range(0, n, step):
-            b = min(n, a + step)
-            gathered = scratch.gather(0, grad_out, stack.sources[a:b].view(-1)).view(b - a, -1)
+        for a, b, sources, rows in stack.chunks(step, stacking.order):
+            gathered = scratch.gather(0, grad_out, sources).view(b - a, -1)
             if stacked is not None:
-                _mm_into(stacked[stack.start + a : stack.start + b], gathered, w)
+                _mm_into(stacked[start + a : start + b], gathered, w)
             if grad_w is not None:
-                x = scratch.gather(1, features, rows[a:b]).t()
+                x = scratch.gather(1, features, rows).t()
                 if block is None:
                     block = _matmul(x, gathered, acc)
                 else:
@@ -886,7 +904,11 @@ class _SparseConv(torch.autograd.Function):
     def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[Any, ...]:
         features, weight = ctx.saved_tensors
         kmap: TorchKernelMap = ctx.kmap
-        grad_out = grad_out.contiguous().to(features.dtype)
+        grad_out = grad_out.to(features.dtype)
+        if grad_out.stride(-1) != 1 or ctx.strategy not in ("loop", "stacked"):
+            # The loop and stacked sums gather and multiply a row-strided view (the gradient of
+            # one part of a concatenation) as it is; the Triton kernels assume packed rows.
+            grad_out = grad_out.contiguous()
         grad_in = grad_w = None
         stacking = _stacked(ctx.plan, kmap, True) if ctx.strategy == "stacked" else None
         if stacking is not None:
