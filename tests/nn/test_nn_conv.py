@@ -424,8 +424,8 @@ def test_stacked_sums_a_stem_kernel_densely(monkeypatch, chunk):
     assert functional._dense_table(plan, kmap, 9) is None  # 125 · 9 > _MAX_DENSE_ROW: the loop
     for k in (0, kmap.identity_offset, 77):
         in_rows, out_rows = kmap.pairs(k)
-        want = torch.full((kmap.num_out,), kmap.num_in, dtype=torch.int64)
-        want[out_rows.long()] = in_rows.long()
+        want = torch.full((kmap.num_out,), kmap.num_in, dtype=torch.int32)
+        want[out_rows.long()] = in_rows.int()
         assert torch.equal(table[:, k], want), k
     used = []
     for name in ("_sum_dense", "_weight_grad_dense", "_sum_loop", "_backward_loop"):

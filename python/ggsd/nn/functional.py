@@ -198,7 +198,7 @@ class _Plan:
         groups: the grouped strategy's padded index tensors, built on first use.
         stackings: the stacked strategy's plans, by ``transpose`` (False: the sums into the
             outputs; True: into the inputs, for the input gradient), built on first use.
-        table: the dense sums' ``(num_out, volume)`` int64 source rows (``num_in``: none),
+        table: the dense sums' ``(num_out, volume)`` int32 source rows (``num_in``: none),
             built on first use.
     """
 
@@ -407,13 +407,18 @@ def _dense_table(plan: _Plan, kmap: TorchKernelMap, c_in: int) -> Optional[torch
     if kmap.volume <= _MAX_STACK_VOLUME or kmap.volume * c_in > _MAX_DENSE_ROW:
         return None
     if plan.table is None:
+        # int32 (the maps' row dtype; index_select takes it): 15 MB for a 30k-site stem map.
         device = kmap.in_rows.device
-        by_offset = torch.full((kmap.volume, kmap.num_out), kmap.num_in, device=device)
+        table = torch.full(
+            (kmap.num_out, kmap.volume), kmap.num_in, dtype=torch.int32, device=device
+        )
         for k, in_rows, out_rows in plan.pairs:
-            by_offset[k, out_rows.long()] = in_rows.long()
+            table[out_rows, k] = in_rows.int()
         if kmap.identity_offset >= 0:
-            by_offset[kmap.identity_offset] = torch.arange(kmap.num_in, device=device)
-        plan.table = by_offset.t().contiguous()
+            table[:, kmap.identity_offset] = torch.arange(
+                kmap.num_in, dtype=torch.int32, device=device
+            )
+        plan.table = table
     return plan.table
 
 
