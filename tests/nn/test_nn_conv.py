@@ -819,3 +819,24 @@ def test_backward_of_a_row_strided_gradient(rng, backend):
     want = torch.autograd.grad(expected, (features, weight), grad)
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+
+
+def test_dense_sums_of_sparse_and_empty_stem_maps():
+    # A 5³ map (no identity offset) with a few pairs, none, and no rows at all: the dense sums
+    # and their weight gradient against the reference, every output row's absent offsets read
+    # the zero row.
+    torch.manual_seed(13)
+    pairs = [[] for _ in range(125)]
+    pairs[3], pairs[64], pairs[124] = [(0, 1), (2, 0)], [(1, 1)], [(2, 2), (0, 0)]
+    maps = {"few": hand_map(pairs, 3, 4), "none": hand_map([[]] * 125, 3, 4)}
+    maps["no rows"] = hand_map([[]] * 125, 0, 0)
+    for name, kmap in maps.items():
+        assert functional._dense_table(functional._plan(kmap), kmap, 3) is not None, name
+        colors = torch.rand(kmap.num_in, 3, dtype=torch.float64)
+        weight = torch.randn(125, 3, 2, dtype=torch.float64, requires_grad=True)
+        out = sparse_conv(colors, weight, kmap, backend="stacked")
+        expected = reference_conv(colors, weight, kmap)
+        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=name)
+        (got,) = torch.autograd.grad(out.sum(), (weight,))
+        (want,) = torch.autograd.grad(expected.sum(), (weight,))
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12, msg=name)
