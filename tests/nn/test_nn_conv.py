@@ -249,6 +249,19 @@ def reference_conv(features, weight, kmap):
     return out
 
 
+def assert_matches_reference(features, weight, kmap, backend, msg=None):
+    """``sparse_conv`` on ``backend`` equals the per-offset loop, its output and the gradients
+    of ``out.square().sum()`` with respect to ``features`` and ``weight``, to 1e-12."""
+    out = sparse_conv(features, weight, kmap, backend=backend)
+    expected = reference_conv(features, weight, kmap)
+    torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=msg)
+    got = torch.autograd.grad(out.square().sum(), (features, weight))
+    want = torch.autograd.grad(expected.square().sum(), (features, weight))
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=msg)
+    return want
+
+
 def conv_maps(rng):
     """Maps of every convolution type on one small random cloud: name → map."""
     coords = random_sites(rng, 300, 7, 2)
@@ -313,13 +326,7 @@ def test_grouped_with_many_small_groups(rng, small_groups):
         assert sorted(k for g in groups for k in g.offsets) == [k for k, _, _ in plan.pairs]
         features = torch.randn(kmap.num_in, 2, dtype=torch.float64, requires_grad=True)
         weight = torch.randn(kmap.volume, 2, 5, dtype=torch.float64, requires_grad=True)
-        out = sparse_conv(features, weight, kmap, backend="grouped")
-        expected = reference_conv(features, weight, kmap)
-        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=name)
-        got = torch.autograd.grad(out.square().sum(), (features, weight))
-        want = torch.autograd.grad(expected.square().sum(), (features, weight))
-        for g, w in zip(got, want):
-            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
+        assert_matches_reference(features, weight, kmap, "grouped", msg=name)
 
 
 def stacked_pairs(stacking):
@@ -370,13 +377,7 @@ def test_stacked_equals_reference(rng, small_stacks, transposed_map):
             kmap = kmap.transposed() if not kmap.symmetric else kmap
         features = torch.randn(kmap.num_in, 3, dtype=torch.float64, requires_grad=True)
         weight = torch.randn(kmap.volume, 3, 4, dtype=torch.float64, requires_grad=True)
-        out = sparse_conv(features, weight, kmap, backend="stacked")
-        expected = reference_conv(features, weight, kmap)
-        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12, msg=name)
-        got = torch.autograd.grad(out.square().sum(), (features, weight))
-        want = torch.autograd.grad(expected.square().sum(), (features, weight))
-        for g, w in zip(got, want):
-            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
+        want = assert_matches_reference(features, weight, kmap, "stacked", msg=name)
         # Only one of the gradients asked for (the first layer's input needs none).
         (grad_w,) = torch.autograd.grad(
             sparse_conv(features.detach(), weight, kmap, backend="stacked").square().sum(),
@@ -399,13 +400,7 @@ def test_stacked_on_a_surface_with_the_default_constants():
             assert stacking is not None and stacking.stacks, (key, transpose)
         features = torch.randn(kmap.num_in, 5, dtype=torch.float64, requires_grad=True)
         weight = torch.randn(kmap.volume, 5, 3, dtype=torch.float64, requires_grad=True)
-        out = sparse_conv(features, weight, kmap, backend="stacked")
-        expected = reference_conv(features, weight, kmap)
-        torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12)
-        got = torch.autograd.grad(out.square().sum(), (features, weight))
-        want = torch.autograd.grad(expected.square().sum(), (features, weight))
-        for g, w in zip(got, want):
-            torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+        assert_matches_reference(features, weight, kmap, "stacked", msg=str(key))
     k5 = x.context.kernel_map(MapKey(1, 5))
     assert functional._stacked(functional._plan(k5), k5, False) is None  # above 3³: the loop
 

@@ -691,21 +691,32 @@ def _sum_stacked(
     return out
 
 
+def _dense_chunks(
+    source: torch.Tensor, table: torch.Tensor
+) -> Iterator[tuple[int, int, torch.Tensor]]:
+    """``(a, b, G)``: ``G[r] = padded[table[a + r]]`` laid side by side, ``(b - a, volume · C)``.
+
+    ``padded`` is ``source`` with a zero row appended (what absent pairs read). ``G`` lives in
+    one scratch buffer: valid until the next chunk.
+    """
+    padded = _with_zero_row(source)
+    scratch = _Scratch(source.device, 0, _STACK_CHUNK)
+    rows = table.shape[0]
+    step = max(1, _STACK_CHUNK // (table.shape[1] * source.shape[1]))
+    for a in range(0, rows, step):
+        b = min(rows, a + step)
+        yield a, b, scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1)
+
+
 def _sum_dense(source: torch.Tensor, weight: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     """``out[o] = Σ_k padded[table[o, k]] @ W[k]``: chunks of whole neighbourhoods, one mm each.
 
     Returns the (num_out, C_out) accumulator.
     """
     volume, c_in, c_out = weight.shape
-    acc = _accumulator_dtype(source.dtype)
-    padded = _with_zero_row(source)
     w = weight.reshape(volume * c_in, c_out)
-    out = source.new_empty((table.shape[0], c_out), dtype=acc)
-    scratch = _Scratch(source.device, 0, _STACK_CHUNK)
-    step = max(1, _STACK_CHUNK // (volume * c_in))
-    for a in range(0, table.shape[0], step):
-        b = min(table.shape[0], a + step)
-        gathered = scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1)
+    out = source.new_empty((table.shape[0], c_out), dtype=_accumulator_dtype(source.dtype))
+    for a, b, gathered in _dense_chunks(source, table):
         _mm_into(out[a:b], gathered, w)
     return out
 
@@ -714,22 +725,16 @@ def _weight_grad_dense(
     features: torch.Tensor, grad_out: torch.Tensor, weight: torch.Tensor, table: torch.Tensor
 ) -> torch.Tensor:
     """``grad_W[k] = Σ_o padded[table[o, k]]ᵀ grad_out[o]`` (absent pairs add the zero row's 0)."""
-    volume, c_in, c_out = weight.shape
     acc = _accumulator_dtype(grad_out.dtype)
-    padded = _with_zero_row(features)
-    scratch = _Scratch(features.device, 0, _STACK_CHUNK)
     block: Optional[torch.Tensor] = None
-    step = max(1, _STACK_CHUNK // (volume * c_in))
-    for a in range(0, table.shape[0], step):
-        b = min(table.shape[0], a + step)
-        gathered = scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1).t()
+    for a, b, gathered in _dense_chunks(features, table):
         if block is None:
-            block = _matmul(gathered, grad_out[a:b], acc)
+            block = _matmul(gathered.t(), grad_out[a:b], acc)
         else:
-            _add_mm(block, gathered, grad_out[a:b])
+            _add_mm(block, gathered.t(), grad_out[a:b])
     if block is None:
         return weight.new_zeros(weight.shape)
-    return block.view(volume, c_in, c_out).to(weight.dtype)
+    return block.view(weight.shape).to(weight.dtype)
 
 
 def _backward_stacked(
@@ -921,8 +926,9 @@ class _SparseConv(torch.autograd.Function):
                 features, grad_out, weight, stacking, *ctx.needs_input_grad[:2]
             )
             return grad_in, grad_w, None, None, None
-        table = _dense_table(ctx.plan, kmap, features.shape[1]) if stacking is None else None
-        if ctx.strategy == "stacked" and table is not None and not ctx.needs_input_grad[0]:
+        stacked = ctx.strategy == "stacked"
+        table = _dense_table(ctx.plan, kmap, features.shape[1]) if stacked else None
+        if table is not None and not ctx.needs_input_grad[0]:
             # The stem's case: its input (colours) needs no gradient; an input gradient through
             # a dense kernel takes the loop below (a scatter of every padded pair).
             grad_w = _weight_grad_dense(features, grad_out, weight, table)
