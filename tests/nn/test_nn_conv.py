@@ -299,6 +299,21 @@ def small_stacks(request, monkeypatch):
     monkeypatch.setattr(functional, "_MAX_STACK_VOLUME", 125)
 
 
+@pytest.fixture(params=[False, True], ids=["exact", "padded-parallel"])
+def any_stacks(request, small_stacks, monkeypatch):
+    """small_stacks, and with ``True`` the large-map paths on these small maps too: padded
+    stacks and parallel chunks on every map side, two threads. Yields that flag."""
+    if not request.param:
+        yield False
+        return
+    monkeypatch.setattr(functional, "_MIN_PADDED_ROWS", 1)
+    monkeypatch.setattr(functional, "_MIN_PARALLEL_ROWS", 1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield True
+    torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("deterministic", [False, True])
 @pytest.mark.parametrize("backend", ["grouped", "loop", "stacked"])
 def test_backends_equal_reference(rng, backend, deterministic):
@@ -334,14 +349,24 @@ def stacked_pairs(stacking):
     triples = []
     for stack in stacking.stacks:
         rows = stacking.order[stack.start : stack.start + stack.sources.shape[0]]
+        real = torch.ones(stack.sources.numel(), dtype=torch.bool)
+        if stack.padding is not None:
+            assert torch.equal(
+                stack.sources.view(-1)[stack.padding], torch.zeros_like(stack.padding)
+            )
+            real[stack.padding] = False
+        real = real.view(stack.sources.shape)
         for j, k in enumerate(stack.offsets.tolist()):
-            triples += [(k, s, d) for s, d in zip(stack.sources[:, j].tolist(), rows.tolist())]
+            kept = real[:, j]
+            sources, dst = stack.sources[kept, j].tolist(), rows[kept].tolist()
+            triples += [(k, s, d) for s, d in zip(sources, dst)]
     for k, src, dst in stacking.pairs:
         triples += [(k, s, d) for s, d in zip(src.tolist(), dst.tolist())]
     return triples
 
 
-def test_stacking_covers_every_pair_once(rng, small_stacks):
+def test_stacking_covers_every_pair_once(rng, any_stacks):
+    padded = 0
     for name, kmap in conv_maps(rng).items():
         plan = functional._plan(kmap)
         for transpose in (False, True):
@@ -364,13 +389,31 @@ def test_stacking_covers_every_pair_once(rng, small_stacks):
                 assert stack.sources.shape[0] >= functional._MIN_STACK_ROWS
                 assert len(set(stack.offsets.tolist())) == stack.offsets.numel()
                 end += stack.sources.shape[0]
+                if stack.padding is not None:
+                    # A row's padding entries: at most _MAX_STACK_PADDING of its own pairs.
+                    is_pad = torch.zeros(stack.sources.numel(), dtype=torch.bool)
+                    is_pad[stack.padding] = True
+                    pads = is_pad.view(stack.sources.shape).sum(1)
+                    real = stack.offsets.numel() - pads
+                    assert bool((pads <= functional._MAX_STACK_PADDING * real).all()), name
+                    padded += int(pads.sum())
             assert stacking.rest == end
-            if name == "submanifold k3" and functional._MIN_STACK_ROWS == 2:
+            if name == "submanifold k3" and functional._MIN_STACK_ROWS == 2 and not any_stacks:
                 assert stacking.stacks and stacking.pairs  # both paths run below
+    assert bool(padded) == any_stacks  # padding on the large-map path only
 
 
 @pytest.mark.parametrize("transposed_map", [False, True])
-def test_stacked_equals_reference(rng, small_stacks, transposed_map):
+def test_stacked_equals_reference(rng, any_stacks, transposed_map, monkeypatch):
+    parts = []
+    run_parts = functional.cpu_threads.run_parts
+
+    def spy(fn, items):
+        results = run_parts(fn, items)
+        parts.append(len(results))
+        return results
+
+    monkeypatch.setattr(functional.cpu_threads, "run_parts", spy)
     torch.manual_seed(7)
     for name, kmap in conv_maps(rng).items():
         if transposed_map:  # the adjoint: a non-symmetric map of another shape
@@ -384,6 +427,9 @@ def test_stacked_equals_reference(rng, small_stacks, transposed_map):
             (weight,),
         )
         torch.testing.assert_close(grad_w, want[1], rtol=1e-12, atol=1e-12, msg=name)
+    # The large-map path splits the chunks in two parts, where an OpenMP runtime runs them.
+    two = any_stacks and functional.cpu_threads.parallel_parts(2) == 2
+    assert (2 in parts) == two
 
 
 def test_stacked_on_a_surface_with_the_default_constants():
@@ -405,10 +451,13 @@ def test_stacked_on_a_surface_with_the_default_constants():
     assert functional._stacked(functional._plan(k5), k5, False) is None  # above 3³: the loop
 
 
+@pytest.mark.parametrize("parallel_rows", [1, 1 << 30])
 @pytest.mark.parametrize("chunk", [1, 5000, 1 << 18])
-def test_stacked_sums_a_stem_kernel_densely(monkeypatch, chunk):
-    # The stem: 5³ offsets over 3 colour channels, whose input needs no gradient.
+def test_stacked_sums_a_stem_kernel_densely(monkeypatch, chunk, parallel_rows):
+    # The stem: 5³ offsets over 3 colour channels, whose input needs no gradient; its chunks
+    # in parallel parts (rows >= 1) or one after another.
     monkeypatch.setattr(functional, "_STACK_CHUNK", chunk)
+    monkeypatch.setattr(functional, "_MIN_PARALLEL_ROWS", parallel_rows)
     room = box_room_cloud(20_000, size=(1.0, 0.8, 0.5), seed=5)
     x = SparseTensor.from_points(room.points, voxel_size=0.02)
     kmap = x.context.kernel_map(MapKey(1, 5))
@@ -475,7 +524,7 @@ def test_stacked_under_autocast_bfloat16(rng, small_stacks):
         torch.testing.assert_close(g, w, rtol=0.05, atol=0.05 * float(w.abs().max()))
 
 
-def test_stacked_float32_is_deterministic_and_close_to_the_loop(rng, small_stacks):
+def test_stacked_float32_is_deterministic_and_close_to_the_loop(rng, any_stacks):
     kmap = conv_maps(rng)["submanifold k3"]
     torch.manual_seed(8)
     features = torch.randn(kmap.num_in, 16, requires_grad=True)

@@ -27,7 +27,11 @@ swapped):
     the stacked rows are put in place by one gather at the end. The backward pass does the same
     over the input side's patterns, where one gathered chunk of ``grad_out`` serves both the
     input gradient and the weight gradient of its p offsets. Rows of rare patterns go through
-    the loop's per-offset sums; a map with fewer than half its rows stacked takes the loop. A
+    the loop's per-offset sums; a map with fewer than half its rows stacked takes the loop. On
+    a large map (``_MIN_PADDED_ROWS``) a row of a rare pattern joins a stack whose offsets
+    contain its own, its missing offsets gathering zeros, and the chunks of a large map side
+    (``_MIN_PARALLEL_ROWS``) run on the CPU's threads side by side, one chunk per thread at a
+    time (:mod:`ggsd.nn.cpu_threads`), instead of each chunk split across the threads. A
     kernel above 3³ is not stacked: where its whole neighbourhood row is short (the stem's
     5³ offsets × 3 colours) it is summed densely, every output row gathering all its offsets'
     sources (an absent one reads an appended zero row) for one ``mm`` per chunk, and its weight
@@ -59,20 +63,24 @@ destination row occurs at most once (a kernel map pairs an output site with at m
 site per offset, and vice versa), so every launch is collision-free and the offsets add in a
 fixed order — bitwise reproducible. The loop strategy is deterministic by the same argument,
 and so is the stacked one (its matmuls sum inside one call; its remaining scatters are the
-loop's and one collision-free ``index_add_`` per stack into the weight gradient). The stacked
-strategy adds in another order than the loop: their results agree to rounding, not bitwise.
+loop's and one collision-free ``index_add_`` per stack into the weight gradient). On a CPU the
+stacked weight gradient of a map side run in parallel parts is summed part by part, in part
+order, and which part takes a chunk depends only on the thread count: reproducible at a fixed
+thread count, not across thread counts. The stacked strategy adds in another order than the
+loop: their results agree to rounding, not bitwise.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import weakref
 from dataclasses import dataclass, field, replace
-from typing import Any, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 import torch
 
-from ggsd.nn import triton_conv
+from ggsd.nn import cpu_threads, triton_conv
 from ggsd.nn.sparse_tensor import TorchKernelMap
 
 # A group of offsets is padded to its largest pair count P_max; an offset joins a group only if
@@ -92,6 +100,20 @@ _MIN_STACK_ROWS = 64
 # the 5³ stem's map (one layer, three input channels) building the patterns costs more than
 # stacking saves in the training step that uses it (the dense sums below serve it instead).
 _MAX_STACK_VOLUME = 27
+# On a map side of at least _MIN_PADDED_ROWS rows, a row whose offsets are a subset of a
+# stack's joins it when that pads at most _MAX_STACK_PADDING of its own pairs (the missing
+# offsets gather zeros): the stacks then take nearly every row, and the offset-by-offset rest
+# (one thread) nearly none. The stacks are chosen greedily, each the pattern whose joiners have
+# the most real pairs less _PADDING_COST per padding entry. On smaller maps the padding's extra
+# work costs more than the rest it saves, and there exact patterns only are stacked.
+_MIN_PADDED_ROWS = 16384
+_MAX_STACK_PADDING = 0.34
+_PADDING_COST = 2.0
+# A map side of at least this many rows sums its stacks' chunks on all the CPU's threads side
+# by side, each chunk single-threaded (:mod:`ggsd.nn.cpu_threads`); a smaller one has too few
+# chunks per thread to win over the threads' handoffs of the GIL, and runs its chunks one after
+# another, each on all threads.
+_MIN_PARALLEL_ROWS = 16384
 # Elements of one gathered chunk of a stack (rows × p·C): 1 MiB of float32, so that the chunk
 # is still in the core's cache when the matmul (and, in the backward, the second one) reads it.
 _STACK_CHUNK = 1 << 18
@@ -303,34 +325,62 @@ class _Stack:
         offsets: (p,) int64 kernel offsets of the columns of ``sources``.
         start: position of the stack's first row in :attr:`_Stacking.order`.
         sources: (n, p) int64; ``sources[r, j]`` is the source row that offset ``offsets[j]``
-            pairs with the destination row ``order[start + r]``.
+            pairs with the destination row ``order[start + r]`` (0 where it pairs with none:
+            a padding entry).
+        padding: int64 positions in ``sources.view(-1)`` of the padding entries, ascending
+            (a row whose offsets are a subset of the stack's), or None: none.
     """
 
     offsets: torch.Tensor
     start: int
     sources: torch.Tensor
-    _chunks: dict[int, list[tuple[int, int, torch.Tensor, torch.Tensor]]] = field(
-        default_factory=dict, compare=False, repr=False
-    )
+    padding: Optional[torch.Tensor] = None
+    _chunks: dict[int, list[_Chunk]] = field(default_factory=dict, compare=False, repr=False)
 
-    def chunks(
-        self, step: int, order: torch.Tensor
-    ) -> list[tuple[int, int, torch.Tensor, torch.Tensor]]:
-        """``(a, b, sources[a:b].view(-1), order[start + a : start + b])`` per ``step`` rows.
+    def chunks(self, step: int, order: torch.Tensor) -> list[_Chunk]:
+        """The stack's rows in chunks of ``step`` (``order`` is its stacking's).
 
-        ``order`` is its stacking's. Cached per step (a map serves several layers of the same
-        widths, every training step), so the sums' loops slice nothing; a mirrored stack shares
-        its twin's (the same sources and rows).
+        Cached per step (a map serves several layers of the same widths, every training step),
+        so the sums' loops slice nothing; a mirrored stack shares its twin's (the same sources
+        and rows).
         """
         found = self._chunks.get(step)
         if found is None:
-            n, start = self.sources.shape[0], self.start
+            n, p, start = self.sources.shape[0], self.sources.shape[1], self.start
             bounds = [(a, min(n, a + step)) for a in range(0, n, step)]
-            found = [
-                (a, b, self.sources[a:b].view(-1), order[start + a : start + b]) for a, b in bounds
-            ]
+            padding = self.padding
+            cuts = [0] * (len(bounds) + 1)
+            if padding is not None:
+                ends = torch.tensor([b * p for _, b in bounds], device=padding.device)
+                cuts[1:] = torch.searchsorted(padding, ends).tolist()
+            found = []
+            for i, (a, b) in enumerate(bounds):
+                pads = None
+                if padding is not None and cuts[i + 1] > cuts[i]:
+                    # Positions within the chunk's own sources (the padding's are the stack's).
+                    pads = padding[cuts[i] : cuts[i + 1]] - a * p
+                sources = self.sources[a:b].view(-1)
+                found.append(_Chunk(a, b, sources, order[start + a : start + b], pads))
             self._chunks[step] = found
         return found
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """Rows ``a:b`` of a :class:`_Stack`.
+
+    Attributes:
+        sources: ((b - a)·p,) the rows' source rows, row-major.
+        rows: (b - a,) the destination rows.
+        pads: positions in ``sources`` of padding entries (zeroed after the gather,
+            :meth:`_Gathers.chunk`), or None.
+    """
+
+    a: int
+    b: int
+    sources: torch.Tensor
+    rows: torch.Tensor
+    pads: Optional[torch.Tensor]
 
 
 @dataclass(frozen=True)
@@ -341,7 +391,9 @@ class _Stacking:
     offsets form the same set (a pattern shared by at least ``_MIN_STACK_ROWS`` rows) make a
     :class:`_Stack`: gathering their sources side by side gives an ``(n, p·C_in)`` matrix, and
     one matmul with the ``(p·C_in, C_out)`` stack of the pattern's weights sums all p offsets of
-    every row, with no scatter. The other rows ("the rest") are summed offset by offset.
+    every row, with no scatter. On a large map a stack also takes rows whose offsets are a
+    subset of its own (padding entries, which gather zeros; ``_MIN_PADDED_ROWS``). The other
+    rows ("the rest") are summed offset by offset.
 
     Attributes:
         stacks: the stacks, at consecutive positions of ``order`` from 0.
@@ -442,18 +494,32 @@ def _build_stacking(
         words[k // 62].index_add_(0, dst, torch.ones_like(dst) << (k % 62))
     table = by_offset.t().contiguous()  # [d, k]: one destination's sources are one row
     inverse, counts = _unique_rows(words)
-    stacked = (counts[inverse] >= _MIN_STACK_ROWS) & (torch.stack(words) != 0).any(0)
-    rest_id = counts.shape[0]
-    group = torch.where(stacked, inverse, rest_id)
+    masks = torch.stack(words)  # (words, num_dst)
+    empty = (masks == 0).all(0)
+    if len(words) == 1 and _MAX_STACK_PADDING > 0 and num_dst >= _MIN_PADDED_ROWS:
+        unique_masks = torch.zeros(counts.shape[0], dtype=torch.int64, device=device)
+        unique_masks[inverse] = words[0]
+        mask_stack = _merge_patterns(unique_masks.cpu(), counts.cpu(), volume).to(device)
+        group = mask_stack[inverse]
+        group = torch.where(empty, -1, group)
+    else:
+        group = torch.where((counts[inverse] >= _MIN_STACK_ROWS) & ~empty, inverse, -1)
+    rest_id = int(group.max()) + 1 if group.numel() else 0
+    group = torch.where(group < 0, rest_id, group)
     order = torch.argsort(group, stable=True)
     sizes = torch.bincount(group, minlength=rest_id + 1).tolist()
     stacks, start = [], 0
     for size in sizes[:-1]:
         if size:
             rows = table.index_select(0, order[start : start + size])
-            offsets = (rows[0] >= 0).nonzero().squeeze(1)
+            offsets = ((rows >= 0).any(0)).nonzero().squeeze(1)
             sources = rows.index_select(1, offsets).long()
-            stacks.append(_Stack(offsets, start, sources))
+            pad = sources < 0
+            padding = None
+            if bool(pad.any()):
+                padding = pad.view(-1).nonzero().squeeze(1)
+                sources.clamp_(min=0)
+            stacks.append(_Stack(offsets, start, sources, padding))
             start += size
     rest_rows = order[start:]
     rest = table.index_select(0, rest_rows).t()
@@ -467,6 +533,49 @@ def _build_stacking(
     position = torch.empty_like(order)
     position[order] = torch.arange(num_dst, device=device)
     return _Stacking(stacks, order, position, start, rest_pairs)
+
+
+# The padded stacks' candidate patterns: the most frequent distinct ones (bounds the greedy
+# search's (patterns × candidates) tables, e.g. 4,000 × 512 × 8 bytes ≈ 16 MB each).
+_MAX_CANDIDATES = 512
+
+
+def _merge_patterns(masks: torch.Tensor, counts: torch.Tensor, volume: int) -> torch.Tensor:
+    """The stack of each distinct pattern, -1 for the rest: greedy padded stacks.
+
+    ``masks``: (U,) int64 distinct patterns (bit k: offset k), ``counts``: (U,) their rows, on
+    the CPU. Each step stacks the candidate whose joiners (the patterns not yet stacked whose
+    offsets it contains, each padded at most ``_MAX_STACK_PADDING`` of its own pair count)
+    score highest: their real pairs less ``_PADDING_COST`` per padding entry, among candidates
+    with at least ``_MIN_STACK_ROWS`` joining rows. Deterministic (ties: the lowest index).
+    """
+    bits = torch.zeros_like(masks)
+    for k in range(volume):
+        bits += (masks >> k) & 1
+    by_count = torch.argsort(counts, descending=True, stable=True)[:_MAX_CANDIDATES]
+    candidates, candidate_bits = masks[by_count], bits[by_count]
+    subset = (masks[:, None] & ~candidates[None, :]) == 0  # [m, c]: m's offsets within c's
+    pad = candidate_bits[None, :] - bits[:, None]
+    allowed = subset & (pad <= (_MAX_STACK_PADDING * bits[:, None]).floor())
+    score = torch.where(allowed, counts[:, None] * (bits[:, None] - _PADDING_COST * pad), 0)
+    score = score.double()
+    rows = torch.where(allowed, counts[:, None], 0)
+    total_score, total_rows = score.sum(0), rows.sum(0)
+    assign = torch.full_like(masks, -1)
+    left = torch.ones(masks.shape[0], dtype=torch.bool)
+    stack = 0
+    while True:
+        eligible = total_rows >= _MIN_STACK_ROWS
+        if not bool(eligible.any()):
+            break
+        j = int(torch.where(eligible, total_score, -math.inf).argmax())
+        members = allowed[:, j] & left  # not empty: total_rows[j] counts exactly these rows
+        assign[members] = stack
+        stack += 1
+        left &= ~members
+        total_score -= score[members].sum(0)
+        total_rows -= rows[members].sum(0)
+    return assign
 
 
 def _unique_rows(words: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -673,17 +782,21 @@ def _sum_stacked(
     (num_dst, C_out) accumulator.
     """
     oriented = weight.transpose(1, 2) if transpose else weight
-    c_in, c_out = oriented.shape[1], oriented.shape[2]
+    c_out = oriented.shape[2]
     acc = _accumulator_dtype(source.dtype)
     num_dst = stacking.order.shape[0]
     stacked = source.new_empty((num_dst, c_out), dtype=acc)
-    scratch = _Scratch(source.device, _max_rows(stacking.pairs), _STACK_CHUNK)
-    for stack in stacking.stacks:
-        p, start = stack.sources.shape[1], stack.start
-        w = oriented.index_select(0, stack.offsets).reshape(p * c_in, c_out)
-        for a, b, sources, _ in stack.chunks(max(1, _STACK_CHUNK // (p * c_in)), stacking.order):
-            gathered = scratch.gather(0, source, sources)
-            _mm_into(stacked[start + a : start + b], gathered.view(b - a, -1), w)
+    items = _stack_items(stacking, oriented)
+    views = _row_views(stacked, items)
+
+    def part(_: int, work: Sequence[tuple[_Chunk, torch.Tensor, torch.Tensor]]) -> None:
+        gathers = _Gathers(source)
+        for chunk, w, out in work:
+            _mm_into(out, gathers.chunk(chunk), w)
+
+    work = [(chunk, w, v) for (_, chunk, w), v in zip(items, views)]
+    _chunk_parts(part, work, source, num_dst)
+    scratch = _Scratch(source.device, _max_rows(stacking.pairs))
     stacked[stacking.rest :].zero_()
     out = stacked.index_select(0, stacking.position)
     for k, src, dst in stacking.pairs:
@@ -691,21 +804,116 @@ def _sum_stacked(
     return out
 
 
-def _dense_chunks(
-    source: torch.Tensor, table: torch.Tensor
-) -> Iterator[tuple[int, int, torch.Tensor]]:
-    """``(a, b, G)``: ``G[r] = padded[table[a + r]]`` laid side by side, ``(b - a, volume · C)``.
+def _stack_items(
+    stacking: _Stacking, oriented: torch.Tensor
+) -> list[tuple[int, _Chunk, torch.Tensor]]:
+    """``(stack index, chunk, stacked weights)`` of every chunk, in row order.
 
-    ``padded`` is ``source`` with a zero row appended (what absent pairs read). ``G`` lives in
-    one scratch buffer: valid until the next chunk.
+    ``oriented`` is the (K, C_in, C_out) weight as the sums read it; a stack of p offsets
+    multiplies its chunks' ``(rows, p·C_in)`` gathers by ``(p·C_in, C_out)``.
+    """
+    c_in, c_out = oriented.shape[1], oriented.shape[2]
+    items = []
+    for i, stack in enumerate(stacking.stacks):
+        p = stack.sources.shape[1]
+        w = oriented.index_select(0, stack.offsets).reshape(p * c_in, c_out)
+        step = max(1, _STACK_CHUNK // (p * c_in))
+        items += [(i, chunk, w) for chunk in stack.chunks(step, stacking.order)]
+    return items
+
+
+def _row_views(
+    stacked: torch.Tensor, items: list[tuple[int, _Chunk, torch.Tensor]]
+) -> tuple[torch.Tensor, ...]:
+    """The rows of ``stacked`` each chunk of ``items`` writes (one split, not a slice each)."""
+    sizes = [chunk.b - chunk.a for _, chunk, _ in items]
+    sizes.append(stacked.shape[0] - sum(sizes))
+    return stacked.split(sizes)[:-1]
+
+
+class _Gathers:
+    """One part's gather buffer for rows of ``source``, with its views by shape.
+
+    A chunk's gather is then one ``index_select`` into a view made once per shape (a stack's
+    chunks share one), not three calls per chunk: with the parts of :mod:`cpu_threads` side by
+    side every call into PyTorch takes the GIL. A view's contents are valid until the next
+    gather.
+    """
+
+    def __init__(self, source: torch.Tensor) -> None:
+        self.source = source
+        self.width = source.shape[1]
+        self.buffer: Optional[torch.Tensor] = None
+        self.views: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _views(self, key: tuple[int, int], rows: int, cols: int) -> tuple[torch.Tensor, ...]:
+        found = self.views.get(key)
+        if found is None:
+            size = rows * self.width
+            if self.buffer is None or self.buffer.numel() < size:
+                self.buffer = self.source.new_empty(max(size, _STACK_CHUNK))
+                self.views.clear()
+            flat = self.buffer[:size].view(rows, self.width)
+            found = (flat, flat.view(cols, -1) if cols else flat.t())
+            self.views[key] = found
+        return found
+
+    def chunk(self, chunk: _Chunk) -> torch.Tensor:
+        """(b - a, p·C): the chunk's source rows side by side, padding entries zero."""
+        n = chunk.sources.shape[0]
+        flat, wide = self._views((n, chunk.b - chunk.a), n, chunk.b - chunk.a)
+        torch.index_select(self.source, 0, chunk.sources, out=flat)
+        if chunk.pads is not None:
+            flat.index_fill_(0, chunk.pads, 0)
+        return wide
+
+    def rows(self, rows: torch.Tensor) -> torch.Tensor:
+        """(C, n) ``source[rows]ᵀ``."""
+        n = rows.shape[0]
+        flat, transposed = self._views((n, 0), n, 0)
+        torch.index_select(self.source, 0, rows, out=flat)
+        return transposed
+
+
+def _chunk_parts(
+    fn: Callable[[int, Sequence[Any]], Any], work: list, like: torch.Tensor, rows: int
+) -> list:
+    """``fn`` over the chunks ``work`` of a map side of ``rows`` rows, in parts.
+
+    Split across the CPU's threads where that side has at least ``_MIN_PARALLEL_ROWS`` rows
+    (:func:`cpu_threads.run_parts`), else (or on another device) one part.
+    """
+    if like.device.type != "cpu" or rows < _MIN_PARALLEL_ROWS:
+        return [fn(0, work)]
+    return cpu_threads.run_parts(fn, work)
+
+
+def _dense_parts(
+    fn: Callable[[Callable[[], Iterator[tuple[int, int, torch.Tensor]]]], Any],
+    source: torch.Tensor,
+    table: torch.Tensor,
+) -> list:
+    """``fn(chunks)`` per part of the dense sums' row chunks (:func:`_chunk_parts`).
+
+    ``chunks()`` yields ``(a, b, G)``, ``G[r] = padded[table[a + r]]`` laid side by side,
+    ``(b - a, volume · C)``, for the part's chunks; ``padded`` is ``source`` with a zero row
+    appended (what absent pairs read). ``G`` lives in the part's one buffer: valid until the
+    next chunk.
     """
     padded = _with_zero_row(source)
-    scratch = _Scratch(source.device, 0, _STACK_CHUNK)
     rows = table.shape[0]
     step = max(1, _STACK_CHUNK // (table.shape[1] * source.shape[1]))
-    for a in range(0, rows, step):
-        b = min(rows, a + step)
-        yield a, b, scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1)
+    bounds = [(a, min(rows, a + step)) for a in range(0, rows, step)]
+
+    def part(_: int, mine: Sequence[tuple[int, int]]) -> Any:
+        def chunks() -> Iterator[tuple[int, int, torch.Tensor]]:
+            scratch = _Scratch(source.device, 0, _STACK_CHUNK)
+            for a, b in mine:
+                yield a, b, scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1)
+
+        return fn(chunks)
+
+    return _chunk_parts(part, bounds, source, rows)
 
 
 def _sum_dense(source: torch.Tensor, weight: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
@@ -716,8 +924,12 @@ def _sum_dense(source: torch.Tensor, weight: torch.Tensor, table: torch.Tensor) 
     volume, c_in, c_out = weight.shape
     w = weight.reshape(volume * c_in, c_out)
     out = source.new_empty((table.shape[0], c_out), dtype=_accumulator_dtype(source.dtype))
-    for a, b, gathered in _dense_chunks(source, table):
-        _mm_into(out[a:b], gathered, w)
+
+    def sums(chunks: Callable[[], Iterator[tuple[int, int, torch.Tensor]]]) -> None:
+        for a, b, gathered in chunks():
+            _mm_into(out[a:b], gathered, w)
+
+    _dense_parts(sums, source, table)
     return out
 
 
@@ -726,14 +938,22 @@ def _weight_grad_dense(
 ) -> torch.Tensor:
     """``grad_W[k] = Σ_o padded[table[o, k]]ᵀ grad_out[o]`` (absent pairs add the zero row's 0)."""
     acc = _accumulator_dtype(grad_out.dtype)
-    block: Optional[torch.Tensor] = None
-    for a, b, gathered in _dense_chunks(features, table):
-        if block is None:
-            block = _matmul(gathered.t(), grad_out[a:b], acc)
-        else:
-            _add_mm(block, gathered.t(), grad_out[a:b])
-    if block is None:
+
+    def block_of(chunks: Callable[[], Iterator[tuple[int, int, torch.Tensor]]]) -> Any:
+        block: Optional[torch.Tensor] = None
+        for a, b, gathered in chunks():
+            if block is None:
+                block = _matmul(gathered.t(), grad_out[a:b], acc)
+            else:
+                _add_mm(block, gathered.t(), grad_out[a:b])
+        return block
+
+    blocks = [b for b in _dense_parts(block_of, features, table) if b is not None]
+    if not blocks:
         return weight.new_zeros(weight.shape)
+    block = blocks[0]
+    for other in blocks[1:]:  # part order: reproducible at a fixed thread count
+        block.add_(other)
     return block.view(weight.shape).to(weight.dtype)
 
 
@@ -757,25 +977,39 @@ def _backward_stacked(
     num_in = stacking.order.shape[0]
     stacked = grad_out.new_empty((num_in, c_in), dtype=acc) if need_input else None
     grad_w = weight.new_zeros(weight.shape, dtype=acc) if need_weight else None
-    scratch = _Scratch(grad_out.device, _max_rows(stacking.pairs), _STACK_CHUNK)
-    for stack in stacking.stacks:
-        p, start = stack.sources.shape[1], stack.start
-        w = transposed.index_select(0, stack.offsets).reshape(p * c_out, c_in)
-        block: Optional[torch.Tensor] = None
-        step = max(1, _STACK_CHUNK // (p * c_out))
-        for a, b, sources, rows in stack.chunks(step, stacking.order):
-            gathered = scratch.gather(0, grad_out, sources).view(b - a, -1)
-            if stacked is not None:
-                _mm_into(stacked[start + a : start + b], gathered, w)
+    items = _stack_items(stacking, transposed)
+    views = _row_views(stacked, items) if stacked is not None else [None] * len(items)
+
+    def part(_: int, work: Sequence[tuple[int, _Chunk, torch.Tensor, Any]]) -> dict:
+        # This part's weight gradient block of each stack, (C_in, p·C_out), over its chunks.
+        blocks: dict[int, torch.Tensor] = {}
+        gathers, rows = _Gathers(grad_out), _Gathers(features)
+        for i, chunk, w, out in work:
+            gathered = gathers.chunk(chunk)
+            if out is not None:
+                _mm_into(out, gathered, w)
             if grad_w is not None:
-                x = scratch.gather(1, features, rows).t()
-                if block is None:
-                    block = _matmul(x, gathered, acc)
+                x = rows.rows(chunk.rows)
+                if i in blocks:
+                    _add_mm(blocks[i], x, gathered)
                 else:
-                    _add_mm(block, x, gathered)
-        if grad_w is not None and block is not None:
-            # The offsets of one stack are distinct: a collision-free index_add_ on any device.
-            grad_w.index_add_(0, stack.offsets, block.view(c_in, p, c_out).transpose(0, 1))
+                    blocks[i] = _matmul(x, gathered, acc)
+        return blocks
+
+    work = [(i, chunk, w, v) for (i, chunk, w), v in zip(items, views)]
+    parts = _chunk_parts(part, work, grad_out, num_in)
+    if grad_w is not None:
+        for i, stack in enumerate(stacking.stacks):
+            found = [blocks[i] for blocks in parts if i in blocks]
+            if found:
+                block = found[0]
+                for other in found[1:]:
+                    block.add_(other)
+                # The offsets of one stack are distinct: a collision-free index_add_ on any
+                # device.
+                p = stack.sources.shape[1]
+                grad_w.index_add_(0, stack.offsets, block.view(c_in, p, c_out).transpose(0, 1))
+    scratch = _Scratch(grad_out.device, _max_rows(stacking.pairs))
     grad_in = None
     if stacked is not None:
         stacked[stacking.rest :].zero_()
