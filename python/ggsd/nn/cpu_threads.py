@@ -60,12 +60,13 @@ def _find_openmp() -> Optional[_OpenMP]:
         return None
     try:
         with open("/proc/self/maps") as maps:
-            paths = {line.split()[-1] for line in maps if line.rstrip().endswith(".so.1")}
+            paths = {line.split()[-1] for line in maps if ".so" in line}
     except OSError:  # not Linux
         return None
     for path in sorted(paths):
+        # libgomp.so.1, a wheel's renamed libgomp-<hash>.so.1, Intel's libiomp5.so
         name = os.path.basename(path)
-        if not (name.startswith("libgomp") or name.startswith("libiomp")):
+        if not (name.startswith("libgomp") or name.startswith("libiomp")) or ".so" not in name:
             continue
         try:
             # RTLD_NOLOAD: the mapped copy itself, never a second runtime.
