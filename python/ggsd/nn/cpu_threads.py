@@ -29,8 +29,8 @@ Invariants:
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
-import threading
 from typing import Callable, Optional, Sequence, TypeVar
 
 import torch
@@ -77,15 +77,9 @@ def _find_openmp() -> Optional[_OpenMP]:
     return None
 
 
-_LOCK = threading.Lock()
-_RUNTIME: dict[str, Optional[_OpenMP]] = {}
-
-
+@functools.cache
 def _openmp() -> Optional[_OpenMP]:
-    with _LOCK:
-        if "found" not in _RUNTIME:
-            _RUNTIME["found"] = _find_openmp()
-        return _RUNTIME["found"]
+    return _find_openmp()
 
 
 def parallel_parts(num_items: int) -> int:

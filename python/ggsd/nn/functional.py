@@ -847,6 +847,11 @@ class _Gathers:
         self.views: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
 
     def _views(self, key: tuple[int, int], rows: int, cols: int) -> tuple[torch.Tensor, ...]:
+        """``(flat, second)``, made once per ``key``.
+
+        ``flat``: the buffer's first ``rows`` rows of ``source``'s width; ``second``: that as
+        ``cols`` wide rows, or its transpose for ``cols`` = 0.
+        """
         found = self.views.get(key)
         if found is None:
             size = rows * self.width
@@ -886,6 +891,18 @@ def _chunk_parts(
     if like.device.type != "cpu" or rows < _MIN_PARALLEL_ROWS:
         return [fn(0, work)]
     return cpu_threads.run_parts(fn, work)
+
+
+def _sum_in_order(blocks: list[torch.Tensor]) -> Optional[torch.Tensor]:
+    """The parts' blocks summed into the first, in part order; None for no blocks.
+
+    Part order makes the sum reproducible at a fixed thread count.
+    """
+    if not blocks:
+        return None
+    for other in blocks[1:]:
+        blocks[0].add_(other)
+    return blocks[0]
 
 
 def _dense_parts(
@@ -948,12 +965,9 @@ def _weight_grad_dense(
                 _add_mm(block, gathered.t(), grad_out[a:b])
         return block
 
-    blocks = [b for b in _dense_parts(block_of, features, table) if b is not None]
-    if not blocks:
+    block = _sum_in_order([b for b in _dense_parts(block_of, features, table) if b is not None])
+    if block is None:
         return weight.new_zeros(weight.shape)
-    block = blocks[0]
-    for other in blocks[1:]:  # part order: reproducible at a fixed thread count
-        block.add_(other)
     return block.view(weight.shape).to(weight.dtype)
 
 
@@ -1000,11 +1014,8 @@ def _backward_stacked(
     parts = _chunk_parts(part, work, grad_out, num_in)
     if grad_w is not None:
         for i, stack in enumerate(stacking.stacks):
-            found = [blocks[i] for blocks in parts if i in blocks]
-            if found:
-                block = found[0]
-                for other in found[1:]:
-                    block.add_(other)
+            block = _sum_in_order([blocks[i] for blocks in parts if i in blocks])
+            if block is not None:
                 # The offsets of one stack are distinct: a collision-free index_add_ on any
                 # device.
                 p = stack.sources.shape[1]
