@@ -432,6 +432,54 @@ def test_stacked_equals_reference(rng, any_stacks, transposed_map, monkeypatch):
     assert (2 in parts) == two
 
 
+@pytest.mark.parametrize("batch", [1, 40, 1 << 22], ids=["offset-each", "few", "one"])
+@pytest.mark.parametrize("backend", ["loop", "stacked"])
+def test_offset_sums_in_batches_equal_the_reference(rng, monkeypatch, batch, backend):
+    # The offset-by-offset sums (the loop's, the stacked rest's) in batches of offsets: one
+    # offset per batch, a few, or all at once; the rest on every map (stacks of 2+ rows).
+    monkeypatch.setattr(functional, "_PAIR_BATCH", batch)
+    monkeypatch.setattr(functional, "_MIN_STACK_ROWS", 2)
+    torch.manual_seed(3)
+    for name, kmap in conv_maps(rng).items():
+        run = functional._plan(kmap).pair_run()
+        width = 5
+        batches = list(run.batches(width))
+        assert [k for *_, offsets, _ in batches for k in offsets] == list(run.offsets), name
+        end = 0
+        for a, b, offsets, sizes in batches:
+            assert a == end and b - a == sum(sizes), name
+            assert len(offsets) == 1 or (b - a) * width <= batch, name
+            end = b
+        assert end == run.first.shape[0] == sum(run.sizes), name
+        features = torch.randn(kmap.num_in, 2, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(kmap.volume, 2, 3, dtype=torch.float64, requires_grad=True)
+        assert_matches_reference(features, weight, kmap, backend, msg=name)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_cpu_index_add_adds_a_rows_entries_in_call_order(threads):
+    # What one scatter-add per batch of offsets relies on (see functional._scatter_add): on a
+    # CPU, one index_add_ of several blocks equals the blocks added one after another, bitwise.
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        generator = torch.Generator().manual_seed(5)
+        for rows, per_block in ((100, 60), (5000, 3000), (40000, 30000)):
+            blocks = [torch.randperm(rows, generator=generator)[:per_block] for _ in range(4)]
+            values = [
+                torch.randn(per_block, 8, generator=generator) * 10.0**scale
+                for scale in (-6, 0, 3, 7)
+            ]
+            one_by_one = torch.randn(rows, 8, generator=generator)
+            at_once = one_by_one.clone()
+            for r, v in zip(blocks, values):
+                one_by_one.index_add_(0, r, v)
+            at_once.index_add_(0, torch.cat(blocks), torch.cat(values))
+            assert torch.equal(at_once, one_by_one), rows
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_stacked_on_a_surface_with_the_default_constants():
     # A room's surfaces at 2 cm: most sites see a plane's 9 neighbours, so the default
     # thresholds stack the k3 map's rows, and the strided maps' too.

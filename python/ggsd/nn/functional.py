@@ -39,9 +39,11 @@ swapped):
     On a CPU this moves far less memory than the loop (no per-offset scatter-add, a deep
     reduction per matmul) and is the faster (``benchmarks/bench_sparse.py --backend``).
 ``"loop"``
-    One ``index_select`` → ``mm`` → ``index_add_`` per offset, no padding; the backward
-    gathers ``grad_out[out_rows_k]`` once for both gradients. On a CPU each offset's gathered
-    rows and products stay in cache, while a group's padded buffers do not and carry the
+    One ``mm`` per offset, no padding, over consecutive offsets' pairs gathered by one
+    ``index_select`` and scatter-added by one ``index_add_`` per batch (:class:`_PairRun`; on
+    a CPU, where a call's additions to one row happen in the call's order; elsewhere one
+    ``index_add_`` per offset); the backward gathers ``grad_out[out_rows_k]`` once for both
+    gradients. On a CPU a batch's buffers stay small, while a group's padded buffers carry the
     padding's extra work: there the loop is faster than the grouped strategy.
 ``"triton"`` (opt-in)
     The grouped plan, each group's gather, GEMM and scatter fused into one Triton kernel for the
@@ -61,8 +63,9 @@ offsets in one launch sums in a run-dependent order. With ``deterministic`` the 
 scatters each offset of a group separately (the bmm is still grouped): within one offset every
 destination row occurs at most once (a kernel map pairs an output site with at most one input
 site per offset, and vice versa), so every launch is collision-free and the offsets add in a
-fixed order — bitwise reproducible. The loop strategy is deterministic by the same argument,
-and so is the stacked one (its matmuls sum inside one call; its remaining scatters are the
+fixed order — bitwise reproducible. The loop strategy is deterministic by the same argument
+(a CPU's ``index_add_`` sorts its entries by row, stably, and adds each row's in order), and so
+is the stacked one (its matmuls sum inside one call; its remaining scatters are the
 loop's and one collision-free ``index_add_`` per stack into the weight gradient). On a CPU the
 stacked weight gradient of a map side run in parallel parts is summed part by part, in part
 order, and which part takes a chunk depends only on the thread count: reproducible at a fixed
@@ -117,6 +120,11 @@ _MIN_PARALLEL_ROWS = 16384
 # Elements of one gathered chunk of a stack (rows × p·C): 1 MiB of float32, so that the chunk
 # is still in the core's cache when the matmul (and, in the backward, the second one) reads it.
 _STACK_CHUNK = 1 << 18
+# Elements (rows × (C_in + C_out)) of one batch of the offset-by-offset sums: their gather and
+# products for a batch of consecutive offsets are one call each (one gather, one scatter-add of
+# every pair of the batch), which bounds these buffers (e.g. 4M · 4 bytes = 16 MB) whatever
+# the map's size.
+_PAIR_BATCH = 1 << 22
 # A kernel above _MAX_STACK_VOLUME whose whole neighbourhood row (volume · C_in elements) is at
 # most this long is summed densely: every output row gathers all its offsets' sources (an
 # absent neighbour reads an appended zero row) and one matmul per chunk takes them all. For
@@ -222,6 +230,7 @@ class _Plan:
             outputs; True: into the inputs, for the input gradient), built on first use.
         table: the dense sums' ``(num_out, volume)`` int32 source rows (``num_in``: none),
             built on first use.
+        run: ``pairs`` concatenated (the loop's sums), built on first use.
     """
 
     counts: tuple[int, ...]
@@ -230,6 +239,13 @@ class _Plan:
     groups: Optional[list[_Group]] = field(default=None)
     stackings: dict[bool, _Stacking] = field(default_factory=dict)
     table: Optional[torch.Tensor] = None
+    run: Optional[_PairRun] = None
+
+    def pair_run(self) -> _PairRun:
+        """``pairs`` as one :class:`_PairRun` (built once)."""
+        if self.run is None:
+            self.run = _PairRun.of(self.pairs)
+        return self.run
 
 
 # id(kmap) → plan; an entry is dropped when its map is garbage-collected (weakref.finalize), so a
@@ -318,6 +334,54 @@ def _make_group(
 
 
 @dataclass(frozen=True)
+class _PairRun:
+    """A list of every offset's pairs ``(k, first_rows, second_rows)``, concatenated in order.
+
+    The offset-by-offset sums read it in batches of consecutive offsets (:meth:`batches`): one
+    gather and one scatter-add per batch instead of one of each per offset.
+
+    Attributes:
+        offsets: the offsets, in the list's order.
+        sizes: each offset's pair count (> 0).
+        first, second: (P,) int64 every offset's first / second rows, one offset after another.
+    """
+
+    offsets: tuple[int, ...]
+    sizes: tuple[int, ...]
+    first: torch.Tensor
+    second: torch.Tensor
+
+    @staticmethod
+    def of(pairs: list[tuple[int, torch.Tensor, torch.Tensor]]) -> _PairRun:
+        pairs = [p for p in pairs if p[1].shape[0]]
+        if not pairs:
+            empty = torch.zeros(0, dtype=torch.int64)
+            return _PairRun((), (), empty, empty)
+        return _PairRun(
+            tuple(k for k, _, _ in pairs),
+            tuple(int(first.shape[0]) for _, first, _ in pairs),
+            torch.cat([first for _, first, _ in pairs]).long(),
+            torch.cat([second for _, _, second in pairs]).long(),
+        )
+
+    def batches(self, width: int) -> Iterator[tuple[int, int, tuple[int, ...], tuple[int, ...]]]:
+        """``(start, end, offsets, sizes)`` of consecutive offsets, in order.
+
+        A batch's pairs times ``width`` (the elements of one pair's buffers) stay within
+        ``_PAIR_BATCH``, or it is one offset.
+        """
+        limit = max(1, _PAIR_BATCH // max(1, width))
+        i, start = 0, 0
+        while i < len(self.sizes):
+            j, rows = i + 1, self.sizes[i]
+            while j < len(self.sizes) and rows + self.sizes[j] <= limit:
+                rows += self.sizes[j]
+                j += 1
+            yield start, start + rows, self.offsets[i:j], self.sizes[i:j]
+            i, start = j, start + rows
+
+
+@dataclass(frozen=True)
 class _Stack:
     """Destination rows that sum over the same offsets, their source rows side by side.
 
@@ -402,6 +466,7 @@ class _Stacking:
         rest: position of the first row of the rest (``num_dst`` if none).
         pairs: ``(k, source_rows, destination_rows)`` (int64) of the rest's pairs, per offset,
             ``k`` ascending.
+        run: ``pairs`` concatenated.
     """
 
     stacks: list[_Stack]
@@ -409,6 +474,7 @@ class _Stacking:
     position: torch.Tensor
     rest: int
     pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
+    run: _PairRun
 
     @property
     def mostly_stacked(self) -> bool:
@@ -419,7 +485,7 @@ class _Stacking:
         """The same rows with offset ``k`` read as ``volume - 1 - k`` (a symmetric map's twin)."""
         stacks = [replace(s, offsets=volume - 1 - s.offsets) for s in self.stacks]
         pairs = [(volume - 1 - k, src, dst) for k, src, dst in reversed(self.pairs)]
-        return _Stacking(stacks, self.order, self.position, self.rest, pairs)
+        return _Stacking(stacks, self.order, self.position, self.rest, pairs, _PairRun.of(pairs))
 
 
 def _stacking(plan: _Plan, kmap: TorchKernelMap, transpose: bool) -> _Stacking:
@@ -532,7 +598,7 @@ def _build_stacking(
             rest_pairs.append((k, rest[k, rs].long(), rest_rows[rs]))
     position = torch.empty_like(order)
     position[order] = torch.arange(num_dst, device=device)
-    return _Stacking(stacks, order, position, start, rest_pairs)
+    return _Stacking(stacks, order, position, start, rest_pairs, _PairRun.of(rest_pairs))
 
 
 # The padded stacks' candidate patterns: the most frequent distinct ones (bounds the greedy
@@ -675,22 +741,18 @@ class _Scratch:
             self.buffers[slot] = buf
         return buf[:size].view(rows, cols)
 
+    def empty(self, slot: int, rows: int, cols: int, dtype: torch.dtype) -> torch.Tensor:
+        """An uninitialised ``(rows, cols)`` buffer in slot ``slot``."""
+        if not self.enabled:
+            return torch.empty((rows, cols), dtype=dtype, device=self.device)
+        return self._take(slot, rows, cols, dtype)
+
     def gather(self, slot: int, source: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """``source.index_select(0, rows)``, into slot ``slot``."""
         if not self.enabled:
             return source.index_select(0, rows)
         out = self._take(slot, rows.shape[0], source.shape[1], source.dtype)
         return torch.index_select(source, 0, rows, out=out)
-
-    def matmul(self, slot: int, a: torch.Tensor, b: torch.Tensor, acc: torch.dtype) -> torch.Tensor:
-        """``_matmul(a, b, acc)``, into slot ``slot`` when no cast is needed."""
-        if not self.enabled or acc != a.dtype:
-            return _matmul(a, b, acc)
-        return torch.mm(a, b, out=self._take(slot, a.shape[0], b.shape[1], acc))
-
-
-def _max_rows(pairs: list[tuple[int, torch.Tensor, torch.Tensor]]) -> int:
-    return max((p[1].shape[0] for p in pairs), default=0)
 
 
 def _sum_loop(
@@ -706,14 +768,50 @@ def _sum_loop(
     Returns the (rows, C_out) accumulator.
     """
     out = _identity_start(source, weight, kmap, rows, transpose, dump_row=False)
-    acc = out.dtype
-    scratch = _Scratch(source.device, _max_rows(plan.pairs))
-    for k, in_rows, out_rows in plan.pairs:
-        src_rows, dst_rows = (out_rows, in_rows) if transpose else (in_rows, out_rows)
-        w = weight[k].t() if transpose else weight[k]
-        gathered = scratch.gather(0, source, src_rows)
-        out.index_add_(0, dst_rows, scratch.matmul(1, gathered, w, acc))
+    oriented = weight.transpose(1, 2) if transpose else weight
+    _sum_run(out, source, oriented, plan.pair_run(), transpose, _Scratch(source.device))
     return out
+
+
+def _sum_run(
+    out: torch.Tensor,
+    source: torch.Tensor,
+    oriented: torch.Tensor,
+    run: _PairRun,
+    swap: bool,
+    scratch: _Scratch,
+) -> None:
+    """``out[d] += source[s] @ oriented[k]`` over the run's pairs ``(s, d)``, offset by offset.
+
+    ``(s, d)`` are a pair's (first, second) rows, or with ``swap`` (second, first). Per batch of
+    offsets: one gather of every pair's source row, one matmul per offset into the batch's
+    products, one scatter-add of them (:func:`_scatter_add`).
+    """
+    sources, destinations = (run.second, run.first) if swap else (run.first, run.second)
+    weights = oriented.unbind(0)
+    for a, b, offsets, sizes in run.batches(source.shape[1] + oriented.shape[2]):
+        gathered = scratch.gather(0, source, sources[a:b])
+        products = scratch.empty(1, b - a, oriented.shape[2], out.dtype)
+        for k, x, y in zip(offsets, gathered.split(sizes), products.split(sizes)):
+            _mm_into(y, x, weights[k])
+        _scatter_add(out, destinations[a:b], products, sizes)
+
+
+def _scatter_add(
+    out: torch.Tensor, rows: torch.Tensor, values: torch.Tensor, sizes: tuple[int, ...]
+) -> None:
+    """``out[rows] += values``, where a row occurs at most once in each block of ``sizes``.
+
+    On a CPU one ``index_add_`` adds the whole batch: it sorts the entries by row (a stable
+    sort) and adds each row's in their order, the blocks' order, deterministically. On other
+    devices ``index_add_`` is atomic (a row occurring twice in one call sums in any order), so
+    each block is one collision-free call, in order.
+    """
+    if out.device.type == "cpu":
+        out.index_add_(0, rows, values)
+        return
+    for r, v in zip(rows.split(sizes), values.split(sizes)):
+        out.index_add_(0, r, v)
 
 
 def _sum_grouped(
@@ -796,11 +894,9 @@ def _sum_stacked(
 
     work = [(chunk, w, v) for (_, chunk, w), v in zip(items, views)]
     _chunk_parts(part, work, source, num_dst)
-    scratch = _Scratch(source.device, _max_rows(stacking.pairs))
     stacked[stacking.rest :].zero_()
     out = stacked.index_select(0, stacking.position)
-    for k, src, dst in stacking.pairs:
-        out.index_add_(0, dst, scratch.matmul(1, scratch.gather(0, source, src), oriented[k], acc))
+    _sum_run(out, source, oriented, stacking.run, False, _Scratch(source.device))
     return out
 
 
@@ -1020,21 +1116,57 @@ def _backward_stacked(
                 # device.
                 p = stack.sources.shape[1]
                 grad_w.index_add_(0, stack.offsets, block.view(c_in, p, c_out).transpose(0, 1))
-    scratch = _Scratch(grad_out.device, _max_rows(stacking.pairs))
     grad_in = None
     if stacked is not None:
         stacked[stacking.rest :].zero_()
         grad_in = stacked.index_select(0, stacking.position)
-    for k, src, dst in stacking.pairs:
-        gathered = scratch.gather(0, grad_out, src)
-        if grad_in is not None:
-            grad_in.index_add_(0, dst, scratch.matmul(2, gathered, transposed[k], acc))
-        if grad_w is not None:
-            _add_mm(grad_w[k], scratch.gather(1, features, dst).t(), gathered)
+    _backward_run(
+        grad_in,
+        grad_w,
+        grad_out,
+        features,
+        transposed,
+        stacking.run,
+        False,
+        _Scratch(grad_out.device),
+    )
     return (
         None if grad_in is None else grad_in.to(grad_out.dtype),
         None if grad_w is None else grad_w.to(weight.dtype),
     )
+
+
+def _backward_run(
+    grad_in: Optional[torch.Tensor],
+    grad_w: Optional[torch.Tensor],
+    grad_out: torch.Tensor,
+    features: torch.Tensor,
+    transposed: torch.Tensor,
+    run: _PairRun,
+    swap: bool,
+    scratch: _Scratch,
+) -> None:
+    """Both gradients' sums over the run's pairs ``(s, d)``: ``s`` a row of ``grad_out``.
+
+    ``grad_in[d] += grad_out[s] @ transposed[k]`` and ``grad_w[k] += features[d]ᵀ @
+    grad_out[s]`` (either may be None); ``(s, d)`` as in :func:`_sum_run`. One gather of
+    ``grad_out`` per batch of offsets serves both.
+    """
+    sources, destinations = (run.second, run.first) if swap else (run.first, run.second)
+    c_in = transposed.shape[2]
+    weights = transposed.unbind(0)
+    for a, b, offsets, sizes in run.batches(grad_out.shape[1] + 2 * c_in):
+        gathered = scratch.gather(0, grad_out, sources[a:b])
+        blocks = gathered.split(sizes)
+        if grad_in is not None:
+            products = scratch.empty(1, b - a, c_in, grad_in.dtype)
+            for k, x, y in zip(offsets, blocks, products.split(sizes)):
+                _mm_into(y, x, weights[k])
+            _scatter_add(grad_in, destinations[a:b], products, sizes)
+        if grad_w is not None:
+            rows = scratch.gather(2, features, destinations[a:b])
+            for k, x, f in zip(offsets, blocks, rows.split(sizes)):
+                _add_mm(grad_w[k], f.t(), x)
 
 
 def _weight_grad(
@@ -1085,14 +1217,9 @@ def _backward_loop(
         grad_w = torch.zeros_like(weight)
         if kmap.identity_offset >= 0:
             torch.mm(features.t(), grad_out, out=grad_w[kmap.identity_offset])
-    scratch = _Scratch(grad_out.device, _max_rows(plan.pairs))
-    for k, in_rows, out_rows in plan.pairs:
-        gathered = scratch.gather(0, grad_out, out_rows)
-        if grad_in is not None:
-            product = scratch.matmul(1, gathered, weight[k].t(), grad_in.dtype)
-            grad_in.index_add_(0, in_rows, product)
-        if grad_w is not None:
-            torch.mm(scratch.gather(2, features, in_rows).t(), gathered, out=grad_w[k])
+    transposed = weight.transpose(1, 2)
+    run, scratch = plan.pair_run(), _Scratch(grad_out.device)
+    _backward_run(grad_in, grad_w, grad_out, features, transposed, run, True, scratch)
     if grad_in is not None:
         grad_in = grad_in.to(features.dtype)
     return grad_in, grad_w
