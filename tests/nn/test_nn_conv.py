@@ -932,3 +932,45 @@ def test_dense_sums_of_sparse_and_empty_stem_maps():
         (got,) = torch.autograd.grad(out.sum(), (weight,))
         (want,) = torch.autograd.grad(expected.sum(), (weight,))
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12, msg=name)
+
+
+@pytest.mark.parametrize("bias", [True, False])
+def test_linear_equals_addmm_with_its_gradients(bias):
+    # The biased 1×1 conv's one GEMM over [features, 1] against torch.addmm, and gradcheck.
+    generator = torch.Generator().manual_seed(11)
+    features = torch.randn(37, 5, generator=generator, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(1, 5, 3, generator=generator, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(3, generator=generator, dtype=torch.float64, requires_grad=True)
+    b_arg = b if bias else None
+    got = functional.linear(features, weight, b_arg)
+    want = torch.addmm(b, features, weight[0]) if bias else features @ weight[0]
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    inputs = (features, weight, b) if bias else (features, weight)
+    grad = torch.randn(got.shape, generator=generator, dtype=torch.float64)
+    for g, w in zip(
+        torch.autograd.grad(got, inputs, grad), torch.autograd.grad(want, inputs, grad)
+    ):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda *t: functional.linear(*t), inputs)
+    # Only the parameters' gradients (the first layer's input needs none), and no rows.
+    (grad_w,) = torch.autograd.grad(
+        functional.linear(features.detach(), weight, b_arg).sum(), (weight,)
+    )
+    torch.testing.assert_close(grad_w[0], features.detach().sum(0)[:, None].expand(5, 3))
+    empty = functional.linear(features[:0], weight, b_arg)
+    assert empty.shape == (0, 3)
+
+
+def test_linear_under_autocast_bfloat16():
+    generator = torch.Generator().manual_seed(12)
+    features = torch.randn(40, 6, generator=generator)
+    weight = torch.randn(1, 6, 4, generator=generator, requires_grad=True)
+    bias = torch.randn(4, generator=generator, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = functional.linear(features, weight, bias)
+    assert out.dtype == torch.bfloat16
+    want = torch.addmm(bias, features, weight[0])
+    torch.testing.assert_close(out.float(), want, rtol=2e-2, atol=5e-2)
+    out.float().sum().backward()
+    assert weight.grad.dtype == torch.float32 and bias.grad.dtype == torch.float32
+    torch.testing.assert_close(bias.grad, torch.full((4,), 40.0))
