@@ -1114,9 +1114,11 @@ def _backward_stacked(
             block = _sum_in_order([blocks[i] for blocks in parts if i in blocks])
             if block is not None:
                 # The offsets of one stack are distinct: a collision-free index_add_ on any
-                # device.
+                # device. Its (p, C_in, C_out) source made contiguous first: index_add_ of the
+                # transposed view takes a strided path several times as slow as the copy.
                 p = stack.sources.shape[1]
-                grad_w.index_add_(0, stack.offsets, block.view(c_in, p, c_out).transpose(0, 1))
+                per_offset = block.view(c_in, p, c_out).transpose(0, 1).contiguous()
+                grad_w.index_add_(0, stack.offsets, per_offset)
     grad_in = None
     if stacked is not None:
         stacked[stacking.rest :].zero_()
