@@ -76,6 +76,7 @@ loop: their results agree to rounding, not bitwise.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import weakref
 from dataclasses import dataclass, field, replace
@@ -476,6 +477,16 @@ class _Stacking:
     rest: int
     pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
     run: _PairRun
+
+    @functools.cached_property
+    def stacked_offsets(self) -> torch.Tensor:
+        """(Σ p,) int64 every stack's offsets, stack after stack."""
+        return torch.cat([stack.offsets for stack in self.stacks])
+
+    @functools.cached_property
+    def widths(self) -> list[int]:
+        """Each stack's offset count p."""
+        return [int(stack.offsets.shape[0]) for stack in self.stacks]
 
     @property
     def mostly_stacked(self) -> bool:
@@ -910,11 +921,19 @@ def _stack_items(
     multiplies its chunks' ``(rows, p·C_in)`` gathers by ``(p·C_in, C_out)``.
     """
     c_in, c_out = oriented.shape[1], oriented.shape[2]
+    if not stacking.stacks:
+        return []
+    # Every stack's weights in one gather (a call per stack costs more than its copy), from a
+    # contiguous copy of a transposed weight when the gather reads more than the whole weight.
+    offsets = stacking.stacked_offsets
+    if not oriented.is_contiguous() and offsets.shape[0] > oriented.shape[0]:
+        oriented = oriented.contiguous()
+    weights = oriented.index_select(0, offsets).split(stacking.widths)
     items = []
-    for i, stack in enumerate(stacking.stacks):
+    for i, (stack, w) in enumerate(zip(stacking.stacks, weights)):
         p = stack.sources.shape[1]
-        w = oriented.index_select(0, stack.offsets).reshape(p * c_in, c_out)
         step = max(1, _STACK_CHUNK // (p * c_in))
+        w = w.view(p * c_in, c_out)
         items += [(i, chunk, w) for chunk in stack.chunks(step, stacking.order)]
     return items
 
