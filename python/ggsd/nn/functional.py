@@ -224,15 +224,16 @@ class _Plan:
     Attributes:
         counts: (K,) logical pairs per offset (the identity offset: ``num_in``).
         pairs: ``(k, in_rows, out_rows)`` of every non-empty offset but the identity (views of the
-            map's tensors, a mirrored offset's being its partner's swapped; int64 copies on the
-            CPU).
+            map's tensors, a mirrored offset's being its partner's swapped; on the CPU views of
+            ``run``, the map's int64 copy).
         params: the grouping constants the groups were built with.
         groups: the grouped strategy's padded index tensors, built on first use.
         stackings: the stacked strategy's plans, by ``transpose`` (False: the sums into the
             outputs; True: into the inputs, for the input gradient), built on first use.
         table: the dense sums' ``(num_out, volume)`` int32 source rows (``num_in``: none),
             built on first use.
-        run: ``pairs`` concatenated (the loop's sums), built on first use.
+        run: ``pairs`` concatenated (the loop's sums): built with the plan on the CPU, else
+            on first use.
     """
 
     counts: tuple[int, ...]
@@ -271,12 +272,13 @@ def _plan(kmap: TorchKernelMap) -> _Plan:
         in_rows, out_rows = kmap.pairs(k)
         counts.append(int(in_rows.shape[0]))
         if in_rows.shape[0]:
-            if in_rows.device.type == "cpu":
-                # The CPU's index_add_ is about twice as slow with int32 indices: one int64 copy
-                # per map, kept in the plan.
-                in_rows, out_rows = in_rows.long(), out_rows.long()
             pairs.append((k, in_rows, out_rows))
     plan = _Plan(tuple(counts), pairs)
+    if kmap.in_rows.device.type == "cpu":
+        # The CPU's index_add_ is about twice as slow with int32 indices: one int64 copy of the
+        # map, concatenated (the loop's run), the pairs views of it.
+        plan.run = _PairRun.of(pairs)
+        plan.pairs = plan.run.views()
     try:
         weakref.finalize(kmap, _PLANS.pop, key, None)
     except TypeError:  # not weak-referenceable (e.g. a __slots__ subclass): recompute per call
@@ -365,6 +367,11 @@ class _PairRun:
             torch.cat([first for _, first, _ in pairs]).long(),
             torch.cat([second for _, _, second in pairs]).long(),
         )
+
+    def views(self) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+        """The pair list again, each offset's rows views of ``first`` / ``second``."""
+        firsts, seconds = self.first.split(self.sizes), self.second.split(self.sizes)
+        return list(zip(self.offsets, firsts, seconds))
 
     def batches(self, width: int) -> Iterator[tuple[int, int, tuple[int, ...], tuple[int, ...]]]:
         """``(start, end, offsets, sizes)`` of consecutive offsets, in order.
@@ -467,7 +474,7 @@ class _Stacking:
         position: (num_dst,) int64 inverse of ``order``: ``order[position[d]] == d``.
         rest: position of the first row of the rest (``num_dst`` if none).
         pairs: ``(k, source_rows, destination_rows)`` (int64) of the rest's pairs, per offset,
-            ``k`` ascending.
+            ``k`` ascending (views of ``run``'s).
         run: ``pairs`` concatenated.
     """
 
@@ -496,8 +503,8 @@ class _Stacking:
     def mirrored(self, volume: int) -> _Stacking:
         """The same rows with offset ``k`` read as ``volume - 1 - k`` (a symmetric map's twin)."""
         stacks = [replace(s, offsets=volume - 1 - s.offsets) for s in self.stacks]
-        pairs = [(volume - 1 - k, src, dst) for k, src, dst in reversed(self.pairs)]
-        return _Stacking(stacks, self.order, self.position, self.rest, pairs, _PairRun.of(pairs))
+        run = _PairRun.of([(volume - 1 - k, src, dst) for k, src, dst in reversed(self.pairs)])
+        return _Stacking(stacks, self.order, self.position, self.rest, run.views(), run)
 
 
 def _stacking(plan: _Plan, kmap: TorchKernelMap, transpose: bool) -> _Stacking:
@@ -610,7 +617,8 @@ def _build_stacking(
             rest_pairs.append((k, rest[k, rs].long(), rest_rows[rs]))
     position = torch.empty_like(order)
     position[order] = torch.arange(num_dst, device=device)
-    return _Stacking(stacks, order, position, start, rest_pairs, _PairRun.of(rest_pairs))
+    run = _PairRun.of(rest_pairs)
+    return _Stacking(stacks, order, position, start, run.views(), run)
 
 
 # The padded stacks' candidate patterns: the most frequent distinct ones (bounds the greedy
