@@ -118,10 +118,9 @@ _PADDING_COST = 2.0
 # chunks per thread to win over the threads' handoffs of the GIL, and runs its chunks one after
 # another, each on all threads.
 _MIN_PARALLEL_ROWS = 16384
-# Elements of one gathered chunk of a stack (rows × p·C): 2 MiB of float32, a core's L2 cache
-# on current x86 server cores, so that the chunk is still in cache when the matmul (and, in the
-# backward, the second one) reads it.
-_STACK_CHUNK = 1 << 19
+# Elements of one gathered chunk of a stack (rows × p·C): 1 MiB of float32, so that the chunk
+# is still in the core's cache when the matmul (and, in the backward, the second one) reads it.
+_STACK_CHUNK = 1 << 18
 # Elements (rows × (C_in + C_out)) of one batch of the offset-by-offset sums: their gather and
 # products for a batch of consecutive offsets are one call each (one gather, one scatter-add of
 # every pair of the batch), which bounds these buffers (e.g. 4M · 4 bytes = 16 MB) whatever
@@ -1478,58 +1477,14 @@ def sparse_conv(
     return out
 
 
-class _BiasedLinear(torch.autograd.Function):
-    """``features @ weight + bias`` as one GEMM, ``[features, 1] @ [weight; bias]``.
-
-    ``addmm`` writes the broadcast bias into the (M, C_out) output before its GEMM adds to it,
-    a second pass over the output (the head's is the network's largest tensor); with a ones
-    column appended to the (M, C_in) features, the bias is one more row of the GEMM's weight,
-    and the backward's weight-gradient GEMM yields the bias gradient as its last row, without a
-    column sum over the gradient.
-    """
-
-    @staticmethod
-    def forward(
-        ctx: Any, features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
-    ) -> torch.Tensor:
-        augmented = torch.cat([features, features.new_ones(features.shape[0], 1)], 1)
-        ctx.save_for_backward(augmented, weight)
-        return augmented @ torch.cat([weight, bias[None]])
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Optional[torch.Tensor], ...]:
-        augmented, weight = ctx.saved_tensors
-        grad_features = grad_weight = grad_bias = None
-        if ctx.needs_input_grad[0]:
-            grad_features = grad @ weight.t()
-        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
-            both = augmented.t() @ grad
-            grad_weight, grad_bias = both[:-1], both[-1]
-        return grad_features, grad_weight, grad_bias
-
-
 def linear(
     features: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None
 ) -> torch.Tensor:
-    """A 1×1×1 convolution: ``features @ weight[0] (+ bias)``.
-
-    Args:
-        features: (M, C_in) float features.
-        weight: (1, C_in, C_out).
-        bias: optional (C_out,).
-
-    Returns:
-        (M, C_out), under ``torch.autocast`` in the autocast dtype (the GEMM runs in it).
-    """
+    """A 1×1×1 convolution: ``features @ weight[0] (+ bias)``, weight (1, C_in, C_out)."""
     _add_flops(features.shape[0], weight.shape[1], weight.shape[2])
     if bias is None:
         return features @ weight[0]
-    device_type = features.device.type
-    if torch.is_autocast_enabled(device_type):
-        dtype = torch.get_autocast_dtype(device_type)
-        features, weight, bias = features.to(dtype), weight.to(dtype), bias.to(dtype)
-    with torch.autocast(device_type, enabled=False):
-        return _BiasedLinear.apply(features, weight[0], bias)
+    return torch.addmm(bias, features, weight[0])  # the bias inside the GEMM: one pass
 
 
 __all__ = ["FlopCounter", "count_flops", "linear", "sparse_conv", "use_implementation"]
