@@ -1484,7 +1484,8 @@ def linear(
     _add_flops(features.shape[0], weight.shape[1], weight.shape[2])
     if bias is None:
         return features @ weight[0]
-    return torch.addmm(bias, features, weight[0])  # the bias inside the GEMM: one pass
+    # addmm: the broadcast bias copied into the output, the GEMM adding its products to it.
+    return torch.addmm(bias, features, weight[0])
 
 
 __all__ = ["FlopCounter", "count_flops", "linear", "sparse_conv", "use_implementation"]
