@@ -472,17 +472,20 @@ class _Stacking:
         order: (num_dst,) int64 destination rows, the stacks' rows first, then the rest.
         position: (num_dst,) int64 inverse of ``order``: ``order[position[d]] == d``.
         rest: position of the first row of the rest (``num_dst`` if none).
-        pairs: ``(k, source_rows, destination_rows)`` (int64) of the rest's pairs, per offset,
-            ``k`` ascending (views of ``run``'s).
-        run: ``pairs`` concatenated.
+        run: the rest's pairs ``(k, source_rows, destination_rows)`` (int64), per offset, ``k``
+            ascending, concatenated.
     """
 
     stacks: list[_Stack]
     order: torch.Tensor
     position: torch.Tensor
     rest: int
-    pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
     run: _PairRun
+
+    @functools.cached_property
+    def pairs(self) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+        """The rest's pairs per offset (views of ``run``'s rows)."""
+        return self.run.views()
 
     @functools.cached_property
     def stacked_offsets(self) -> torch.Tensor:
@@ -503,7 +506,7 @@ class _Stacking:
         """The same rows with offset ``k`` read as ``volume - 1 - k`` (a symmetric map's twin)."""
         stacks = [replace(s, offsets=volume - 1 - s.offsets) for s in self.stacks]
         run = _PairRun.of([(volume - 1 - k, src, dst) for k, src, dst in reversed(self.pairs)])
-        return _Stacking(stacks, self.order, self.position, self.rest, run.views(), run)
+        return _Stacking(stacks, self.order, self.position, self.rest, run)
 
 
 def _stacking(plan: _Plan, kmap: TorchKernelMap, transpose: bool) -> _Stacking:
@@ -616,8 +619,7 @@ def _build_stacking(
             rest_pairs.append((k, rest[k, rs].long(), rest_rows[rs]))
     position = torch.empty_like(order)
     position[order] = torch.arange(num_dst, device=device)
-    run = _PairRun.of(rest_pairs)
-    return _Stacking(stacks, order, position, start, run.views(), run)
+    return _Stacking(stacks, order, position, start, _PairRun.of(rest_pairs))
 
 
 # The padded stacks' candidate patterns: the most frequent distinct ones (bounds the greedy
@@ -734,28 +736,28 @@ def _identity_start(
 class _Scratch:
     """Buffers for one call's per-offset (or per-chunk) gathers and products, reused.
 
-    Each numbered slot is allocated once, for the largest use, instead of once per offset: a
-    fresh CPU allocation of that size comes back as untouched pages, whose first writes cost
-    more than the copy itself. A slot's contents are valid until the slot's next use. On other
-    devices (CUDA's caching allocator already reuses memory) every use allocates.
+    Each numbered slot is allocated once and grown only for a larger use, instead of once per
+    batch or chunk: a fresh CPU allocation of that size comes back as untouched pages, whose
+    first writes cost more than the copy itself. A slot's contents are valid until the slot's
+    next use. On other devices (CUDA's caching allocator already reuses memory) every use
+    allocates.
 
     Args:
         device: where the buffers live.
-        rows: rows every slot is allocated for at least (the largest offset's pair count).
         elements: elements every slot is allocated for at least.
     """
 
-    def __init__(self, device: torch.device, rows: int = 0, elements: int = 0) -> None:
+    def __init__(self, device: torch.device, elements: int = 0) -> None:
         self.device = device
         self.enabled = device.type == "cpu"
-        self.rows, self.elements = rows, elements
+        self.elements = elements
         self.buffers: dict[int, torch.Tensor] = {}
 
     def _take(self, slot: int, rows: int, cols: int, dtype: torch.dtype) -> torch.Tensor:
         size = rows * cols
         buf = self.buffers.get(slot)
         if buf is None or buf.dtype != dtype or buf.numel() < size:
-            size_for = max(size, self.rows * cols, self.elements)
+            size_for = max(size, self.elements)
             buf = torch.empty(size_for, dtype=dtype, device=self.device)
             self.buffers[slot] = buf
         return buf[:size].view(rows, cols)
@@ -809,11 +811,27 @@ def _sum_run(
     sources, destinations = (run.second, run.first) if swap else (run.first, run.second)
     weights = oriented.unbind(0)
     for a, b, offsets, sizes in run.batches(source.shape[1] + oriented.shape[2]):
-        gathered = scratch.gather(0, source, sources[a:b])
-        products = scratch.empty(1, b - a, oriented.shape[2], out.dtype)
-        for k, x, y in zip(offsets, gathered.split(sizes), products.split(sizes)):
-            _mm_into(y, x, weights[k])
-        _scatter_add(out, destinations[a:b], products, sizes)
+        blocks = scratch.gather(0, source, sources[a:b]).split(sizes)
+        _add_products(out, destinations[a:b], blocks, weights, offsets, sizes, scratch)
+
+
+def _add_products(
+    out: torch.Tensor,
+    rows: torch.Tensor,
+    blocks: Sequence[torch.Tensor],
+    weights: Sequence[torch.Tensor],
+    offsets: tuple[int, ...],
+    sizes: tuple[int, ...],
+    scratch: _Scratch,
+) -> None:
+    """``out[rows] += [blocks[j] @ weights[offsets[j]]]_j``: one batch's products, scattered.
+
+    The products are written side by side into scratch slot 1, then scatter-added at once.
+    """
+    products = scratch.empty(1, sum(sizes), weights[0].shape[1], out.dtype)
+    for k, x, y in zip(offsets, blocks, products.split(sizes)):
+        _mm_into(y, x, weights[k])
+    _scatter_add(out, rows, products, sizes)
 
 
 def _scatter_add(
@@ -1047,7 +1065,7 @@ def _dense_parts(
 
     def part(_: int, mine: Sequence[tuple[int, int]]) -> Any:
         def chunks() -> Iterator[tuple[int, int, torch.Tensor]]:
-            scratch = _Scratch(source.device, 0, _STACK_CHUNK)
+            scratch = _Scratch(source.device, _STACK_CHUNK)
             for a, b in mine:
                 yield a, b, scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1)
 
@@ -1185,13 +1203,9 @@ def _backward_run(
     c_in = transposed.shape[2]
     weights = transposed.unbind(0)
     for a, b, offsets, sizes in run.batches(grad_out.shape[1] + 2 * c_in):
-        gathered = scratch.gather(0, grad_out, sources[a:b])
-        blocks = gathered.split(sizes)
+        blocks = scratch.gather(0, grad_out, sources[a:b]).split(sizes)
         if grad_in is not None:
-            products = scratch.empty(1, b - a, c_in, grad_in.dtype)
-            for k, x, y in zip(offsets, blocks, products.split(sizes)):
-                _mm_into(y, x, weights[k])
-            _scatter_add(grad_in, destinations[a:b], products, sizes)
+            _add_products(grad_in, destinations[a:b], blocks, weights, offsets, sizes, scratch)
         if grad_w is not None:
             rows = scratch.gather(2, features, destinations[a:b])
             for k, x, f in zip(offsets, blocks, rows.split(sizes)):
