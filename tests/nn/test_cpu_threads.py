@@ -52,6 +52,23 @@ def test_parts_compute_what_one_thread_does(two_threads):
 
 
 @needs_openmp
+def test_parts_run_mkl_single_threaded_and_restore_its_setting(two_threads):
+    setter = cpu_threads._mkl_local_threads()
+    if setter is None:
+        pytest.skip("PyTorch without MKL")
+    # Inside a part this thread's MKL setting is 1 (setting it again returns the previous 1);
+    # afterwards the caller's own setting is what it was (torch.set_num_threads sets it).
+    before = setter(3)
+    setter(before)
+    assert cpu_threads.run_parts(lambda i, _: setter(1), [0, 1]) == [1, 1]
+    assert setter(before) == before
+    # Restored after a failing part too.
+    with pytest.raises(ValueError):
+        cpu_threads.run_parts(lambda i, _: (_ for _ in ()).throw(ValueError("no")), [0, 1])
+    assert setter(before) == before
+
+
+@needs_openmp
 def test_a_failing_part_raises_after_every_part_finished(two_threads):
     done = []
 

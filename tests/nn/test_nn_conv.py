@@ -456,6 +456,98 @@ def test_offset_sums_in_batches_equal_the_reference(rng, monkeypatch, batch, bac
         assert_matches_reference(features, weight, kmap, backend, msg=name)
 
 
+def _pair_keys(run, volume, base):
+    """Each pair of ``run`` as one int: (offset, first, second) in base ``base``."""
+    offsets = torch.repeat_interleave(
+        torch.tensor(run.offsets, dtype=torch.int64), torch.tensor(run.sizes, dtype=torch.int64)
+    )
+    return ((offsets * base + run.first) * base + run.second).tolist()
+
+
+@pytest.mark.parametrize("parts", [2, 3])
+def test_pair_runs_split_by_destination_rows_and_by_offsets(rng, parts):
+    # The pieces the parallel parts sum: every pair once; by rows, each destination row in
+    # one part only and every part's pairs in the run's order (so each row adds in that
+    # order); by offsets, each offset whole in one part.
+    generator = torch.Generator().manual_seed(4)
+    for name, kmap in conv_maps(rng).items():
+        run = functional._plan(kmap).pair_run()
+        base = max(kmap.num_in, kmap.num_out) + 1
+        keys = _pair_keys(run, kmap.volume, base)
+        where = {key: i for i, key in enumerate(keys)}
+        for swap in (False, True):
+            rows = kmap.num_in if swap else kmap.num_out
+            renumber = torch.randperm(rows, generator=generator)
+            pieces = run.by_rows(parts, swap, rows)
+            assert run.by_rows(parts, swap, rows) is pieces, name  # built once
+            renumbered = run.by_rows(parts, swap, rows, renumber)
+            seen, owner = [], {}
+            for j, (piece, moved) in enumerate(zip(pieces, renumbered)):
+                positions = [where[key] for key in _pair_keys(piece, kmap.volume, base)]
+                assert positions == sorted(positions), name
+                seen += positions
+                destination = piece.first if swap else piece.second
+                for d in set(destination.tolist()):
+                    assert owner.setdefault(d, j) == j, name
+                moved_destination = moved.first if swap else moved.second
+                assert torch.equal(moved_destination, renumber[destination]), name
+                kept = moved.second if swap else moved.first
+                assert torch.equal(kept, piece.second if swap else piece.first), name
+                assert (moved.offsets, moved.sizes) == (piece.offsets, piece.sizes), name
+            assert sorted(seen) == list(range(len(keys))), name
+            if len(keys) >= 2 * parts:
+                loads = [len(piece.first) for piece in pieces]
+                assert max(loads) <= len(keys) // parts + max(
+                    torch.bincount(run.first if swap else run.second).tolist()
+                ), name
+        by_offset = run.by_offsets(parts)
+        assert run.by_offsets(parts) is by_offset, name
+        loads = [len(piece.first) for piece in by_offset]
+        assert max(loads) - min(loads) <= max(run.sizes, default=0), name  # balanced
+        assert sorted(k for piece in by_offset for k in piece.offsets) == list(run.offsets)
+        for piece in by_offset:
+            assert list(piece.offsets) == sorted(piece.offsets), name
+            for k, first, second in piece.views():
+                i = run.offsets.index(k)
+                start = sum(run.sizes[:i])
+                assert torch.equal(first, run.first[start : start + run.sizes[i]]), name
+                assert torch.equal(second, run.second[start : start + run.sizes[i]]), name
+
+
+@pytest.mark.parametrize("backend", ["loop", "stacked"])
+def test_sums_in_parallel_parts_equal_the_reference(rng, monkeypatch, backend):
+    # Every map side in parts on two threads: the loop's (and the stacked rest's) pairs by
+    # ranges of destination rows beside the stacks' chunks, the weight gradient by offsets.
+    monkeypatch.setattr(functional, "_MIN_PARALLEL_ROWS", 1)
+    monkeypatch.setattr(functional, "_MIN_STACK_ROWS", 2)
+    parts = []
+    run_parts = functional.cpu_threads.run_parts
+
+    def spy(fn, items):
+        results = run_parts(fn, items)
+        parts.append(len(results))
+        return results
+
+    monkeypatch.setattr(functional.cpu_threads, "run_parts", spy)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(12)
+        for name, kmap in conv_maps(rng).items():
+            features = torch.randn(kmap.num_in, 3, dtype=torch.float64, requires_grad=True)
+            weight = torch.randn(kmap.volume, 3, 4, dtype=torch.float64, requires_grad=True)
+            assert_matches_reference(features, weight, kmap, backend, msg=name)
+            # Float32: reproducible at this thread count.
+            x, w = features.detach().float(), weight.detach().float().requires_grad_()
+            once = [sparse_conv(x, w, kmap, backend=backend) for _ in range(2)]
+            grads = [torch.autograd.grad(o.square().sum(), (w,))[0] for o in once]
+            assert torch.equal(once[0], once[1]) and torch.equal(grads[0], grads[1]), name
+    finally:
+        torch.set_num_threads(threads)
+    if functional.cpu_threads.parallel_parts(2) == 2 or functional.cpu_threads._openmp():
+        assert parts and set(parts) == {2}
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 def test_cpu_index_add_adds_a_rows_entries_in_call_order(threads):
     # What one scatter-add per batch of offsets relies on (see functional._scatter_add): on a

@@ -54,16 +54,20 @@ class _OpenMP:
         self.in_parallel.restype = ctypes.c_int
 
 
+def _mapped_libraries() -> list[str]:
+    """Paths of the shared libraries mapped into this process (Linux; else none)."""
+    try:
+        with open("/proc/self/maps") as maps:
+            return sorted({line.split()[-1] for line in maps if ".so" in line})
+    except OSError:
+        return []
+
+
 def _find_openmp() -> Optional[_OpenMP]:
     """The OpenMP runtime already mapped into this process (PyTorch's), or None."""
     if "OpenMP" not in torch.__config__.parallel_info():
         return None
-    try:
-        with open("/proc/self/maps") as maps:
-            paths = {line.split()[-1] for line in maps if ".so" in line}
-    except OSError:  # not Linux
-        return None
-    for path in sorted(paths):
+    for path in _mapped_libraries():
         # libgomp.so.1, a wheel's renamed libgomp-<hash>.so.1, Intel's libiomp5.so
         name = os.path.basename(path)
         if not (name.startswith("libgomp") or name.startswith("libiomp")) or ".so" not in name:
@@ -80,6 +84,29 @@ def _find_openmp() -> Optional[_OpenMP]:
 @functools.cache
 def _openmp() -> Optional[_OpenMP]:
     return _find_openmp()
+
+
+@functools.cache
+def _mkl_local_threads() -> Optional[Callable[[int], int]]:
+    """MKL's ``MKL_Set_Num_Threads_Local`` (C interface) in the mapped PyTorch, or None.
+
+    Inside a part MKL runs one thread either way (nested parallelism is off), but with the
+    process-wide setting above one its products there are markedly slower than with this
+    thread's own setting at one (``benchmarks/README.md``). It returns the thread's setting
+    before the call (0: none, the process-wide one applies).
+    """
+    for path in _mapped_libraries():
+        if "torch" not in os.path.basename(path) and "mkl" not in os.path.basename(path):
+            continue
+        try:
+            library = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_LOCAL)
+            setter = library.MKL_Set_Num_Threads_Local
+        except (OSError, AttributeError):
+            continue
+        setter.argtypes = [ctypes.c_int]
+        setter.restype = ctypes.c_int
+        return setter
+    return None
 
 
 def parallel_parts(num_items: int) -> int:
@@ -110,12 +137,20 @@ def run_parts(fn: Callable[[int, Sequence[T]], R], items: Sequence[T]) -> list[R
     errors: list[Optional[BaseException]] = [None] * n
     ran = [False] * n
 
+    mkl_threads = _mkl_local_threads()
+
     def run(part: int) -> None:
+        # This thread's MKL calls single-threaded for the part, its own setting restored after
+        # (torch.set_num_threads sets the calling thread's; 0 is none: the process-wide one).
+        previous = mkl_threads(1) if mkl_threads is not None else 0
         try:
             with torch.no_grad(), torch.autocast("cpu", enabled=False):
                 results[part] = fn(part, items[part::n])
         except BaseException as error:  # a ctypes callback cannot raise: carried out
             errors[part] = error
+        finally:
+            if mkl_threads is not None:
+                mkl_threads(previous)
         ran[part] = True
 
     def body(_: Optional[int]) -> None:
