@@ -45,7 +45,8 @@ swapped):
     a CPU, where a call's additions to one row happen in the call's order; elsewhere one
     ``index_add_`` per offset); the backward gathers ``grad_out[out_rows_k]`` once for both
     gradients. On a large map side the threads sum side by side, each a range of the
-    destination rows (and in the backward a set of whole offsets of the weight gradient). On a CPU a batch's buffers stay small, while a group's padded buffers carry the
+    destination rows (and in the backward a set of whole offsets of the weight gradient).
+    On a CPU a batch's buffers stay small, while a group's padded buffers carry the
     padding's extra work: there the loop is faster than the grouped strategy.
 ``"triton"`` (opt-in)
     The grouped plan, each group's gather, GEMM and scatter fused into one Triton kernel for the
@@ -73,8 +74,8 @@ stacked weight gradient of a map side run in parallel parts is summed part by pa
 order, and which part takes a chunk depends only on the thread count: reproducible at a fixed
 thread count, not across thread counts (the parts' products also run MKL single-threaded,
 whose kernels round differently from its multi-threaded ones). Parts that split the rows or
-the offsets of a sum add to each row or offset in the order of one part. The stacked strategy adds in another order than the
-loop: their results agree to rounding, not bitwise.
+the offsets of a sum add to each row or offset in the order of one part. The stacked strategy
+adds in another order than the loop: their results agree to rounding, not bitwise.
 """
 
 from __future__ import annotations
