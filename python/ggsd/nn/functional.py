@@ -31,8 +31,7 @@ swapped):
     a large map (``_MIN_PADDED_ROWS``) a row of a rare pattern joins a stack whose offsets
     contain its own, its missing offsets gathering zeros, and the chunks of a large map side
     (``_MIN_PARALLEL_ROWS``) run on the CPU's threads side by side, one chunk per thread at a
-    time (:mod:`ggsd.nn.cpu_threads`), instead of each chunk split across the threads; the
-    rest's sums run beside them, each thread a range of the rest's destination rows. A
+    time (:mod:`ggsd.nn.cpu_threads`), instead of each chunk split across the threads. A
     kernel above 3³ is not stacked: where its whole neighbourhood row is short (the stem's
     5³ offsets × 3 colours) it is summed densely, every output row gathering all its offsets'
     sources (an absent one reads an appended zero row) for one ``mm`` per chunk, and its weight
@@ -44,9 +43,7 @@ swapped):
     ``index_select`` and scatter-added by one ``index_add_`` per batch (:class:`_PairRun`; on
     a CPU, where a call's additions to one row happen in the call's order; elsewhere one
     ``index_add_`` per offset); the backward gathers ``grad_out[out_rows_k]`` once for both
-    gradients. On a large map side the threads sum side by side, each a range of the
-    destination rows (and in the backward a set of whole offsets of the weight gradient).
-    On a CPU a batch's buffers stay small, while a group's padded buffers carry the
+    gradients. On a CPU a batch's buffers stay small, while a group's padded buffers carry the
     padding's extra work: there the loop is faster than the grouped strategy.
 ``"triton"`` (opt-in)
     The grouped plan, each group's gather, GEMM and scatter fused into one Triton kernel for the
@@ -72,10 +69,8 @@ is the stacked one (its matmuls sum inside one call; its remaining scatters are 
 loop's and one collision-free ``index_add_`` per stack into the weight gradient). On a CPU the
 stacked weight gradient of a map side run in parallel parts is summed part by part, in part
 order, and which part takes a chunk depends only on the thread count: reproducible at a fixed
-thread count, not across thread counts (the parts' products also run MKL single-threaded,
-whose kernels round differently from its multi-threaded ones). Parts that split the rows or
-the offsets of a sum add to each row or offset in the order of one part. The stacked strategy
-adds in another order than the loop: their results agree to rounding, not bitwise.
+thread count, not across thread counts. The stacked strategy adds in another order than the
+loop: their results agree to rounding, not bitwise.
 """
 
 from __future__ import annotations
@@ -118,10 +113,10 @@ _MAX_STACK_VOLUME = 27
 _MIN_PADDED_ROWS = 16384
 _MAX_STACK_PADDING = 0.34
 _PADDING_COST = 2.0
-# A map side of at least this many rows sums on all the CPU's threads side by side (its stacks'
-# chunks, its offset-by-offset sums by ranges of rows), each op single-threaded
-# (:mod:`ggsd.nn.cpu_threads`); a smaller one has too little work per op to win over the
-# threads' handoffs of the GIL, and runs its ops one after another, each on all threads.
+# A map side of at least this many rows sums its stacks' chunks on all the CPU's threads side
+# by side, each chunk single-threaded (:mod:`ggsd.nn.cpu_threads`); a smaller one has too few
+# chunks per thread to win over the threads' handoffs of the GIL, and runs its chunks one after
+# another, each on all threads.
 _MIN_PARALLEL_ROWS = 16384
 # Elements of one gathered chunk of a stack (rows × p·C): 1 MiB of float32, so that the chunk
 # is still in the core's cache when the matmul (and, in the backward, the second one) reads it.
@@ -358,9 +353,6 @@ class _PairRun:
     sizes: tuple[int, ...]
     first: torch.Tensor
     second: torch.Tensor
-    _parts: dict[tuple[Any, ...], list[_PairRun]] = field(
-        default_factory=dict, compare=False, repr=False
-    )
 
     @staticmethod
     def of(pairs: list[tuple[int, torch.Tensor, torch.Tensor]]) -> _PairRun:
@@ -395,85 +387,6 @@ class _PairRun:
                 j += 1
             yield start, start + rows, self.offsets[i:j], self.sizes[i:j]
             i, start = j, start + rows
-
-    def _select(self, keep: torch.Tensor, renumber: Optional[torch.Tensor], swap: bool) -> _PairRun:
-        """The run of the pairs at the ascending positions ``keep``, in their order.
-
-        ``renumber``: each kept pair's destination (``second``, or ``first`` with ``swap``)
-        rewritten as ``renumber[destination]``.
-        """
-        which = torch.repeat_interleave(
-            torch.arange(len(self.sizes), device=keep.device),
-            torch.tensor(self.sizes, dtype=torch.int64, device=keep.device),
-        )
-        counts = torch.bincount(which[keep], minlength=len(self.sizes)).tolist()
-        first, second = self.first[keep], self.second[keep]
-        if renumber is not None:
-            if swap:
-                first = renumber[first]
-            else:
-                second = renumber[second]
-        chosen = [i for i, c in enumerate(counts) if c]
-        return _PairRun(
-            tuple(self.offsets[i] for i in chosen), tuple(counts[i] for i in chosen), first, second
-        )
-
-    def by_rows(
-        self, parts: int, swap: bool, rows: int, renumber: Optional[torch.Tensor] = None
-    ) -> list[_PairRun]:
-        """The run split into ``parts`` runs by ranges of destination rows, built once.
-
-        The destination of a pair is its ``second`` row (``first`` with ``swap``), below
-        ``rows``. Part ``j`` holds the pairs whose destination lies in the ``j``-th of
-        consecutive row ranges of about equal pair counts, in the run's order: a row's pairs
-        are all in one part, offset after offset as here, so summing the parts side by side
-        adds to every row in this run's order. ``renumber`` as in :meth:`_select` (cached by
-        its identity: pass the same tensor).
-        """
-        key = ("rows", parts, swap, rows, None if renumber is None else id(renumber))
-        found = self._parts.get(key)
-        if found is None:
-            destination = self.first if swap else self.second
-            per_row = torch.bincount(destination, minlength=rows).cumsum(0)
-            total = int(per_row[-1]) if rows else 0
-            marks = torch.tensor([total * j // parts for j in range(1, parts)], dtype=per_row.dtype)
-            # Range j: rows [cuts[j], cuts[j+1]); a cut at the first row whose running count
-            # reaches the j-th share.
-            cuts = [0, *torch.searchsorted(per_row, marks, right=True).tolist(), rows]
-            found = []
-            for a, b in zip(cuts, cuts[1:]):
-                keep = ((destination >= a) & (destination < b)).nonzero().squeeze(1)
-                found.append(self._select(keep, renumber, swap))
-            self._parts[key] = found
-        return found
-
-    def by_offsets(self, parts: int) -> list[_PairRun]:
-        """The run's offsets dealt into ``parts`` runs of about equal pair counts, built once.
-
-        Each offset's pairs stay whole and in order, in one part (for sums per offset, such as
-        the weight gradient's, which then add exactly as over this run); largest first, each
-        to the part with the fewest pairs so far (ties: the lowest part).
-        """
-        key = ("offsets", parts)
-        found = self._parts.get(key)
-        if found is None:
-            loads = [0] * parts
-            members: list[list[int]] = [[] for _ in range(parts)]
-            for i in sorted(range(len(self.sizes)), key=lambda i: (-self.sizes[i], i)):
-                j = loads.index(min(loads))
-                loads[j] += self.sizes[i]
-                members[j].append(i)
-            starts = [0]
-            for size in self.sizes:
-                starts.append(starts[-1] + size)
-            found = []
-            for mine in members:
-                mine.sort()
-                pieces = [torch.arange(starts[i], starts[i + 1]) for i in mine]
-                keep = torch.cat(pieces) if pieces else torch.zeros(0, dtype=torch.int64)
-                found.append(self._select(keep.to(self.first.device), None, False))
-            self._parts[key] = found
-        return found
 
 
 @dataclass(frozen=True)
@@ -583,13 +496,6 @@ class _Stacking:
     def widths(self) -> list[int]:
         """Each stack's offset count p."""
         return [int(stack.offsets.shape[0]) for stack in self.stacks]
-
-    def rest_parts(self, parts: int) -> list[_PairRun]:
-        """The rest's pairs in ``parts`` runs by destination rows (:meth:`_PairRun.by_rows`).
-
-        Each destination ``d`` is written as its row ``position[d]`` of the stacked order.
-        """
-        return self.run.by_rows(parts, False, self.order.shape[0], self.position)
 
     @property
     def mostly_stacked(self) -> bool:
@@ -884,14 +790,7 @@ def _sum_loop(
     """
     out = _identity_start(source, weight, kmap, rows, transpose, dump_row=False)
     oriented = weight.transpose(1, 2) if transpose else weight
-    parts = _parts(source, rows)
-    # Side by side: ranges of the output rows, each summed in the order of one part.
-    runs = plan.pair_run().by_rows(parts, transpose, rows) if parts > 1 else [plan.pair_run()]
-
-    def part(i: int) -> None:
-        _sum_run(out, source, oriented, runs[i], transpose, _Scratch(source.device))
-
-    _side_by_side(parts, part)
+    _sum_run(out, source, oriented, plan.pair_run(), transpose, _Scratch(source.device))
     return out
 
 
@@ -1024,24 +923,17 @@ def _sum_stacked(
     stacked = source.new_empty((num_dst, c_out), dtype=acc)
     items = _stack_items(stacking, oriented)
     views = _row_views(stacked, items)
-    work = [(chunk, w, v) for (_, chunk, w), v in zip(items, views)]
-    stacked[stacking.rest :].zero_()
-    parts = _parts(source, num_dst)
-    rest = stacking.rest_parts(parts) if parts > 1 else None
 
-    def part(i: int) -> None:
+    def part(_: int, work: Sequence[tuple[_Chunk, torch.Tensor, torch.Tensor]]) -> None:
         gathers = _Gathers(source)
-        for chunk, w, out in work[i::parts]:
+        for chunk, w, out in work:
             _mm_into(out, gathers.chunk(chunk), w)
-        if rest is not None:
-            # This part's rows of the rest, in place in ``stacked`` (rows apart from every
-            # other part's and from the stacks').
-            _sum_run(stacked, source, oriented, rest[i], False, _Scratch(source.device))
 
-    _side_by_side(parts, part)
+    work = [(chunk, w, v) for (_, chunk, w), v in zip(items, views)]
+    _chunk_parts(part, work, source, num_dst)
+    stacked[stacking.rest :].zero_()
     out = stacked.index_select(0, stacking.position)
-    if rest is None:
-        _sum_run(out, source, oriented, stacking.run, False, _Scratch(source.device))
+    _sum_run(out, source, oriented, stacking.run, False, _Scratch(source.device))
     return out
 
 
@@ -1129,23 +1021,17 @@ class _Gathers:
         return transposed
 
 
-def _parts(like: torch.Tensor, rows: int) -> int:
-    """How many parts the sums into a map side of ``rows`` rows run in, side by side.
+def _chunk_parts(
+    fn: Callable[[int, Sequence[Any]], Any], work: list, like: torch.Tensor, rows: int
+) -> list:
+    """``fn`` over the chunks ``work`` of a map side of ``rows`` rows, in parts.
 
-    The CPU's threads (:func:`cpu_threads.parallel_parts`) where that side has at least
-    ``_MIN_PARALLEL_ROWS`` rows, else (or on another device) 1: one after another, each op
-    on all threads.
+    Split across the CPU's threads where that side has at least ``_MIN_PARALLEL_ROWS`` rows
+    (:func:`cpu_threads.run_parts`), else (or on another device) one part.
     """
     if like.device.type != "cpu" or rows < _MIN_PARALLEL_ROWS:
-        return 1
-    return cpu_threads.parallel_parts(torch.get_num_threads())
-
-
-def _side_by_side(parts: int, fn: Callable[[int], Any]) -> list:
-    """``[fn(i) for i in range(parts)]``, on ``parts`` threads at once (:func:`_parts`)."""
-    if parts == 1:
-        return [fn(0)]
-    return cpu_threads.run_parts(lambda i, _: fn(i), range(parts))
+        return [fn(0, work)]
+    return cpu_threads.run_parts(fn, work)
 
 
 def _sum_in_order(blocks: list[torch.Tensor]) -> Optional[torch.Tensor]:
@@ -1165,7 +1051,7 @@ def _dense_parts(
     source: torch.Tensor,
     table: torch.Tensor,
 ) -> list:
-    """``fn(chunks)`` per part of the dense sums' row chunks (:func:`_parts`).
+    """``fn(chunks)`` per part of the dense sums' row chunks (:func:`_chunk_parts`).
 
     ``chunks()`` yields ``(a, b, G)``, ``G[r] = padded[table[a + r]]`` laid side by side,
     ``(b - a, volume · C)``, for the part's chunks; ``padded`` is ``source`` with a zero row
@@ -1177,17 +1063,15 @@ def _dense_parts(
     step = max(1, _STACK_CHUNK // (table.shape[1] * source.shape[1]))
     bounds = [(a, min(rows, a + step)) for a in range(0, rows, step)]
 
-    parts = _parts(source, rows)
-
-    def part(i: int) -> Any:
+    def part(_: int, mine: Sequence[tuple[int, int]]) -> Any:
         def chunks() -> Iterator[tuple[int, int, torch.Tensor]]:
             scratch = _Scratch(source.device, _STACK_CHUNK)
-            for a, b in bounds[i::parts]:
+            for a, b in mine:
                 yield a, b, scratch.gather(0, padded, table[a:b].reshape(-1)).view(b - a, -1)
 
         return fn(chunks)
 
-    return _side_by_side(max(1, min(parts, len(bounds))), part)
+    return _chunk_parts(part, bounds, source, rows)
 
 
 def _sum_dense(source: torch.Tensor, weight: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
@@ -1250,17 +1134,12 @@ def _backward_stacked(
     grad_w = weight.new_zeros(weight.shape, dtype=acc) if need_weight else None
     items = _stack_items(stacking, transposed)
     views = _row_views(stacked, items) if stacked is not None else [None] * len(items)
-    work = [(i, chunk, w, v) for (i, chunk, w), v in zip(items, views)]
-    if stacked is not None:
-        stacked[stacking.rest :].zero_()
-    parts = _parts(grad_out, num_in)
-    rest = stacking.rest_parts(parts) if parts > 1 and stacked is not None else None
 
-    def part(j: int) -> dict:
+    def part(_: int, work: Sequence[tuple[int, _Chunk, torch.Tensor, Any]]) -> dict:
         # This part's weight gradient block of each stack, (C_in, p·C_out), over its chunks.
         blocks: dict[int, torch.Tensor] = {}
         gathers, rows = _Gathers(grad_out), _Gathers(features)
-        for i, chunk, w, out in work[j::parts]:
+        for i, chunk, w, out in work:
             gathered = gathers.chunk(chunk)
             if out is not None:
                 _mm_into(out, gathered, w)
@@ -1270,16 +1149,13 @@ def _backward_stacked(
                     _add_mm(blocks[i], x, gathered)
                 else:
                     blocks[i] = _matmul(x, gathered, acc)
-        if rest is not None:
-            # The input gradient of this part's rows of the rest, in place in ``stacked``.
-            scratch = _Scratch(grad_out.device)
-            _backward_run(stacked, None, grad_out, features, transposed, rest[j], False, scratch)
         return blocks
 
-    blocks_of_parts = _side_by_side(parts, part)
+    work = [(i, chunk, w, v) for (i, chunk, w), v in zip(items, views)]
+    parts = _chunk_parts(part, work, grad_out, num_in)
     if grad_w is not None:
         for i, stack in enumerate(stacking.stacks):
-            block = _sum_in_order([blocks[i] for blocks in blocks_of_parts if i in blocks])
+            block = _sum_in_order([blocks[i] for blocks in parts if i in blocks])
             if block is not None:
                 # The offsets of one stack are distinct: a collision-free index_add_ on any
                 # device. Its (p, C_in, C_out) source made contiguous first: index_add_ of the
@@ -1287,20 +1163,20 @@ def _backward_stacked(
                 p = stack.sources.shape[1]
                 per_offset = block.view(c_in, p, c_out).transpose(0, 1).contiguous()
                 grad_w.index_add_(0, stack.offsets, per_offset)
-    grad_in = None if stacked is None else stacked.index_select(0, stacking.position)
-    if parts == 1:
-        scratch = _Scratch(grad_out.device)
-        _backward_run(grad_in, grad_w, grad_out, features, transposed, stacking.run, False, scratch)
-    elif grad_w is not None and stacking.run.sizes:
-        # The rest's weight gradient after the stacks' (the order of the additions into an
-        # offset's gradient as with one part), each part whole offsets of it.
-        offsets = stacking.run.by_offsets(parts)
-
-        def weight_part(j: int) -> None:
-            scratch = _Scratch(grad_out.device)
-            _backward_run(None, grad_w, grad_out, features, transposed, offsets[j], False, scratch)
-
-        _side_by_side(parts, weight_part)
+    grad_in = None
+    if stacked is not None:
+        stacked[stacking.rest :].zero_()
+        grad_in = stacked.index_select(0, stacking.position)
+    _backward_run(
+        grad_in,
+        grad_w,
+        grad_out,
+        features,
+        transposed,
+        stacking.run,
+        False,
+        _Scratch(grad_out.device),
+    )
     return (
         None if grad_in is None else grad_in.to(grad_out.dtype),
         None if grad_w is None else grad_w.to(weight.dtype),
@@ -1385,26 +1261,8 @@ def _backward_loop(
         if kmap.identity_offset >= 0:
             torch.mm(features.t(), grad_out, out=grad_w[kmap.identity_offset])
     transposed = weight.transpose(1, 2)
-    run = plan.pair_run()
-    parts = _parts(grad_out, kmap.num_in)
-    if parts == 1:
-        scratch = _Scratch(grad_out.device)
-        _backward_run(grad_in, grad_w, grad_out, features, transposed, run, True, scratch)
-    else:
-        # Side by side, each part the input gradient of a range of its rows and the weight
-        # gradient of a set of offsets: every sum adds in the order of one part.
-        rows, offsets = run.by_rows(parts, True, kmap.num_in), run.by_offsets(parts)
-
-        def part(j: int) -> None:
-            scratch = _Scratch(grad_out.device)
-            if grad_in is not None:
-                _backward_run(grad_in, None, grad_out, features, transposed, rows[j], True, scratch)
-            if grad_w is not None:
-                _backward_run(
-                    None, grad_w, grad_out, features, transposed, offsets[j], True, scratch
-                )
-
-        _side_by_side(parts, part)
+    run, scratch = plan.pair_run(), _Scratch(grad_out.device)
+    _backward_run(grad_in, grad_w, grad_out, features, transposed, run, True, scratch)
     if grad_in is not None:
         grad_in = grad_in.to(features.dtype)
     return grad_in, grad_w
