@@ -69,6 +69,22 @@ def test_parts_run_mkl_single_threaded_and_restore_its_setting(two_threads):
 
 
 @needs_openmp
+def test_a_product_in_a_part_is_the_single_threaded_one(two_threads):
+    # After torch.set_num_threads (the fixture's), MKL's dynamic adjustment is off: without
+    # the part's own MKL setting a product there would run MKL's nested threaded kernels,
+    # rounded differently from one thread's (and slower).
+    if cpu_threads._mkl_local_threads() is None:
+        pytest.skip("PyTorch without MKL")
+    generator = torch.Generator().manual_seed(0)
+    a, b = torch.randn(303, 864, generator=generator), torch.randn(864, 96, generator=generator)
+    torch.set_num_threads(1)
+    one = torch.mm(a, b)
+    torch.set_num_threads(2)
+    products = cpu_threads.run_parts(lambda i, _: torch.mm(a, b), [0, 1])
+    assert len(products) == 2 and all(torch.equal(p, one) for p in products)
+
+
+@needs_openmp
 def test_a_failing_part_raises_after_every_part_finished(two_threads):
     done = []
 

@@ -12,8 +12,8 @@ run on, so no other thread competes with them. (A separate thread pool does: aft
 parallel op an OpenMP worker keeps spinning on its core for a while, waiting for the next
 region, and a pool thread started then waits for that core.) Inside the region each thread
 calls back into Python for its part; ATen runs every op inline there (``at::parallel_for``
-does not nest) and MKL single-threaded (nested parallelism is off), and ctypes releases the GIL
-around the region, which each op releases again while it computes.
+does not nest) and MKL single-threaded (each part sets its thread's MKL setting to one), and
+ctypes releases the GIL around the region, which each op releases again while it computes.
 
 Invariants:
 
@@ -90,10 +90,10 @@ def _openmp() -> Optional[_OpenMP]:
 def _mkl_local_threads() -> Optional[Callable[[int], int]]:
     """MKL's ``MKL_Set_Num_Threads_Local`` (C interface) in the mapped PyTorch, or None.
 
-    Inside a part MKL runs one thread either way (nested parallelism is off), but with the
-    process-wide setting above one its products there are markedly slower than with this
-    thread's own setting at one (``benchmarks/README.md``). It returns the thread's setting
-    before the call (0: none, the process-wide one applies).
+    It returns the calling thread's setting before the call (0: none, the process-wide one
+    applies). A part sets its thread's to one: ``torch.set_num_threads`` turns MKL's dynamic
+    adjustment off, and MKL then runs its threaded kernels inside a part: slower there than
+    its single-threaded ones, and rounded differently from them.
     """
     for path in _mapped_libraries():
         if "torch" not in os.path.basename(path) and "mkl" not in os.path.basename(path):
