@@ -96,7 +96,8 @@ def _mkl_local_threads() -> Optional[Callable[[int], int]]:
     its single-threaded ones, and rounded differently from them.
     """
     for path in _mapped_libraries():
-        if "torch" not in os.path.basename(path) and "mkl" not in os.path.basename(path):
+        name = os.path.basename(path)
+        if "torch" not in name and "mkl" not in name:
             continue
         try:
             library = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_LOCAL)
